@@ -1,0 +1,10 @@
+//! `adacrop inspect` (being written).
+
+/// Arguments.
+#[derive(Debug, clap::Args)]
+pub struct Args {}
+
+/// Run the subcommand.
+pub fn run(_args: Args) -> anyhow::Result<()> {
+    anyhow::bail!("`adacrop inspect` is not implemented yet")
+}

@@ -1,0 +1,60 @@
+//! The `adacrop` command-line tool: parse and validate arguments, then call the libraries.
+
+mod cmd;
+mod progress;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// Self-supervised adaptation of under-canopy crop-row keypoint perception (AdaCropFollow).
+#[derive(Debug, Parser)]
+#[command(name = "adacrop", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Print the geometric prior (canonical intercept ranges, base width, disparity) of a rig.
+    Prior(cmd::prior::Args),
+    /// Render a synthetic stereo under-canopy field dataset with exact labels.
+    Synth(cmd::synth::Args),
+    /// Draw labelled keypoints and row lines on dataset images, plus a contact sheet.
+    Show(cmd::show::Args),
+    /// Fill the frozen-encoder feature cache of a dataset.
+    Cache(cmd::cache::Args),
+    /// Print per-module parameter counts and what each training phase updates.
+    Inspect(cmd::inspect::Args),
+    /// Train the keypoint decoder on a labelled source dataset.
+    TrainSource(cmd::train_source::Args),
+    /// Evaluate a checkpoint on a labelled split (mean L1 per keypoint, median, PCK).
+    Eval(cmd::eval::Args),
+    /// Predict keypoints, confidences, heading and lateral offset for a dataset or images.
+    Predict(cmd::predict::Args),
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Prior(args) => cmd::prior::run(args),
+        Command::Synth(args) => cmd::synth::run(args),
+        Command::Show(args) => cmd::show::run(args),
+        Command::Cache(args) => cmd::cache::run(args),
+        Command::Inspect(args) => cmd::inspect::run(args),
+        Command::TrainSource(args) => cmd::train_source::run(args),
+        Command::Eval(args) => cmd::eval::run(args),
+        Command::Predict(args) => cmd::predict::run(args),
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("error: {err:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,42 @@
+//! Typed errors of the geometric computations (degenerate configurations are errors, never NaN).
+
+use thiserror::Error;
+
+/// A geometric computation that has no finite answer for the given input.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum GeometryError {
+    /// The row direction points away from the camera, so its vanishing point is behind the image plane.
+    #[error("the vanishing point lies behind the camera (row direction has camera z = {z_cam:.3e} <= 0)")]
+    VanishingPointBehindCamera {
+        /// The z component of the unit row direction in camera coordinates.
+        z_cam: f64,
+    },
+    /// An image line is (nearly) parallel to the image row it should be intersected with.
+    #[error("the {what} image line is parallel to the row v = {row_v} and never meets it")]
+    LineParallelToRow {
+        /// Which line (e.g. "left crop row").
+        what: &'static str,
+        /// The image row.
+        row_v: f64,
+    },
+    /// A point maps to infinity under a projective transform (homogeneous w ~ 0).
+    #[error("{what} maps to a point at infinity (w = {w:.3e})")]
+    PointAtInfinity {
+        /// What was being mapped.
+        what: &'static str,
+        /// The homogeneous scale.
+        w: f64,
+    },
+    /// A numeric input was NaN or infinite.
+    #[error("non-finite input: {what}")]
+    NonFinite {
+        /// Which input.
+        what: &'static str,
+    },
+    /// A vanishing point and roll do not correspond to any pose with |heading| < 90 degrees.
+    #[error("cannot recover a pose from the vanishing point: {reason}")]
+    PoseRecovery {
+        /// Why.
+        reason: &'static str,
+    },
+}

@@ -1,0 +1,23 @@
+//! Projective geometry of an under-canopy crop-row corridor, seen by a rectified stereo rig.
+//!
+//! This crate is the single source of truth for the conventions used everywhere in adacrop
+//! (see `docs/geometry.md`): image and camera frames, the world frame of the corridor, the robot
+//! pose, the three semantic keypoints (vanishing point, left and right intercepts), the canonical
+//! triangle, the homographies that bring an image to the canonical frame, and the geometric prior
+//! of AdaCropFollow that selects pseudo-labels. It has no dependency on any learning framework or
+//! image I/O.
+//!
+//! Transforms are named `target_from_source`, so `p_world = world_from_camera * p_camera` reads
+//! right to left.
+
+pub mod error;
+pub mod keypoints;
+pub mod pose;
+pub mod projection;
+pub mod rig;
+
+pub use error::GeometryError;
+pub use keypoints::{Keypoint, KeypointTriple, StereoKeypoints};
+pub use pose::Pose;
+pub use projection::{Camera, CameraView};
+pub use rig::{Field, Intrinsics, Mount, Rig, RigError, StereoCamera};

@@ -1,0 +1,150 @@
+//! Cameras placed in the world, projection, and the exact keypoints of a pose.
+//!
+//! The rig rotates about the left camera's optical centre, which stays at world `(o, 0, h)` for
+//! every pose (a modelling choice that makes canonicalisation of the left image an exact rotation
+//! homography). The right camera's centre is `baseline` along the left camera's +x axis.
+
+use nalgebra::{Matrix3, Vector3};
+
+use crate::error::GeometryError;
+use crate::keypoints::{KeypointTriple, StereoKeypoints};
+use crate::pose::{world_from_camera_rotation, Pose};
+use crate::rig::{Intrinsics, Rig};
+
+/// Which camera of the stereo pair.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Camera {
+    /// The left (reference) camera.
+    Left,
+    /// The right camera, `baseline_m` along the left camera's +x axis.
+    Right,
+}
+
+/// One camera placed in the world: intrinsics, orientation and optical centre.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CameraView {
+    /// Intrinsics.
+    pub intrinsics: Intrinsics,
+    /// Rotation taking camera axes to world axes.
+    pub world_from_camera: Matrix3<f64>,
+    /// Optical centre in world coordinates, metres.
+    pub centre_world: Vector3<f64>,
+}
+
+impl CameraView {
+    /// The view of `camera` of `rig` at `pose`. Asking for the right camera of a monocular rig
+    /// returns the left camera's view.
+    pub fn new(rig: &Rig, pose: &Pose, camera: Camera) -> Self {
+        let world_from_camera = world_from_camera_rotation(pose, &rig.mount);
+        let left_centre = Vector3::new(pose.lateral_offset_m, 0.0, rig.mount.height_m);
+        let centre_world = match (camera, rig.camera.baseline_m) {
+            (Camera::Right, Some(b)) => left_centre + world_from_camera.column(0) * b,
+            _ => left_centre,
+        };
+        Self {
+            intrinsics: rig.camera.intrinsics(),
+            world_from_camera,
+            centre_world,
+        }
+    }
+
+    /// Camera coordinates of a world point.
+    pub fn camera_from_world_point(&self, p_world: &Vector3<f64>) -> Vector3<f64> {
+        self.world_from_camera.transpose() * (p_world - self.centre_world)
+    }
+
+    /// Pixel of a world point, `None` if it is not in front of the camera.
+    pub fn project_world(&self, p_world: &Vector3<f64>) -> Option<[f64; 2]> {
+        self.intrinsics.project(&self.camera_from_world_point(p_world))
+    }
+
+    /// Vanishing point of a world direction.
+    pub fn vanishing_point(&self, direction_world: &Vector3<f64>) -> Result<[f64; 2], GeometryError> {
+        let d = self.world_from_camera.transpose() * direction_world.normalize();
+        if !(d.z > 1e-12) {
+            return Err(GeometryError::VanishingPointBehindCamera { z_cam: d.z });
+        }
+        Ok([
+            self.intrinsics.fx * d.x / d.z + self.intrinsics.cx,
+            self.intrinsics.fy * d.y / d.z + self.intrinsics.cy,
+        ])
+    }
+
+    /// Homogeneous image line `l` (with `l . [u, v, 1] = 0`) of the world line through `point`
+    /// along `direction`.
+    pub fn image_line(&self, point_world: &Vector3<f64>, direction_world: &Vector3<f64>) -> Vector3<f64> {
+        let rt = self.world_from_camera.transpose();
+        let normal_camera = rt * (point_world - self.centre_world).cross(direction_world);
+        self.intrinsics.camera_from_image().transpose() * normal_camera
+    }
+
+    /// The exact keypoints of this view: the vanishing point of the row direction (world +Y) and
+    /// the intersections of the two crop-row ground lines `X = -s/2` and `X = +s/2` with the
+    /// bottom image row. `row_spacing_m` is the corridor width.
+    pub fn keypoints(&self, row_spacing_m: f64) -> Result<KeypointTriple, GeometryError> {
+        let y = Vector3::new(0.0, 1.0, 0.0);
+        let vp = self.vanishing_point(&y)?;
+        let v_bottom = self.intrinsics.bottom_row_v();
+        let half = 0.5 * row_spacing_m;
+        let left_line = self.image_line(&Vector3::new(-half, 0.0, 0.0), &y);
+        let right_line = self.image_line(&Vector3::new(half, 0.0, 0.0), &y);
+        Ok(KeypointTriple {
+            vanishing_point: vp,
+            left_intercept: [line_at_row(&left_line, v_bottom, "left crop row")?, v_bottom],
+            right_intercept: [line_at_row(&right_line, v_bottom, "right crop row")?, v_bottom],
+        })
+    }
+}
+
+/// The u at which homogeneous image line `l` crosses image row `v`.
+pub fn line_at_row(line: &Vector3<f64>, v: f64, what: &'static str) -> Result<f64, GeometryError> {
+    let scale = line.x.abs() + line.y.abs();
+    if !(scale > 0.0) || line.x.abs() <= 1e-12 * scale {
+        return Err(GeometryError::LineParallelToRow { what, row_v: v });
+    }
+    Ok(-(line.y * v + line.z) / line.x)
+}
+
+/// The u at which the image line through points `a` and `b` crosses image row `v`.
+pub fn line_through_at_row(a: [f64; 2], b: [f64; 2], v: f64, what: &'static str) -> Result<f64, GeometryError> {
+    let line = Vector3::new(a[0], a[1], 1.0).cross(&Vector3::new(b[0], b[1], 1.0));
+    line_at_row(&line, v, what)
+}
+
+/// Exact keypoints of both cameras of `rig` at `pose` (right is `None` on a monocular rig).
+pub fn stereo_keypoints(rig: &Rig, pose: &Pose) -> Result<StereoKeypoints, GeometryError> {
+    let s = rig.field.row_spacing_m;
+    let left = CameraView::new(rig, pose, Camera::Left).keypoints(s)?;
+    let right = if rig.camera.is_stereo() {
+        Some(CameraView::new(rig, pose, Camera::Right).keypoints(s)?)
+    } else {
+        None
+    };
+    Ok(StereoKeypoints { left, right })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use approx::assert_relative_eq;
+
+    /// The worked numbers of docs/geometry.md: default rig, canonical pose, offset 0.2 m.
+    #[test]
+    fn default_rig_worked_example() -> Result<(), GeometryError> {
+        let rig = Rig::default_rig();
+        let k = stereo_keypoints(&rig, &Pose::from_degrees(0.2, 0.0, 0.0, 0.0))?;
+        let tilt = 5f64.to_radians();
+        let t = 111.0 / 177.0;
+        let z0 = 0.35 / (tilt.sin() + t * tilt.cos());
+        assert_relative_eq!(k.left.vanishing_point[0], 160.0, epsilon = 1e-9);
+        assert_relative_eq!(k.left.vanishing_point[1], 112.0 - 177.0 * tilt.tan(), epsilon = 1e-9);
+        assert_relative_eq!(k.left.left_intercept[0], 160.0 - 177.0 * 0.58 / z0, epsilon = 1e-9);
+        assert_relative_eq!(k.left.right_intercept[0], 160.0 + 177.0 * 0.18 / z0, epsilon = 1e-9);
+        let right = k.right.ok_or(GeometryError::NonFinite { what: "right" })?;
+        assert_relative_eq!(right.left_intercept[0], 160.0 - 177.0 * 0.70 / z0, epsilon = 1e-9);
+        // The numbers: ~49 px and ~92 px beyond the left border.
+        assert!((k.left.left_intercept[0] + 49.0).abs() < 1.0);
+        assert!((right.left_intercept[0] + 92.0).abs() < 1.0);
+        Ok(())
+    }
+}

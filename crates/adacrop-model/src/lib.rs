@@ -1,0 +1,10 @@
+//! The keypoint network of AdaCropFollow: frozen encoders (the weight-free built-in encoder and
+//! DINOv2), the frozen-encoder feature cache, the trainable convolutional decoder, the heatmap
+//! codec and the checkpoint format.
+//!
+//! Network modules take tensors, never paths; file formats (cache, checkpoints, weights) live in
+//! modules of their own. The compute backend is chosen here only ([`backend`]): no other crate
+//! names one.
+
+pub mod backend;
+pub mod encoder;

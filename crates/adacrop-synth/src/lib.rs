@@ -1,0 +1,1 @@
+//! adacrop-synth (placeholder, filled in by its issue).

@@ -1,0 +1,1 @@
+//! adacrop-train (placeholder, filled in by its issue).
