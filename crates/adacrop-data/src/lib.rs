@@ -5,6 +5,8 @@
 
 pub mod atomic;
 pub mod format;
+pub mod progress;
 
 pub use atomic::write_atomic;
 pub use format::{Dataset, Frame, FrameKeypoints, PoseRecord, Split, FORMAT_VERSION};
+pub use progress::{NoProgress, Progress};

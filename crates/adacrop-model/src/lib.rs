@@ -8,3 +8,8 @@
 
 pub mod backend;
 pub mod encoder;
+pub mod cache;
+pub mod checkpoint;
+pub mod codec;
+pub mod decoder;
+pub mod preprocess;

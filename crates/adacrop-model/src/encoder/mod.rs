@@ -54,3 +54,88 @@ pub trait Encoder: Send + Sync {
     /// - returns: `[N, D, H / 14, W / 14]`
     fn encode(&self, images: Tensor<4>) -> Tensor<4>;
 }
+
+pub mod builtin;
+pub mod dinov2;
+
+use std::path::PathBuf;
+
+use burn::tensor::Device;
+use thiserror::Error;
+
+/// Default encoder input size `(height, width)`: the 320x224 rig resized to multiples of 14.
+pub const DEFAULT_INPUT_SIZE: (usize, usize) = (224, 308);
+
+/// Which encoder to build: what `--encoder`, `--weights` and `--input-size` say.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EncoderSpec {
+    /// `builtin`, or a DINOv2 name: `dinov2-small|base|large|giant`, optionally with `-reg`.
+    pub name: String,
+    /// Weight file (required for DINOv2, must be absent for `builtin`).
+    pub weights: Option<PathBuf>,
+    /// Input size `(height, width)`, multiples of 14; `None` = the encoder's configured size.
+    pub input_size: Option<(usize, usize)>,
+}
+
+impl Default for EncoderSpec {
+    fn default() -> Self {
+        Self {
+            name: "builtin".to_string(),
+            weights: None,
+            input_size: None,
+        }
+    }
+}
+
+/// Why an encoder could not be built.
+#[derive(Debug, Error)]
+pub enum EncoderError {
+    /// The name is not a known encoder.
+    #[error("unknown encoder `{0}` (expected builtin, dinov2-small|base|large|giant, optionally with -reg)")]
+    UnknownName(String),
+    /// An input size that is not a positive multiple of 14.
+    #[error("input size {height}x{width} is not a positive multiple of 14 in both dimensions")]
+    BadInputSize {
+        /// Height.
+        height: usize,
+        /// Width.
+        width: usize,
+    },
+    /// A DINOv2 encoder was asked for without weights (none can be downloaded).
+    #[error("encoder `{0}` needs --weights PATH (a facebook/dinov2-* model.safetensors or a torch-hub .pth)")]
+    MissingWeights(String),
+    /// Weights were given for the weight-free built-in encoder.
+    #[error("the builtin encoder is weight-free; --weights is not accepted with it")]
+    UnexpectedWeights,
+    /// DINOv2 loading failed.
+    #[error(transparent)]
+    Dinov2(#[from] dinov2::Dinov2Error),
+}
+
+/// Build the encoder that `spec` names, on `device`.
+pub fn build_encoder(spec: &EncoderSpec, device: &Device) -> Result<Box<dyn Encoder>, EncoderError> {
+    if let Some((height, width)) = spec.input_size {
+        if height == 0 || width == 0 || height % PATCH != 0 || width % PATCH != 0 {
+            return Err(EncoderError::BadInputSize { height, width });
+        }
+    }
+    match spec.name.as_str() {
+        "builtin" => {
+            if spec.weights.is_some() {
+                return Err(EncoderError::UnexpectedWeights);
+            }
+            Ok(Box::new(builtin::BuiltinEncoder::new(
+                spec.input_size.unwrap_or(DEFAULT_INPUT_SIZE),
+                device,
+            )))
+        }
+        name if dinov2::is_dinov2_name(name) => {
+            let weights = spec
+                .weights
+                .as_deref()
+                .ok_or_else(|| EncoderError::MissingWeights(name.to_string()))?;
+            Ok(Box::new(dinov2::Dinov2Encoder::load(name, weights, spec.input_size, device)?))
+        }
+        other => Err(EncoderError::UnknownName(other.to_string())),
+    }
+}
