@@ -1,6 +1,8 @@
 //! The `adacrop` command-line tool: parse and validate arguments, then call the libraries.
 
 mod cmd;
+mod draw;
+mod plot;
 mod progress;
 
 use std::process::ExitCode;

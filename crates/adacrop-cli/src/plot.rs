@@ -1,0 +1,1 @@
+//! PNG plots of training and adaptation curves (being written by the training helper).
