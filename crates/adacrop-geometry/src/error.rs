@@ -6,7 +6,9 @@ use thiserror::Error;
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum GeometryError {
     /// The row direction points away from the camera, so its vanishing point is behind the image plane.
-    #[error("the vanishing point lies behind the camera (row direction has camera z = {z_cam:.3e} <= 0)")]
+    #[error(
+        "the vanishing point lies behind the camera (row direction has camera z = {z_cam:.3e} <= 0)"
+    )]
     VanishingPointBehindCamera {
         /// The z component of the unit row direction in camera coordinates.
         z_cam: f64,
@@ -39,4 +41,23 @@ pub enum GeometryError {
         /// Why.
         reason: &'static str,
     },
+    /// The bottom image row does not see the ground (it looks at or above the horizon).
+    #[error(
+        "the bottom image row does not meet the ground (sin(tilt) + t cos(tilt) = {denominator:.3e} <= 0)"
+    )]
+    BottomRowMissesGround {
+        /// `sin(tilt) + t cos(tilt)` with `t = (v_bottom - cy) / fy`; must be positive.
+        denominator: f64,
+    },
+    /// A camera's optical centre is at or below the ground, so the ground is not below it.
+    #[error("the {what} optical centre is not above the ground (height {height_m:.4} m)")]
+    CameraNotAboveGround {
+        /// Which camera.
+        what: &'static str,
+        /// Its height above the ground, metres.
+        height_m: f64,
+    },
+    /// The right camera was asked for on a monocular rig.
+    #[error("the rig is monocular (camera.baseline_m is null): it has no right camera")]
+    NoRightCamera,
 }

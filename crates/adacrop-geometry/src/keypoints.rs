@@ -23,7 +23,11 @@ pub struct KeypointTriple {
 impl KeypointTriple {
     /// The keypoints as an array in channel order (VP, left, right).
     pub fn to_array(&self) -> [Keypoint; 3] {
-        [self.vanishing_point, self.left_intercept, self.right_intercept]
+        [
+            self.vanishing_point,
+            self.left_intercept,
+            self.right_intercept,
+        ]
     }
 
     /// Build from an array in channel order (VP, left, right).

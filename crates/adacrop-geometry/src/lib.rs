@@ -10,14 +10,20 @@
 //! Transforms are named `target_from_source`, so `p_world = world_from_camera * p_camera` reads
 //! right to left.
 
+pub mod canonical;
 pub mod error;
+pub mod homography;
 pub mod keypoints;
 pub mod pose;
+pub mod prior;
 pub mod projection;
 pub mod rig;
+#[cfg(test)]
+mod test_util;
 
 pub use error::GeometryError;
 pub use keypoints::{Keypoint, KeypointTriple, StereoKeypoints};
-pub use pose::Pose;
+pub use pose::{Attitude, Pose};
+pub use prior::{CameraPrior, GeometricPrior};
 pub use projection::{Camera, CameraView};
 pub use rig::{Field, Intrinsics, Mount, Rig, RigError, StereoCamera};

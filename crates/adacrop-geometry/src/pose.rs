@@ -23,7 +23,12 @@ pub struct Pose {
 
 impl Pose {
     /// A pose from an offset in metres and angles in degrees.
-    pub fn from_degrees(lateral_offset_m: f64, heading_deg: f64, pitch_deg: f64, roll_deg: f64) -> Self {
+    pub fn from_degrees(
+        lateral_offset_m: f64,
+        heading_deg: f64,
+        pitch_deg: f64,
+        roll_deg: f64,
+    ) -> Self {
         Self {
             lateral_offset_m,
             heading: heading_deg.to_radians(),
@@ -68,4 +73,50 @@ pub fn robot_from_camera(mount: &Mount) -> Matrix3<f64> {
 /// Rotation taking camera axes to world axes for a pose: `world_from_robot * robot_from_camera`.
 pub fn world_from_camera_rotation(pose: &Pose, mount: &Mount) -> Matrix3<f64> {
     pose.world_from_robot() * robot_from_camera(mount)
+}
+
+/// The orientation part of a [`Pose`]: heading, pitch and roll in radians (same signs).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Attitude {
+    /// Heading, radians, + = yawed right (clockwise seen from above).
+    pub heading: f64,
+    /// Pitch, radians, + = nose up.
+    pub pitch: f64,
+    /// Roll, radians, + = right side down.
+    pub roll: f64,
+}
+
+impl Attitude {
+    /// The pose with this attitude at lateral offset `lateral_offset_m`.
+    pub fn with_offset(&self, lateral_offset_m: f64) -> Pose {
+        Pose {
+            lateral_offset_m,
+            heading: self.heading,
+            pitch: self.pitch,
+            roll: self.roll,
+        }
+    }
+
+    /// Rotation taking robot axes to world axes: `Rz(-heading) * Rx(pitch) * Ry(roll)`.
+    pub fn world_from_robot(&self) -> Matrix3<f64> {
+        self.with_offset(0.0).world_from_robot()
+    }
+
+    /// Is every angle finite?
+    pub fn is_finite(&self) -> bool {
+        [self.heading, self.pitch, self.roll]
+            .iter()
+            .all(|x| x.is_finite())
+    }
+}
+
+impl Pose {
+    /// The orientation of this pose (the offset dropped).
+    pub fn attitude(&self) -> Attitude {
+        Attitude {
+            heading: self.heading,
+            pitch: self.pitch,
+            roll: self.roll,
+        }
+    }
 }

@@ -8,7 +8,7 @@ use nalgebra::{Matrix3, Vector3};
 
 use crate::error::GeometryError;
 use crate::keypoints::{KeypointTriple, StereoKeypoints};
-use crate::pose::{world_from_camera_rotation, Pose};
+use crate::pose::{Pose, world_from_camera_rotation};
 use crate::rig::{Intrinsics, Rig};
 
 /// Which camera of the stereo pair.
@@ -55,11 +55,15 @@ impl CameraView {
 
     /// Pixel of a world point, `None` if it is not in front of the camera.
     pub fn project_world(&self, p_world: &Vector3<f64>) -> Option<[f64; 2]> {
-        self.intrinsics.project(&self.camera_from_world_point(p_world))
+        self.intrinsics
+            .project(&self.camera_from_world_point(p_world))
     }
 
     /// Vanishing point of a world direction.
-    pub fn vanishing_point(&self, direction_world: &Vector3<f64>) -> Result<[f64; 2], GeometryError> {
+    pub fn vanishing_point(
+        &self,
+        direction_world: &Vector3<f64>,
+    ) -> Result<[f64; 2], GeometryError> {
         let d = self.world_from_camera.transpose() * direction_world.normalize();
         if !(d.z > 1e-12) {
             return Err(GeometryError::VanishingPointBehindCamera { z_cam: d.z });
@@ -72,7 +76,11 @@ impl CameraView {
 
     /// Homogeneous image line `l` (with `l . [u, v, 1] = 0`) of the world line through `point`
     /// along `direction`.
-    pub fn image_line(&self, point_world: &Vector3<f64>, direction_world: &Vector3<f64>) -> Vector3<f64> {
+    pub fn image_line(
+        &self,
+        point_world: &Vector3<f64>,
+        direction_world: &Vector3<f64>,
+    ) -> Vector3<f64> {
         let rt = self.world_from_camera.transpose();
         let normal_camera = rt * (point_world - self.centre_world).cross(direction_world);
         self.intrinsics.camera_from_image().transpose() * normal_camera
@@ -90,8 +98,14 @@ impl CameraView {
         let right_line = self.image_line(&Vector3::new(half, 0.0, 0.0), &y);
         Ok(KeypointTriple {
             vanishing_point: vp,
-            left_intercept: [line_at_row(&left_line, v_bottom, "left crop row")?, v_bottom],
-            right_intercept: [line_at_row(&right_line, v_bottom, "right crop row")?, v_bottom],
+            left_intercept: [
+                line_at_row(&left_line, v_bottom, "left crop row")?,
+                v_bottom,
+            ],
+            right_intercept: [
+                line_at_row(&right_line, v_bottom, "right crop row")?,
+                v_bottom,
+            ],
         })
     }
 }
@@ -106,7 +120,12 @@ pub fn line_at_row(line: &Vector3<f64>, v: f64, what: &'static str) -> Result<f6
 }
 
 /// The u at which the image line through points `a` and `b` crosses image row `v`.
-pub fn line_through_at_row(a: [f64; 2], b: [f64; 2], v: f64, what: &'static str) -> Result<f64, GeometryError> {
+pub fn line_through_at_row(
+    a: [f64; 2],
+    b: [f64; 2],
+    v: f64,
+    what: &'static str,
+) -> Result<f64, GeometryError> {
     let line = Vector3::new(a[0], a[1], 1.0).cross(&Vector3::new(b[0], b[1], 1.0));
     line_at_row(&line, v, what)
 }
@@ -137,11 +156,27 @@ mod tests {
         let t = 111.0 / 177.0;
         let z0 = 0.35 / (tilt.sin() + t * tilt.cos());
         assert_relative_eq!(k.left.vanishing_point[0], 160.0, epsilon = 1e-9);
-        assert_relative_eq!(k.left.vanishing_point[1], 112.0 - 177.0 * tilt.tan(), epsilon = 1e-9);
-        assert_relative_eq!(k.left.left_intercept[0], 160.0 - 177.0 * 0.58 / z0, epsilon = 1e-9);
-        assert_relative_eq!(k.left.right_intercept[0], 160.0 + 177.0 * 0.18 / z0, epsilon = 1e-9);
+        assert_relative_eq!(
+            k.left.vanishing_point[1],
+            112.0 - 177.0 * tilt.tan(),
+            epsilon = 1e-9
+        );
+        assert_relative_eq!(
+            k.left.left_intercept[0],
+            160.0 - 177.0 * 0.58 / z0,
+            epsilon = 1e-9
+        );
+        assert_relative_eq!(
+            k.left.right_intercept[0],
+            160.0 + 177.0 * 0.18 / z0,
+            epsilon = 1e-9
+        );
         let right = k.right.ok_or(GeometryError::NonFinite { what: "right" })?;
-        assert_relative_eq!(right.left_intercept[0], 160.0 - 177.0 * 0.70 / z0, epsilon = 1e-9);
+        assert_relative_eq!(
+            right.left_intercept[0],
+            160.0 - 177.0 * 0.70 / z0,
+            epsilon = 1e-9
+        );
         // The numbers: ~49 px and ~92 px beyond the left border.
         assert!((k.left.left_intercept[0] + 49.0).abs() < 1.0);
         assert!((right.left_intercept[0] + 92.0).abs() < 1.0);

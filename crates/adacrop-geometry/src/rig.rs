@@ -248,10 +248,16 @@ impl Rig {
         };
         let c = &self.camera;
         if c.width < 2 {
-            return bad("camera.width", format!("must be at least 2 pixels, got {}", c.width));
+            return bad(
+                "camera.width",
+                format!("must be at least 2 pixels, got {}", c.width),
+            );
         }
         if c.height < 2 {
-            return bad("camera.height", format!("must be at least 2 pixels, got {}", c.height));
+            return bad(
+                "camera.height",
+                format!("must be at least 2 pixels, got {}", c.height),
+            );
         }
         let positive: [(&'static str, f64); 5] = [
             ("camera.fx", c.fx),
@@ -285,7 +291,10 @@ impl Rig {
                 return bad("camera.baseline_m", format!("must be finite, got {b}"));
             }
             if b <= 0.0 {
-                return bad("camera.baseline_m", format!("must be positive (or null for monocular), got {b}"));
+                return bad(
+                    "camera.baseline_m",
+                    format!("must be positive (or null for monocular), got {b}"),
+                );
             }
         }
         let tilt = self.mount.tilt_down_deg;
@@ -293,7 +302,10 @@ impl Rig {
             return bad("mount.tilt_down_deg", format!("must be finite, got {tilt}"));
         }
         if tilt <= -90.0 || tilt >= 90.0 {
-            return bad("mount.tilt_down_deg", format!("must lie in (-90, 90) degrees, got {tilt}"));
+            return bad(
+                "mount.tilt_down_deg",
+                format!("must lie in (-90, 90) degrees, got {tilt}"),
+            );
         }
         if self.field.robot_width_m >= self.field.row_spacing_m {
             return bad(
