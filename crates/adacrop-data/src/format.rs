@@ -96,7 +96,12 @@ pub struct PoseRecord {
 impl PoseRecord {
     /// As a geometry pose (radians).
     pub fn to_pose(&self) -> adacrop_geometry::Pose {
-        adacrop_geometry::Pose::from_degrees(self.lateral_offset_m, self.heading_deg, self.pitch_deg, self.roll_deg)
+        adacrop_geometry::Pose::from_degrees(
+            self.lateral_offset_m,
+            self.heading_deg,
+            self.pitch_deg,
+            self.roll_deg,
+        )
     }
 
     /// From a geometry pose.
