@@ -1,1 +1,18 @@
-//! adacrop-train (placeholder, filled in by its issue).
+//! Supervised source training of the keypoint decoder on a frozen encoder's cached features,
+//! the accuracy metrics of the paper's Table I, evaluation and prediction — and the reusable
+//! optimisation loop that adaptation builds on.
+//!
+//! - [`config`]: `configs/train-source.json` (every field in `docs/training.md`).
+//! - [`trainer`]: AdamW + learning-rate schedule over the parameters that require gradients,
+//!   with save / restore for `--resume`.
+//! - [`metrics`]: mean / median L1 per keypoint and PCK at 5 / 10 / 20 px.
+
+pub mod config;
+pub mod error;
+pub mod metrics;
+pub mod trainer;
+
+pub use config::{ConfigError, SourceTrainConfig};
+pub use error::TrainError;
+pub use metrics::{ErrorAccumulator, Metrics};
+pub use trainer::Trainer;
