@@ -60,4 +60,12 @@ pub enum GeometryError {
     /// The right camera was asked for on a monocular rig.
     #[error("the rig is monocular (camera.baseline_m is null): it has no right camera")]
     NoRightCamera,
+    /// A pseudo-label tolerance is negative or not finite.
+    #[error("pseudo-label tolerance `{field}` must be finite and >= 0, got {value}")]
+    InvalidTolerance {
+        /// The tolerance's field name.
+        field: &'static str,
+        /// Its value.
+        value: f64,
+    },
 }

@@ -14,16 +14,22 @@ pub mod canonical;
 pub mod error;
 pub mod homography;
 pub mod keypoints;
+pub mod navigation;
 pub mod pose;
 pub mod prior;
 pub mod projection;
+pub mod pseudo_label;
 pub mod rig;
 #[cfg(test)]
 mod test_util;
 
 pub use error::GeometryError;
 pub use keypoints::{Keypoint, KeypointTriple, StereoKeypoints};
+pub use navigation::{Navigation, navigation_from_keypoints, navigation_from_stereo};
 pub use pose::{Attitude, Pose};
 pub use prior::{CameraPrior, GeometricPrior};
 pub use projection::{Camera, CameraView};
+pub use pseudo_label::{
+    PairSelection, PseudoLabel, PseudoLabelTolerances, PseudoLabeler, Violation,
+};
 pub use rig::{Field, Intrinsics, Mount, Rig, RigError, StereoCamera};

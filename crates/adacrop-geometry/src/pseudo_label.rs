@@ -1,0 +1,952 @@
+//! Pseudo-label selection with the geometric prior: per-image checks, the pair's disparity check, and transfer to the mate image.
+//!
+//! For one stereo pair of predicted keypoints and the IMU roll ([`PseudoLabeler::select`]):
+//! 1. **Shared VP.** A rectified pair sees the rows' vanishing point at the same pixel in both
+//!    images, so the pair uses one VP: the mean of the two predicted VPs (the left one on a
+//!    monocular pair). If the two predictions are more than
+//!    [`PseudoLabelTolerances::vanishing_point_disparity_px`] apart, the pair is rejected.
+//! 2. **Attitude.** Pitch and heading are recovered from the shared VP and the roll
+//!    ([`recover_pitch_heading`]); |heading| and |pitch| beyond the tolerances reject the pair.
+//! 3. **Per image.** Each image's triple, with its VP replaced by the shared VP, is brought to the
+//!    canonical frame ([`canonical_from_image_triple`]) and checked against the prior: each
+//!    intercept inside its canonical range (with slack), and the base width.
+//! 4. **Pair disparity.** When both images were canonicalised, the canonical disparity of each
+//!    intercept (left-image u minus right-image u) must match the prior's.
+//! 5. **Decision.**
+//!    - both images pass and the disparity matches: both predictions become pseudo-labels;
+//!    - both pass but the disparity does not match: **no label** for either image. One of them is
+//!      wrong and nothing tells which, and a wrong pseudo-label costs more than a skipped pair;
+//!    - exactly one image passes: it is kept, and its intercepts are transferred to the mate
+//!      through the prior (canonical shift by the disparity, mapped back with the mate's
+//!      homography); the disparity check is then reported but does not gate;
+//!    - neither passes, or a pair-level check failed: no label.
+//!
+//!    Every pseudo-label uses the shared VP, and its intercepts lie on the bottom row `v = H - 1`.
+//!
+//! A monocular pair (rig without baseline, or no right prediction) has only steps 1-3 and labels
+//! the left image alone; no transfer.
+
+use std::fmt;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::GeometryError;
+use crate::homography::{
+    canonical_from_image_triple, image_from_canonical_triple, recover_pitch_heading,
+};
+use crate::keypoints::{Keypoint, KeypointTriple, StereoKeypoints};
+use crate::pose::Attitude;
+use crate::prior::{CameraPrior, GeometricPrior};
+use crate::projection::Camera;
+use crate::rig::Rig;
+
+/// Pixel and angle tolerances of the pseudo-label test. All pixel values are in the canonical
+/// frame. The defaults suit the default rig (320x224, base width ~274 px, disparity ~43 px); scale
+/// the pixel values with the image width for other resolutions.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PseudoLabelTolerances {
+    /// Slack (px) beyond each canonical intercept range `[min, max]` of the prior. Default 10.
+    /// Raise it when the robot may drive closer to a row than `s/2 - robot_width/2` (wide leaves).
+    pub intercept_range_px: f64,
+    /// Largest |canonical base width - prior base width| (px). Default 15 (~5 % of the width,
+    /// the row-spacing uncertainty of a planted field). Raise it for irregular rows.
+    pub base_width_px: f64,
+    /// Largest |canonical intercept disparity - prior disparity| (px), per intercept. Default 8.
+    /// The check is exact for exact keypoints (the right camera's displaced centre is corrected
+    /// exactly), so this only absorbs prediction noise.
+    pub disparity_px: f64,
+    /// Largest distance (px) between the left and right predicted VPs. Default 10, the VP
+    /// disparity the paper uses to decide whether VP adaptation is needed.
+    pub vanishing_point_disparity_px: f64,
+    /// Largest |heading| (degrees) recovered from the VP. Default 30.
+    pub max_heading_deg: f64,
+    /// Largest |pitch| (degrees) recovered from the VP. Default 10.
+    pub max_pitch_deg: f64,
+}
+
+impl Default for PseudoLabelTolerances {
+    fn default() -> Self {
+        Self {
+            intercept_range_px: 10.0,
+            base_width_px: 15.0,
+            disparity_px: 8.0,
+            vanishing_point_disparity_px: 10.0,
+            max_heading_deg: 30.0,
+            max_pitch_deg: 10.0,
+        }
+    }
+}
+
+impl PseudoLabelTolerances {
+    /// Check that every tolerance is finite and non-negative; the error names the field.
+    pub fn validate(&self) -> Result<(), GeometryError> {
+        for (field, value) in [
+            ("intercept_range_px", self.intercept_range_px),
+            ("base_width_px", self.base_width_px),
+            ("disparity_px", self.disparity_px),
+            (
+                "vanishing_point_disparity_px",
+                self.vanishing_point_disparity_px,
+            ),
+            ("max_heading_deg", self.max_heading_deg),
+            ("max_pitch_deg", self.max_pitch_deg),
+        ] {
+            if !(value.is_finite() && value >= 0.0) {
+                return Err(GeometryError::InvalidTolerance { field, value });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Which of the two intercepts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Intercept {
+    /// The left crop row's intercept.
+    Left,
+    /// The right crop row's intercept.
+    Right,
+}
+
+/// One violated constraint, with the measured value, the expected one and by how much it misses.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Violation {
+    /// The keypoints are degenerate (non-finite, VP with no pose, row line parallel to the
+    /// bottom row ...).
+    Geometry(GeometryError),
+    /// The left and right predicted VPs are too far apart.
+    VanishingPointDisparity {
+        /// Distance between the two VPs, px.
+        distance_px: f64,
+        /// The tolerance, px.
+        tolerance_px: f64,
+    },
+    /// The heading recovered from the VP is implausibly large.
+    Heading {
+        /// Recovered heading, degrees.
+        heading_deg: f64,
+        /// The limit, degrees.
+        max_deg: f64,
+    },
+    /// The pitch recovered from the VP is implausibly large.
+    Pitch {
+        /// Recovered pitch, degrees.
+        pitch_deg: f64,
+        /// The limit, degrees.
+        max_deg: f64,
+    },
+    /// A canonical intercept lies outside the prior's range by more than the slack.
+    InterceptRange {
+        /// Which intercept.
+        intercept: Intercept,
+        /// Its canonical u, px.
+        u: f64,
+        /// The prior's range `[min, max]`, px.
+        range: [f64; 2],
+        /// Distance outside the range, px (> the tolerance).
+        outside_px: f64,
+        /// The slack, px.
+        tolerance_px: f64,
+    },
+    /// The canonical base width differs from the prior's by more than the tolerance.
+    BaseWidth {
+        /// Measured canonical width, px.
+        width_px: f64,
+        /// The prior's width, px.
+        expected_px: f64,
+        /// `width_px - expected_px`.
+        error_px: f64,
+        /// The tolerance, px.
+        tolerance_px: f64,
+    },
+    /// A canonical intercept disparity differs from the prior's by more than the tolerance.
+    Disparity {
+        /// Which intercept.
+        intercept: Intercept,
+        /// Measured canonical disparity (left-image u minus right-image u), px.
+        disparity_px: f64,
+        /// The prior's disparity, px.
+        expected_px: f64,
+        /// `disparity_px - expected_px`.
+        error_px: f64,
+        /// The tolerance, px.
+        tolerance_px: f64,
+    },
+}
+
+impl Violation {
+    /// A short stable name of the constraint, for counting rejections.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Violation::Geometry(_) => "geometry",
+            Violation::VanishingPointDisparity { .. } => "vanishing_point_disparity",
+            Violation::Heading { .. } => "heading",
+            Violation::Pitch { .. } => "pitch",
+            Violation::InterceptRange { .. } => "intercept_range",
+            Violation::BaseWidth { .. } => "base_width",
+            Violation::Disparity { .. } => "disparity",
+        }
+    }
+}
+
+impl fmt::Display for Violation {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Violation::Geometry(e) => write!(f, "degenerate keypoints: {e}"),
+            Violation::VanishingPointDisparity {
+                distance_px,
+                tolerance_px,
+            } => write!(
+                f,
+                "left and right VPs {distance_px:.2} px apart (tolerance {tolerance_px} px)"
+            ),
+            Violation::Heading {
+                heading_deg,
+                max_deg,
+            } => write!(f, "heading {heading_deg:.2} deg beyond +-{max_deg} deg"),
+            Violation::Pitch { pitch_deg, max_deg } => {
+                write!(f, "pitch {pitch_deg:.2} deg beyond +-{max_deg} deg")
+            }
+            Violation::InterceptRange {
+                intercept,
+                u,
+                range,
+                outside_px,
+                tolerance_px,
+            } => write!(
+                f,
+                "canonical {intercept:?} intercept u = {u:.2} is {outside_px:.2} px outside \
+                 [{:.2}, {:.2}] (slack {tolerance_px} px)",
+                range[0], range[1]
+            ),
+            Violation::BaseWidth {
+                width_px,
+                expected_px,
+                error_px,
+                tolerance_px,
+            } => write!(
+                f,
+                "canonical base width {width_px:.2} px, expected {expected_px:.2} \
+                 (off by {error_px:+.2}, tolerance {tolerance_px} px)"
+            ),
+            Violation::Disparity {
+                intercept,
+                disparity_px,
+                expected_px,
+                error_px,
+                tolerance_px,
+            } => write!(
+                f,
+                "canonical {intercept:?} intercept disparity {disparity_px:.2} px, expected \
+                 {expected_px:.2} (off by {error_px:+.2}, tolerance {tolerance_px} px)"
+            ),
+        }
+    }
+}
+
+/// The per-image verdict.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ImageCheck {
+    /// The prediction (with the shared VP) in the canonical frame, when it could be mapped.
+    pub canonical: Option<KeypointTriple>,
+    /// Violated per-image constraints; empty when the image passes.
+    pub violations: Vec<Violation>,
+}
+
+impl ImageCheck {
+    /// Whether the image satisfies every per-image constraint.
+    pub fn passed(&self) -> bool {
+        self.canonical.is_some() && self.violations.is_empty()
+    }
+}
+
+/// Where a pseudo-label's intercepts come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LabelSource {
+    /// The image's own prediction passed the prior.
+    Predicted,
+    /// Transferred from the mate image through the prior.
+    Transferred,
+}
+
+/// A pseudo-label for one image.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PseudoLabel {
+    /// The keypoints (shared VP; intercepts on the bottom row).
+    pub keypoints: KeypointTriple,
+    /// Where the intercepts come from.
+    pub source: LabelSource,
+}
+
+/// The outcome of [`PseudoLabeler::select`] for one pair.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PairSelection {
+    /// The VP both pseudo-labels use (mean of the two predictions; the left one if monocular).
+    pub shared_vanishing_point: Keypoint,
+    /// The attitude recovered from the shared VP and the roll, when it could be.
+    pub attitude: Option<Attitude>,
+    /// Violated pair-level constraints (VP disparity, attitude, degenerate VP, intercept
+    /// disparity).
+    pub pair_violations: Vec<Violation>,
+    /// The left image's verdict.
+    pub left: ImageCheck,
+    /// The right image's verdict (`None` if monocular).
+    pub right: Option<ImageCheck>,
+    /// The left image's pseudo-label, if any.
+    pub left_label: Option<PseudoLabel>,
+    /// The right image's pseudo-label, if any.
+    pub right_label: Option<PseudoLabel>,
+}
+
+impl PairSelection {
+    /// Whether any pseudo-label was produced.
+    pub fn has_label(&self) -> bool {
+        self.left_label.is_some() || self.right_label.is_some()
+    }
+
+    /// Every violation of the pair and its images, for logging.
+    pub fn all_violations(&self) -> impl Iterator<Item = &Violation> {
+        self.pair_violations
+            .iter()
+            .chain(self.left.violations.iter())
+            .chain(self.right.iter().flat_map(|r| r.violations.iter()))
+    }
+}
+
+/// The pseudo-label test of one rig: its prior and tolerances.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PseudoLabeler {
+    rig: Rig,
+    prior: GeometricPrior,
+    tolerances: PseudoLabelTolerances,
+}
+
+impl PseudoLabeler {
+    /// The test for `rig` (validated) with `tolerances`.
+    pub fn new(rig: &Rig, tolerances: PseudoLabelTolerances) -> Result<Self, GeometryError> {
+        tolerances.validate()?;
+        Ok(Self {
+            rig: *rig,
+            prior: GeometricPrior::from_rig(rig)?,
+            tolerances,
+        })
+    }
+
+    /// The rig's geometric prior.
+    pub fn prior(&self) -> &GeometricPrior {
+        &self.prior
+    }
+
+    /// The tolerances.
+    pub fn tolerances(&self) -> &PseudoLabelTolerances {
+        &self.tolerances
+    }
+
+    /// Select pseudo-labels for one pair of predicted keypoints and the IMU roll (radians); see
+    /// the module documentation for the rules. On a monocular rig `predicted.right` is ignored.
+    pub fn select(&self, predicted: &StereoKeypoints, roll: f64) -> PairSelection {
+        let right_pred = predicted.right.filter(|_| self.rig.camera.is_stereo());
+        let tol = &self.tolerances;
+        let mut pair_violations = Vec::new();
+
+        // 1. The shared VP.
+        let vl = predicted.left.vanishing_point;
+        let shared = match right_pred {
+            Some(r) => {
+                let vr = r.vanishing_point;
+                let distance_px = (vl[0] - vr[0]).hypot(vl[1] - vr[1]);
+                if !(distance_px <= tol.vanishing_point_disparity_px) {
+                    pair_violations.push(Violation::VanishingPointDisparity {
+                        distance_px,
+                        tolerance_px: tol.vanishing_point_disparity_px,
+                    });
+                }
+                [0.5 * (vl[0] + vr[0]), 0.5 * (vl[1] + vr[1])]
+            }
+            None => vl,
+        };
+
+        // 2. The attitude.
+        let attitude = match recover_pitch_heading(shared, roll, &self.rig) {
+            Ok(a) => Some(a),
+            Err(e) => {
+                pair_violations.push(Violation::Geometry(e));
+                None
+            }
+        };
+        let Some(att) = attitude else {
+            let failed = ImageCheck {
+                canonical: None,
+                violations: Vec::new(),
+            };
+            return PairSelection {
+                shared_vanishing_point: shared,
+                attitude,
+                pair_violations,
+                left: failed.clone(),
+                right: right_pred.map(|_| failed),
+                left_label: None,
+                right_label: None,
+            };
+        };
+        let heading_deg = att.heading.to_degrees();
+        if heading_deg.abs() > tol.max_heading_deg {
+            pair_violations.push(Violation::Heading {
+                heading_deg,
+                max_deg: tol.max_heading_deg,
+            });
+        }
+        let pitch_deg = att.pitch.to_degrees();
+        if pitch_deg.abs() > tol.max_pitch_deg {
+            pair_violations.push(Violation::Pitch {
+                pitch_deg,
+                max_deg: tol.max_pitch_deg,
+            });
+        }
+
+        // 3. Per image, with the shared VP.
+        let with_vp = |t: &KeypointTriple| KeypointTriple {
+            vanishing_point: shared,
+            ..*t
+        };
+        let left = self.check_image(&with_vp(&predicted.left), &att, Camera::Left);
+        let right = right_pred.map(|r| self.check_image(&with_vp(&r), &att, Camera::Right));
+
+        // 4. The pair's disparity.
+        let mut disparity_violations = Vec::new();
+        if let (Some(cl), Some(Some(cr)), Some(d)) = (
+            left.canonical,
+            right.as_ref().map(|r| r.canonical),
+            self.prior.intercept_disparity_px,
+        ) {
+            for (intercept, ul, ur) in [
+                (Intercept::Left, cl.left_intercept[0], cr.left_intercept[0]),
+                (
+                    Intercept::Right,
+                    cl.right_intercept[0],
+                    cr.right_intercept[0],
+                ),
+            ] {
+                let disparity_px = ul - ur;
+                let error_px = disparity_px - d;
+                if !(error_px.abs() <= tol.disparity_px) {
+                    disparity_violations.push(Violation::Disparity {
+                        intercept,
+                        disparity_px,
+                        expected_px: d,
+                        error_px,
+                        tolerance_px: tol.disparity_px,
+                    });
+                }
+            }
+        }
+
+        // 5. Decision.
+        let label = |t: &KeypointTriple, source| {
+            let v_b = self.prior.intercept_row_v;
+            PseudoLabel {
+                keypoints: KeypointTriple {
+                    vanishing_point: shared,
+                    left_intercept: [t.left_intercept[0], v_b],
+                    right_intercept: [t.right_intercept[0], v_b],
+                },
+                source,
+            }
+        };
+        let pair_ok = pair_violations.is_empty();
+        let (mut left_label, mut right_label) = (None, None);
+        match (&right, right_pred) {
+            (Some(rc), Some(rp)) if pair_ok => match (left.passed(), rc.passed()) {
+                (true, true) => {
+                    if disparity_violations.is_empty() {
+                        left_label = Some(label(&predicted.left, LabelSource::Predicted));
+                        right_label = Some(label(&rp, LabelSource::Predicted));
+                    }
+                }
+                (true, false) => {
+                    if let Some(t) = left
+                        .canonical
+                        .and_then(|c| self.transfer(&c, &att, Camera::Left).ok())
+                    {
+                        left_label = Some(label(&predicted.left, LabelSource::Predicted));
+                        right_label = Some(label(&t, LabelSource::Transferred));
+                    }
+                }
+                (false, true) => {
+                    if let Some(t) = rc
+                        .canonical
+                        .and_then(|c| self.transfer(&c, &att, Camera::Right).ok())
+                    {
+                        left_label = Some(label(&t, LabelSource::Transferred));
+                        right_label = Some(label(&rp, LabelSource::Predicted));
+                    }
+                }
+                (false, false) => {}
+            },
+            _ if pair_ok && left.passed() => {
+                left_label = Some(label(&predicted.left, LabelSource::Predicted));
+            }
+            _ => {}
+        }
+        pair_violations.extend(disparity_violations);
+        PairSelection {
+            shared_vanishing_point: shared,
+            attitude,
+            pair_violations,
+            left,
+            right,
+            left_label,
+            right_label,
+        }
+    }
+
+    /// Check one image's triple (whose VP is the one `attitude` was recovered from) against the
+    /// prior of `camera`: canonical intercept ranges and base width.
+    pub fn check_image(
+        &self,
+        triple: &KeypointTriple,
+        attitude: &Attitude,
+        camera: Camera,
+    ) -> ImageCheck {
+        let Some(cam_prior) = self.prior.camera(camera) else {
+            return ImageCheck {
+                canonical: None,
+                violations: vec![Violation::Geometry(GeometryError::NoRightCamera)],
+            };
+        };
+        let canonical = match canonical_from_image_triple(triple, attitude, &self.rig, camera) {
+            Ok(c) => c,
+            Err(e) => {
+                return ImageCheck {
+                    canonical: None,
+                    violations: vec![Violation::Geometry(e)],
+                };
+            }
+        };
+        ImageCheck {
+            canonical: Some(canonical),
+            violations: self.check_canonical(&canonical, cam_prior),
+        }
+    }
+
+    /// The per-image constraints on a canonical triple.
+    fn check_canonical(&self, c: &KeypointTriple, cam_prior: &CameraPrior) -> Vec<Violation> {
+        let tol = &self.tolerances;
+        let mut violations = Vec::new();
+        for (intercept, u, range) in [
+            (
+                Intercept::Left,
+                c.left_intercept[0],
+                cam_prior.left_intercept_u,
+            ),
+            (
+                Intercept::Right,
+                c.right_intercept[0],
+                cam_prior.right_intercept_u,
+            ),
+        ] {
+            let outside_px = (range[0] - u).max(u - range[1]).max(0.0);
+            if !(outside_px <= tol.intercept_range_px) {
+                violations.push(Violation::InterceptRange {
+                    intercept,
+                    u,
+                    range,
+                    outside_px,
+                    tolerance_px: tol.intercept_range_px,
+                });
+            }
+        }
+        let width_px = c.right_intercept[0] - c.left_intercept[0];
+        let error_px = width_px - self.prior.base_width_px;
+        if !(error_px.abs() <= tol.base_width_px) {
+            violations.push(Violation::BaseWidth {
+                width_px,
+                expected_px: self.prior.base_width_px,
+                error_px,
+                tolerance_px: tol.base_width_px,
+            });
+        }
+        violations
+    }
+
+    /// Transfer a canonical triple of camera `from` to the image of its mate: shift the canonical
+    /// intercepts by the prior's disparity (`-d` from left to right, `+d` from right to left) and
+    /// map back with the mate's inverse homography. The VP is shared and does not move.
+    ///
+    /// For exact keypoints the result equals the mate's exact keypoints (to ~1e-9 px).
+    pub fn transfer(
+        &self,
+        canonical: &KeypointTriple,
+        attitude: &Attitude,
+        from: Camera,
+    ) -> Result<KeypointTriple, GeometryError> {
+        let d = self
+            .prior
+            .intercept_disparity_px
+            .ok_or(GeometryError::NoRightCamera)?;
+        let (shift, mate) = match from {
+            Camera::Left => (-d, Camera::Right),
+            Camera::Right => (d, Camera::Left),
+        };
+        let shifted = KeypointTriple {
+            vanishing_point: canonical.vanishing_point,
+            left_intercept: [
+                canonical.left_intercept[0] + shift,
+                canonical.left_intercept[1],
+            ],
+            right_intercept: [
+                canonical.right_intercept[0] + shift,
+                canonical.right_intercept[1],
+            ],
+        };
+        image_from_canonical_triple(&shifted, attitude, &self.rig, mate)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pose::Pose;
+    use crate::projection::stereo_keypoints;
+    use crate::test_util::random_pose;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    type TestResult = Result<(), Box<dyn std::error::Error>>;
+
+    fn labeler() -> Result<PseudoLabeler, GeometryError> {
+        PseudoLabeler::new(&Rig::default_rig(), PseudoLabelTolerances::default())
+    }
+
+    fn exact(pose: &Pose) -> Result<(KeypointTriple, KeypointTriple), GeometryError> {
+        let kp = stereo_keypoints(&Rig::default_rig(), pose)?;
+        Ok((kp.left, kp.right.ok_or(GeometryError::NoRightCamera)?))
+    }
+
+    fn close(a: &KeypointTriple, b: &KeypointTriple, eps: f64) -> bool {
+        a.to_array()
+            .iter()
+            .zip(b.to_array())
+            .all(|(p, q)| (p[0] - q[0]).abs() <= eps && (p[1] - q[1]).abs() <= eps)
+    }
+
+    fn shift(t: &KeypointTriple, dl: f64, dr: f64) -> KeypointTriple {
+        KeypointTriple {
+            left_intercept: [t.left_intercept[0] + dl, t.left_intercept[1]],
+            right_intercept: [t.right_intercept[0] + dr, t.right_intercept[1]],
+            ..*t
+        }
+    }
+
+    #[test]
+    fn exact_keypoints_are_accepted_over_the_sweep() -> TestResult {
+        let sel = labeler()?;
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        for i in 0..1000 {
+            let pose = random_pose(&mut rng);
+            let (l, r) = exact(&pose)?;
+            let s = sel.select(
+                &StereoKeypoints {
+                    left: l,
+                    right: Some(r),
+                },
+                pose.roll,
+            );
+            let v: Vec<String> = s.all_violations().map(|v| v.to_string()).collect();
+            assert!(v.is_empty(), "pose {i} {pose:?}: {v:?}");
+            let (ll, rl) = (
+                s.left_label.ok_or("left label")?,
+                s.right_label.ok_or("right label")?,
+            );
+            assert_eq!(
+                (ll.source, rl.source),
+                (LabelSource::Predicted, LabelSource::Predicted)
+            );
+            assert!(close(&ll.keypoints, &l, 1e-9) && close(&rl.keypoints, &r, 1e-9));
+            // Canonical disparity of exact keypoints equals the prior's exactly.
+            let (cl, cr) = (
+                s.left.canonical.ok_or("cl")?,
+                s.right.and_then(|r| r.canonical).ok_or("cr")?,
+            );
+            let d = sel.prior().intercept_disparity_px.ok_or("d")?;
+            assert!((cl.left_intercept[0] - cr.left_intercept[0] - d).abs() < 1e-6);
+            assert!((cl.right_intercept[0] - cr.right_intercept[0] - d).abs() < 1e-6);
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn transfer_of_exact_keypoints_reproduces_the_mate() -> TestResult {
+        let sel = labeler()?;
+        let rig = Rig::default_rig();
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        for i in 0..1000 {
+            let pose = random_pose(&mut rng);
+            let (l, r) = exact(&pose)?;
+            let att = pose.attitude();
+            let cl = canonical_from_image_triple(&l, &att, &rig, Camera::Left)?;
+            let cr = canonical_from_image_triple(&r, &att, &rig, Camera::Right)?;
+            let to_right = sel.transfer(&cl, &att, Camera::Left)?;
+            let to_left = sel.transfer(&cr, &att, Camera::Right)?;
+            assert!(
+                close(&to_right, &r, 1e-6),
+                "pose {i}: {to_right:?} vs {r:?}"
+            );
+            assert!(close(&to_left, &l, 1e-6), "pose {i}: {to_left:?} vs {l:?}");
+        }
+        Ok(())
+    }
+
+    /// A bad left prediction (left intercept 60 px off) fails the base width; the right image
+    /// passes, and its transfer gives the exact left keypoints.
+    #[test]
+    fn one_bad_image_is_replaced_by_the_transfer() -> TestResult {
+        let sel = labeler()?;
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        for _ in 0..200 {
+            let pose = random_pose(&mut rng);
+            let (l, r) = exact(&pose)?;
+            let sign = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
+            let bad = shift(&l, sign * 60.0, 0.0);
+            let s = sel.select(
+                &StereoKeypoints {
+                    left: bad,
+                    right: Some(r),
+                },
+                pose.roll,
+            );
+            assert!(
+                !s.left.passed() && s.right.as_ref().is_some_and(ImageCheck::passed),
+                "{s:?}"
+            );
+            assert!(
+                s.left
+                    .violations
+                    .iter()
+                    .any(|v| matches!(v, Violation::BaseWidth { error_px, .. }
+                    if error_px.abs() > 15.0 && error_px.signum() == -sign)),
+                "{:?}",
+                s.left.violations
+            );
+            let ll = s.left_label.ok_or("left label")?;
+            assert_eq!(ll.source, LabelSource::Transferred);
+            assert!(close(&ll.keypoints, &l, 1e-6), "{ll:?} vs {l:?}");
+            assert_eq!(
+                s.right_label.map(|x| x.source),
+                Some(LabelSource::Predicted)
+            );
+        }
+        Ok(())
+    }
+
+    /// At the canonical pose the homography is the identity, so the numbers are exact.
+    #[test]
+    fn out_of_range_intercept_is_reported_with_its_excess() -> TestResult {
+        let sel = labeler()?;
+        let (l, r) = exact(&Pose::from_degrees(0.22, 0.0, 0.0, 0.0))?;
+        // Both intercepts of the left image 30 px further left (as if o = 0.30 m): the width is
+        // fine, both intercepts lie 30 px below their range minima (-56.0 and 217.6).
+        let s = sel.select(
+            &StereoKeypoints {
+                left: shift(&l, -30.0, -30.0),
+                right: Some(r),
+            },
+            0.0,
+        );
+        let outside: Vec<(Intercept, f64, f64)> = s
+            .left
+            .violations
+            .iter()
+            .filter_map(|v| match v {
+                Violation::InterceptRange {
+                    intercept,
+                    outside_px,
+                    range,
+                    ..
+                } => Some((*intercept, *outside_px, range[0])),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(outside.len(), 2, "{:?}", s.left.violations);
+        assert_eq!(s.left.violations.len(), 2, "{:?}", s.left.violations);
+        assert_eq!(
+            (outside[0].0, outside[1].0),
+            (Intercept::Left, Intercept::Right)
+        );
+        assert!(
+            outside.iter().all(|o| (o.1 - 30.0).abs() < 1e-6),
+            "{outside:?}"
+        );
+        assert!((outside[0].2 + 56.007).abs() < 1e-3 && (outside[1].2 - 217.602).abs() < 1e-3);
+        let ll = s.left_label.ok_or("left label")?;
+        assert_eq!(ll.source, LabelSource::Transferred);
+        assert!(close(&ll.keypoints, &l, 1e-6));
+        // The pair-level disparity check fails (reported) but does not gate the transfer.
+        assert!(s.pair_violations.iter().any(|v| v.kind() == "disparity"));
+        Ok(())
+    }
+
+    /// Both images pass on their own but disagree in disparity: no label for either.
+    #[test]
+    fn disparity_mismatch_rejects_both() -> TestResult {
+        let sel = labeler()?;
+        let mut rng = ChaCha8Rng::seed_from_u64(10);
+        let rig = Rig::default_rig();
+        for _ in 0..200 {
+            let mut pose = random_pose(&mut rng);
+            pose.lateral_offset_m *= 0.5; // keep the shifted intercepts inside their ranges
+            let (l, r) = exact(&pose)?;
+            // The right image's intercepts 20 px further right in the canonical frame.
+            let att = pose.attitude();
+            let cr = canonical_from_image_triple(&r, &att, &rig, Camera::Right)?;
+            let moved =
+                image_from_canonical_triple(&shift(&cr, 20.0, 20.0), &att, &rig, Camera::Right)?;
+            let s = sel.select(
+                &StereoKeypoints {
+                    left: l,
+                    right: Some(moved),
+                },
+                pose.roll,
+            );
+            assert!(
+                s.left.passed() && s.right.as_ref().is_some_and(ImageCheck::passed),
+                "{s:?}"
+            );
+            assert!(!s.has_label());
+            let errs: Vec<f64> = s
+                .pair_violations
+                .iter()
+                .filter_map(|v| match v {
+                    Violation::Disparity { error_px, .. } => Some(*error_px),
+                    _ => None,
+                })
+                .collect();
+            assert_eq!(errs.len(), 2, "{:?}", s.pair_violations);
+            assert!(errs.iter().all(|e| (e + 20.0).abs() < 1e-6), "{errs:?}");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn pair_level_rejections() -> TestResult {
+        let sel = labeler()?;
+        let pose = Pose::from_degrees(0.05, 5.0, 2.0, 3.0);
+        let (l, r) = exact(&pose)?;
+        // VPs 15 px apart.
+        let mut r2 = r;
+        r2.vanishing_point[0] += 15.0;
+        let s = sel.select(
+            &StereoKeypoints {
+                left: l,
+                right: Some(r2),
+            },
+            pose.roll,
+        );
+        assert!(!s.has_label());
+        assert!(matches!(s.pair_violations.first(),
+            Some(Violation::VanishingPointDisparity { distance_px, .. }) if (distance_px - 15.0).abs() < 1e-9));
+        // A heading of 35 degrees is beyond the 30 degree limit.
+        let pose = Pose::from_degrees(0.0, 35.0, 0.0, 0.0);
+        let (l, r) = exact(&pose)?;
+        let s = sel.select(
+            &StereoKeypoints {
+                left: l,
+                right: Some(r),
+            },
+            0.0,
+        );
+        assert!(!s.has_label());
+        assert!(matches!(s.pair_violations.as_slice(),
+            [Violation::Heading { heading_deg, .. }] if (heading_deg - 35.0).abs() < 1e-9));
+        // Garbage: NaN keypoints are a typed rejection, never a panic.
+        let nan = KeypointTriple {
+            vanishing_point: [f64::NAN, 0.0],
+            ..l
+        };
+        let s = sel.select(
+            &StereoKeypoints {
+                left: nan,
+                right: None,
+            },
+            0.0,
+        );
+        assert!(!s.has_label());
+        assert!(matches!(
+            s.pair_violations.as_slice(),
+            [Violation::Geometry(GeometryError::NonFinite { .. })]
+        ));
+        Ok(())
+    }
+
+    #[test]
+    fn monocular_path_labels_without_disparity_or_transfer() -> TestResult {
+        let mut rig = Rig::default_rig();
+        rig.camera.baseline_m = None;
+        let sel = PseudoLabeler::new(&rig, PseudoLabelTolerances::default())?;
+        let pose = Pose::from_degrees(-0.1, -12.0, 3.0, -6.0);
+        let kp = stereo_keypoints(&rig, &pose)?;
+        assert!(kp.right.is_none());
+        let s = sel.select(&kp, pose.roll);
+        assert_eq!(s.left_label.map(|x| x.source), Some(LabelSource::Predicted));
+        assert!(s.right_label.is_none() && s.right.is_none());
+        let bad = sel.select(
+            &StereoKeypoints {
+                left: shift(&kp.left, 40.0, 0.0),
+                right: None,
+            },
+            pose.roll,
+        );
+        assert!(!bad.has_label());
+        assert_eq!(
+            bad.left
+                .violations
+                .iter()
+                .map(Violation::kind)
+                .collect::<Vec<_>>(),
+            ["base_width"]
+        );
+        let c = bad.left.canonical.ok_or("canonical")?;
+        assert_eq!(
+            sel.transfer(&c, &pose.attitude(), Camera::Left),
+            Err(GeometryError::NoRightCamera)
+        );
+        Ok(())
+    }
+
+    #[test]
+    fn tolerances_serde_and_validation() -> TestResult {
+        let t: PseudoLabelTolerances = serde_json::from_str(r#"{"disparity_px": 4.0}"#)?;
+        assert_eq!(t.disparity_px, 4.0);
+        assert_eq!(
+            t.base_width_px,
+            PseudoLabelTolerances::default().base_width_px
+        );
+        let err = serde_json::from_str::<PseudoLabelTolerances>(r#"{"disparity": 4.0}"#)
+            .err()
+            .ok_or("unknown field accepted")?;
+        assert!(err.to_string().contains("disparity"), "{err}");
+        let bad = PseudoLabelTolerances {
+            base_width_px: -1.0,
+            ..t
+        };
+        let e = PseudoLabeler::new(&Rig::default_rig(), bad)
+            .err()
+            .ok_or("accepted")?;
+        assert!(e.to_string().contains("base_width_px"), "{e}");
+        let nan = PseudoLabelTolerances {
+            max_pitch_deg: f64::NAN,
+            ..t
+        };
+        assert!(matches!(
+            nan.validate(),
+            Err(GeometryError::InvalidTolerance {
+                field: "max_pitch_deg",
+                ..
+            })
+        ));
+        Ok(())
+    }
+}
