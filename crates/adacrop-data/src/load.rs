@@ -80,7 +80,7 @@ impl Dataset {
             message,
         };
         let value: Value =
-            serde_json::from_str(text).map_err(|e| json_err(format!("invalid JSON: {e}")))?;
+            serde_json::from_str(text).map_err(|e| json_err(describe_syntax_error(text, &e)))?;
         let Value::Object(mut top) = value else {
             return Err(json_err("the top level must be a JSON object".into()));
         };
@@ -301,6 +301,44 @@ fn frame_error(context: &str, index: usize, frame: &Frame, problem: FrameProblem
         },
         problem,
     }
+}
+
+/// serde's syntax error, plus the id of the frame it is in (the last `"id": "..."` before it)
+/// and a hint when the culprit is a NaN or infinity, which JSON cannot express.
+fn describe_syntax_error(text: &str, e: &serde_json::Error) -> String {
+    let offset: usize = text
+        .split_inclusive('\n')
+        .take(e.line().saturating_sub(1))
+        .map(str::len)
+        .sum::<usize>()
+        + e.column().saturating_sub(1);
+    let before = text.get(..offset.min(text.len())).unwrap_or(text);
+    let mut message = format!("invalid JSON: {e}");
+    if let Some(id) = last_id_before(before) {
+        message.push_str(&format!(" (in or after the frame with id {id:?})"));
+    }
+    let at = text
+        .get(offset.min(text.len())..)
+        .unwrap_or("")
+        .trim_start_matches('-');
+    if ["NaN", "nan", "Infinity", "inf"]
+        .iter()
+        .any(|w| at.starts_with(w))
+    {
+        message.push_str("; JSON has no NaN or infinity: label values must be finite numbers");
+    }
+    message
+}
+
+fn last_id_before(text: &str) -> Option<String> {
+    let start = text.rfind("\"id\"")? + 4;
+    let rest = text[start..]
+        .trim_start()
+        .strip_prefix(':')?
+        .trim_start()
+        .strip_prefix('"')?;
+    let end = rest.find('"')?;
+    Some(rest[..end].to_string())
 }
 
 fn kind(value: &Value) -> &'static str {
