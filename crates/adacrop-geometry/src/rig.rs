@@ -210,16 +210,19 @@ impl Rig {
 
     /// Parse and validate a rig from JSON text; `context` names the source in error messages.
     pub fn from_json_str(text: &str, context: &str) -> Result<Self, RigError> {
-        let rig: Rig = serde_json::from_str(text).map_err(|e| RigError::Json {
+        let value: serde_json::Value = serde_json::from_str(text).map_err(|e| RigError::Json {
             context: context.to_string(),
             message: e.to_string(),
         })?;
-        rig.validate(context)?;
-        Ok(rig)
+        Self::from_json_value(value, context)
     }
 
     /// Parse and validate a rig from a serde_json value (e.g. embedded in a dataset file).
+    ///
+    /// The document's shape is checked first, so that a missing, unknown or mistyped field is
+    /// reported by its dotted name (`camera.fx`).
     pub fn from_json_value(value: serde_json::Value, context: &str) -> Result<Self, RigError> {
+        check_schema(&value, context)?;
         let rig: Rig = serde_json::from_value(value).map_err(|e| RigError::Json {
             context: context.to_string(),
             message: e.to_string(),
@@ -307,6 +310,17 @@ impl Rig {
                 format!("must lie in (-90, 90) degrees, got {tilt}"),
             );
         }
+        // The bottom image row must look below the horizon, or there are no intercepts.
+        let a = tilt.to_radians();
+        let t = (c.intrinsics().bottom_row_v() - c.cy) / c.fy;
+        if !(a.sin() + t * a.cos() > 1e-9) {
+            return bad(
+                "mount.tilt_down_deg",
+                format!(
+                    "tilts the camera up so far ({tilt} deg) that the bottom image row does not see the ground"
+                ),
+            );
+        }
         if self.field.robot_width_m >= self.field.row_spacing_m {
             return bad(
                 "field.robot_width_m",
@@ -323,5 +337,290 @@ impl Rig {
     pub fn to_json_pretty(&self) -> String {
         // Serialising plain numbers cannot fail.
         serde_json::to_string_pretty(self).unwrap_or_default()
+    }
+}
+
+/// What a rig field must hold.
+#[derive(Clone, Copy)]
+enum FieldKind {
+    /// A non-negative integer that fits in `u32`.
+    Count,
+    /// A JSON number.
+    Number,
+    /// A JSON number or `null` (or absent).
+    OptionalNumber,
+}
+
+/// The rig schema: section, then (dotted name, key, kind) for each field.
+const RIG_SCHEMA: [(&str, &[(&str, &str, FieldKind)]); 3] = [
+    (
+        "camera",
+        &[
+            ("camera.width", "width", FieldKind::Count),
+            ("camera.height", "height", FieldKind::Count),
+            ("camera.fx", "fx", FieldKind::Number),
+            ("camera.fy", "fy", FieldKind::Number),
+            ("camera.cx", "cx", FieldKind::Number),
+            ("camera.cy", "cy", FieldKind::Number),
+            ("camera.baseline_m", "baseline_m", FieldKind::OptionalNumber),
+        ],
+    ),
+    (
+        "mount",
+        &[
+            ("mount.height_m", "height_m", FieldKind::Number),
+            ("mount.tilt_down_deg", "tilt_down_deg", FieldKind::Number),
+        ],
+    ),
+    (
+        "field",
+        &[
+            ("field.row_spacing_m", "row_spacing_m", FieldKind::Number),
+            ("field.robot_width_m", "robot_width_m", FieldKind::Number),
+        ],
+    ),
+];
+
+/// A short description of a JSON value's type, for error messages.
+fn json_type(v: &serde_json::Value) -> &'static str {
+    match v {
+        serde_json::Value::Null => "null",
+        serde_json::Value::Bool(_) => "a boolean",
+        serde_json::Value::Number(_) => "a number",
+        serde_json::Value::String(_) => "a string",
+        serde_json::Value::Array(_) => "an array",
+        serde_json::Value::Object(_) => "an object",
+    }
+}
+
+/// Check the document's shape against [`RIG_SCHEMA`], naming the first bad field.
+fn check_schema(value: &serde_json::Value, context: &str) -> Result<(), RigError> {
+    let invalid = |field: &'static str, reason: String| RigError::Invalid {
+        context: context.to_string(),
+        field,
+        reason,
+    };
+    let unknown = |name: String, expected: String| RigError::Json {
+        context: context.to_string(),
+        message: format!("unknown field `{name}` (expected one of {expected})"),
+    };
+    let top = value.as_object().ok_or_else(|| RigError::Json {
+        context: context.to_string(),
+        message: format!("the rig must be a JSON object, got {}", json_type(value)),
+    })?;
+    let sections: Vec<&str> = RIG_SCHEMA.iter().map(|(s, _)| *s).collect();
+    if let Some(extra) = top.keys().find(|k| !sections.contains(&k.as_str())) {
+        return Err(unknown(extra.clone(), sections.join(", ")));
+    }
+    for (section, fields) in RIG_SCHEMA {
+        let obj = match top.get(section) {
+            None => {
+                return Err(invalid(section, "is missing".to_string()));
+            }
+            Some(v) => v.as_object().ok_or_else(|| {
+                invalid(section, format!("must be an object, got {}", json_type(v)))
+            })?,
+        };
+        let keys: Vec<&str> = fields.iter().map(|(_, k, _)| *k).collect();
+        if let Some(extra) = obj.keys().find(|k| !keys.contains(&k.as_str())) {
+            return Err(unknown(format!("{section}.{extra}"), keys.join(", ")));
+        }
+        for (dotted, key, kind) in fields.iter().copied() {
+            let v = obj.get(key);
+            let ok = match (kind, v) {
+                (FieldKind::OptionalNumber, None | Some(serde_json::Value::Null)) => true,
+                (_, None) => return Err(invalid(dotted, "is missing".to_string())),
+                (FieldKind::Count, Some(x)) => x.as_u64().is_some_and(|n| n <= u64::from(u32::MAX)),
+                (FieldKind::Number | FieldKind::OptionalNumber, Some(x)) => x.is_number(),
+            };
+            if !ok {
+                let got = v.map(|x| x.to_string()).unwrap_or_default();
+                let want = match kind {
+                    FieldKind::Count => "a whole number of pixels",
+                    FieldKind::Number => "a number",
+                    FieldKind::OptionalNumber => "a number or null",
+                };
+                return Err(invalid(dotted, format!("must be {want}, got {got}")));
+            }
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const DEFAULT_JSON: &str = include_str!("../../../configs/rigs/default.json");
+
+    /// Apply `edit` to the default rig's JSON document and return the load error's message.
+    fn json_error(edit: impl FnOnce(&mut serde_json::Value)) -> String {
+        let mut v: serde_json::Value = serde_json::from_str(DEFAULT_JSON).unwrap_or_default();
+        edit(&mut v);
+        match Rig::from_json_value(v, "test.json") {
+            Ok(rig) => format!("accepted: {rig:?}"),
+            Err(e) => e.to_string(),
+        }
+    }
+
+    /// Apply `edit` to the default rig and return the validation message.
+    fn invalid(edit: impl FnOnce(&mut Rig)) -> String {
+        let mut rig = Rig::default_rig();
+        edit(&mut rig);
+        match rig.validate("test.json") {
+            Ok(()) => "accepted".to_string(),
+            Err(e) => e.to_string(),
+        }
+    }
+
+    fn assert_names(message: &str, field: &str) {
+        assert!(
+            message.starts_with("test.json: ") && message.contains(&format!("`{field}`")),
+            "message does not name `{field}`: {message}"
+        );
+    }
+
+    #[test]
+    fn shipped_default_json_is_the_default_rig() -> Result<(), RigError> {
+        assert_eq!(
+            Rig::from_json_str(DEFAULT_JSON, "default.json")?,
+            Rig::default_rig()
+        );
+        let round = Rig::from_json_str(&Rig::default_rig().to_json_pretty(), "round trip")?;
+        assert_eq!(round, Rig::default_rig());
+        Ok(())
+    }
+
+    #[test]
+    fn every_value_error_names_its_field() {
+        use serde_json::json;
+        let cases: Vec<(&str, Box<dyn FnOnce(&mut Rig)>)> = vec![
+            ("camera.width", Box::new(|r| r.camera.width = 1)),
+            ("camera.height", Box::new(|r| r.camera.height = 0)),
+            ("camera.fx", Box::new(|r| r.camera.fx = -177.0)),
+            ("camera.fx", Box::new(|r| r.camera.fx = f64::NAN)),
+            ("camera.fy", Box::new(|r| r.camera.fy = 0.0)),
+            ("camera.fy", Box::new(|r| r.camera.fy = f64::INFINITY)),
+            ("camera.cx", Box::new(|r| r.camera.cx = 320.0)),
+            ("camera.cx", Box::new(|r| r.camera.cx = f64::NAN)),
+            ("camera.cy", Box::new(|r| r.camera.cy = -1.0)),
+            (
+                "camera.baseline_m",
+                Box::new(|r| r.camera.baseline_m = Some(0.0)),
+            ),
+            (
+                "camera.baseline_m",
+                Box::new(|r| r.camera.baseline_m = Some(f64::NAN)),
+            ),
+            ("mount.height_m", Box::new(|r| r.mount.height_m = -0.35)),
+            ("mount.height_m", Box::new(|r| r.mount.height_m = f64::NAN)),
+            (
+                "mount.tilt_down_deg",
+                Box::new(|r| r.mount.tilt_down_deg = 90.0),
+            ),
+            (
+                "mount.tilt_down_deg",
+                Box::new(|r| r.mount.tilt_down_deg = -95.0),
+            ),
+            (
+                "mount.tilt_down_deg",
+                Box::new(|r| r.mount.tilt_down_deg = f64::NAN),
+            ),
+            (
+                "mount.tilt_down_deg",
+                Box::new(|r| r.mount.tilt_down_deg = -40.0),
+            ),
+            (
+                "field.row_spacing_m",
+                Box::new(|r| r.field.row_spacing_m = 0.0),
+            ),
+            (
+                "field.robot_width_m",
+                Box::new(|r| r.field.robot_width_m = -0.1),
+            ),
+            (
+                "field.robot_width_m",
+                Box::new(|r| r.field.robot_width_m = 0.8),
+            ),
+        ];
+        for (field, edit) in cases {
+            assert_names(&invalid(edit), field);
+        }
+        // The same errors through JSON, e.g. a negative focal length or a wide robot.
+        let msg = json_error(|v| v["camera"]["fx"] = json!(-1.0));
+        assert_names(&msg, "camera.fx");
+        assert!(msg.contains("positive") && msg.contains("-1"), "{msg}");
+        let msg = json_error(|v| v["field"]["robot_width_m"] = json!(0.76));
+        assert_names(&msg, "field.robot_width_m");
+        assert!(msg.contains("narrower"), "{msg}");
+        // A monocular rig (null or absent baseline) is valid.
+        assert!(json_error(|v| v["camera"]["baseline_m"] = json!(null)).starts_with("accepted"));
+        let msg = json_error(|v| {
+            if let Some(c) = v["camera"].as_object_mut() {
+                c.remove("baseline_m");
+            }
+        });
+        assert!(msg.starts_with("accepted"), "{msg}");
+    }
+
+    #[test]
+    fn every_schema_error_names_its_field() {
+        use serde_json::json;
+        let msg = json_error(|v| v["camera"]["fx"] = json!("177"));
+        assert_names(&msg, "camera.fx");
+        assert!(msg.contains("must be a number"), "{msg}");
+        let msg = json_error(|v| v["camera"]["width"] = json!(320.5));
+        assert_names(&msg, "camera.width");
+        let msg = json_error(|v| v["camera"]["width"] = json!(-320));
+        assert_names(&msg, "camera.width");
+        let msg = json_error(|v| v["camera"]["baseline_m"] = json!("0.12"));
+        assert_names(&msg, "camera.baseline_m");
+        let msg = json_error(|v| {
+            if let Some(m) = v["mount"].as_object_mut() {
+                m.remove("height_m");
+            }
+        });
+        assert_names(&msg, "mount.height_m");
+        assert!(msg.contains("missing"), "{msg}");
+        let msg = json_error(|v| {
+            if let Some(m) = v.as_object_mut() {
+                m.remove("field");
+            }
+        });
+        assert_names(&msg, "field");
+        let msg = json_error(|v| v["mount"] = json!(3));
+        assert_names(&msg, "mount");
+        let msg = json_error(|v| v["mount"]["roll_deg"] = json!(0.0));
+        assert!(
+            msg.contains("`mount.roll_deg`") && msg.starts_with("test.json"),
+            "{msg}"
+        );
+        let msg = json_error(|v| v["lens"] = json!({}));
+        assert!(msg.contains("`lens`"), "{msg}");
+        let msg = json_error(|v| *v = json!([1, 2]));
+        assert!(msg.contains("must be a JSON object"), "{msg}");
+    }
+
+    #[test]
+    fn malformed_json_and_missing_file_name_the_source() {
+        let msg = Rig::from_json_str("{\"camera\": ", "bad.json")
+            .map(|_| ())
+            .err()
+            .map(|e| e.to_string());
+        let msg = msg.unwrap_or_default();
+        assert!(
+            msg.starts_with("bad.json: invalid rig JSON") && msg.contains("line 1"),
+            "{msg}"
+        );
+        let path = Path::new("/nonexistent/adacrop/rig.json");
+        let msg = Rig::from_json_file(path)
+            .map(|_| ())
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(
+            msg.starts_with("/nonexistent/adacrop/rig.json: cannot read"),
+            "{msg}"
+        );
     }
 }
