@@ -328,6 +328,43 @@ mod tests {
         Ok(())
     }
 
+    /// The size of the right-camera baseline correction over the corners of the sweep ranges
+    /// (the numbers quoted in docs/geometry.md): without it the rotated right intercepts would be
+    /// up to 14.8 px off the nominal canonical ones, the base width up to 13.7 px.
+    #[test]
+    fn right_camera_displacement_is_bounded_as_documented() -> Result<(), GeometryError> {
+        let rig = Rig::default_rig();
+        let (mut du, mut dw, mut dx, mut dz) = (0f64, 0f64, 0f64, 0f64);
+        for o in [-0.22, 0.0, 0.22] {
+            for heading in [-20.0, -10.0, 0.0, 10.0, 20.0] {
+                for pitch in [-5.0, 0.0, 5.0] {
+                    for roll in [-8.0, -4.0, 0.0, 4.0, 8.0] {
+                        let pose = Pose::from_degrees(o, heading, pitch, roll);
+                        let view = CameraView::new(&rig, &pose, Camera::Right);
+                        let r = view.keypoints(0.76)?;
+                        let rot =
+                            map_triple(&canonical_from_image(&pose.attitude(), &rig), &r, 223.0)?;
+                        let nom = canonical_triangle(&rig, o, Camera::Right)?;
+                        du = du
+                            .max((rot.left_intercept[0] - nom.left_intercept[0]).abs())
+                            .max((rot.right_intercept[0] - nom.right_intercept[0]).abs());
+                        let width = |t: &KeypointTriple| t.right_intercept[0] - t.left_intercept[0];
+                        dw = dw.max((width(&rot) - width(&nom)).abs());
+                        dx = dx.max((view.centre_world.x - o - 0.12).abs());
+                        dz = dz.max((view.centre_world.z - 0.35).abs());
+                    }
+                }
+            }
+        }
+        assert!((du - 14.80).abs() < 0.01, "intercept deviation {du}");
+        assert!((dw - 13.71).abs() < 0.01, "width deviation {dw}");
+        assert!(
+            (dx - 0.0088).abs() < 1e-4 && (dz - 0.0167).abs() < 1e-4,
+            "{dx} {dz}"
+        );
+        Ok(())
+    }
+
     #[test]
     fn homography_times_inverse_is_identity() {
         let rig = Rig::default_rig();
