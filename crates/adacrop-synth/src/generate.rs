@@ -1,0 +1,414 @@
+//! Frame generation: pose sampling, rendering both cameras, labels from the geometry crate, the
+//! split plan, and writing a dataset folder (PNGs and `dataset.json`, atomically, in parallel).
+//!
+//! Every frame draws from its own RNG seeded from `(seed, frame index)`, so the output is
+//! byte-identical whatever the number of rayon threads.
+
+use std::path::Path;
+
+use adacrop_data::{
+    Dataset, FORMAT_VERSION, Frame, FrameKeypoints, PoseRecord, Progress, Split, write_atomic,
+};
+use adacrop_geometry::projection::stereo_keypoints;
+use adacrop_geometry::{Camera, CameraView, Pose, Rig, StereoKeypoints};
+use image::RgbImage;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use rayon::prelude::*;
+
+use crate::domain::Domain;
+use crate::error::SynthError;
+use crate::render::{finish, render_view};
+use crate::scene::{Look, build};
+use crate::texture::GroundTexture;
+
+/// Rendering quality.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RenderOptions {
+    /// Supersampling factor per axis (1 = none, 2 = 4 samples per pixel, the default).
+    pub supersample: usize,
+}
+
+impl Default for RenderOptions {
+    fn default() -> Self {
+        Self { supersample: 2 }
+    }
+}
+
+/// Ranges of the per-frame robot pose (uniform within +-each bound) and the IMU noise.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseRanges {
+    /// Largest |lateral offset|, metres; `None` = the physical bound `s/2 - robot_width/2`.
+    pub max_offset_m: Option<f64>,
+    /// Largest |heading|, degrees.
+    pub heading_deg: f64,
+    /// Largest |pitch|, degrees.
+    pub pitch_deg: f64,
+    /// Largest |roll|, degrees.
+    pub roll_deg: f64,
+    /// Standard deviation of the IMU roll error, degrees.
+    pub imu_sigma_deg: f64,
+}
+
+impl Default for PoseRanges {
+    fn default() -> Self {
+        Self {
+            max_offset_m: None,
+            heading_deg: 15.0,
+            pitch_deg: 3.0,
+            roll_deg: 6.0,
+            imu_sigma_deg: 0.5,
+        }
+    }
+}
+
+impl PoseRanges {
+    /// Check the ranges (finite, non-negative, angles below 60 degrees).
+    pub fn validate(&self) -> Result<(), SynthError> {
+        let checks = [
+            ("heading", self.heading_deg, 60.0),
+            ("pitch", self.pitch_deg, 30.0),
+            ("roll", self.roll_deg, 30.0),
+            ("IMU roll sigma", self.imu_sigma_deg, 10.0),
+        ];
+        for (what, x, max) in checks {
+            if !x.is_finite() || !(0.0..=max).contains(&x) {
+                return Err(SynthError::Request(format!(
+                    "{what} range must lie in [0, {max}] degrees, got {x}"
+                )));
+            }
+        }
+        if let Some(o) = self.max_offset_m {
+            if !o.is_finite() || o < 0.0 {
+                return Err(SynthError::Request(format!(
+                    "lateral offset bound must be >= 0 m, got {o}"
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// One rendered stereo pair (the right image is `None` on a monocular rig).
+#[derive(Debug, Clone)]
+pub struct StereoImages {
+    /// The left image.
+    pub left: RgbImage,
+    /// The right image.
+    pub right: Option<RgbImage>,
+}
+
+/// A rendered frame with its ground truth.
+#[derive(Debug, Clone)]
+pub struct RenderedFrame {
+    /// The true pose.
+    pub pose: Pose,
+    /// The IMU roll reading, degrees (true roll plus noise).
+    pub imu_roll_deg: f64,
+    /// Exact labels of both cameras.
+    pub keypoints: StereoKeypoints,
+    /// The images.
+    pub images: StereoImages,
+}
+
+/// The per-frame seed: a SplitMix64 mix of the dataset seed and the frame index.
+pub fn frame_seed(seed: u64, index: u64) -> u64 {
+    let mut z = seed
+        ^ index
+            .wrapping_mul(0x9e37_79b9_7f4a_7c15)
+            .wrapping_add(0x632b_e59b_d9b4_e019);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// A renderer for one domain and rig (holds the domain's ground texture; cheap to share).
+#[derive(Debug, Clone)]
+pub struct Synthesizer {
+    domain: Domain,
+    rig: Rig,
+    texture: GroundTexture,
+    options: RenderOptions,
+}
+
+impl Synthesizer {
+    /// Prepare a domain for a rig. The domain's row-spacing override replaces the rig's
+    /// `field.row_spacing_m`, so labels, prior and pixels agree.
+    pub fn new(domain: Domain, rig: &Rig, options: RenderOptions) -> Result<Self, SynthError> {
+        domain.validate(&domain.name)?;
+        let mut rig = *rig;
+        if let Some(s) = domain.layout.row_spacing_m {
+            rig.field.row_spacing_m = s;
+        }
+        rig.validate(&format!(
+            "rig with the row spacing of domain `{}`",
+            domain.name
+        ))?;
+        if !(1..=4).contains(&options.supersample) {
+            return Err(SynthError::Request(format!(
+                "supersampling must be 1..=4, got {}",
+                options.supersample
+            )));
+        }
+        let texture = GroundTexture::new(&domain.ground);
+        Ok(Self {
+            domain,
+            rig,
+            texture,
+            options,
+        })
+    }
+
+    /// The rig the images are rendered for (row spacing already the domain's).
+    pub fn rig(&self) -> &Rig {
+        &self.rig
+    }
+
+    /// The domain.
+    pub fn domain(&self) -> &Domain {
+        &self.domain
+    }
+
+    /// Draw a pose and the IMU roll (degrees) inside `ranges`.
+    pub fn sample_pose(&self, ranges: &PoseRanges, rng: &mut ChaCha8Rng) -> (Pose, f64) {
+        let phys = self.rig.field.max_lateral_offset_m();
+        let o_max = ranges.max_offset_m.map_or(phys, |o| o.min(phys));
+        let sym = |rng: &mut ChaCha8Rng, m: f64| {
+            if m > 0.0 {
+                rng.random_range(-m..=m)
+            } else {
+                0.0
+            }
+        };
+        let o = sym(rng, o_max);
+        let heading = sym(rng, ranges.heading_deg);
+        let pitch = sym(rng, ranges.pitch_deg);
+        let roll = sym(rng, ranges.roll_deg);
+        let noise = Normal::new(0.0, ranges.imu_sigma_deg.max(0.0)).map_or(0.0, |n| n.sample(rng));
+        (Pose::from_degrees(o, heading, pitch, roll), roll + noise)
+    }
+
+    /// Render both cameras of the rig at `pose`; `seed` drives the scene, light and noise.
+    pub fn render_pose(&self, pose: &Pose, seed: u64) -> StereoImages {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let look = Look::draw(&self.domain, &mut rng);
+        let scene = build(&self.domain, self.rig.field.row_spacing_m, &look, &mut rng);
+        let k = self.options.supersample;
+        let render = |camera: Camera, stream: u64| {
+            let view = CameraView::new(&self.rig, pose, camera);
+            let (w, h, rad) = render_view(&scene, &look, &self.texture, &view, k);
+            let mut noise = ChaCha8Rng::seed_from_u64(seed);
+            noise.set_stream(stream);
+            finish(w, h, &rad, &look, &mut noise)
+        };
+        let left = render(Camera::Left, 1);
+        let right = self
+            .rig
+            .camera
+            .is_stereo()
+            .then(|| render(Camera::Right, 2));
+        StereoImages { left, right }
+    }
+
+    /// Render frame `index` of a dataset with seed `seed`: pose, IMU roll, labels and images.
+    pub fn render_frame(
+        &self,
+        seed: u64,
+        index: u64,
+        ranges: &PoseRanges,
+    ) -> Result<RenderedFrame, SynthError> {
+        let fs = frame_seed(seed, index);
+        let mut rng = ChaCha8Rng::seed_from_u64(fs);
+        let (pose, imu_roll_deg) = self.sample_pose(ranges, &mut rng);
+        let keypoints =
+            stereo_keypoints(&self.rig, &pose).map_err(|source| SynthError::Geometry {
+                frame: index,
+                source,
+            })?;
+        let images = self.render_pose(&pose, rng.random());
+        Ok(RenderedFrame {
+            pose,
+            imu_roll_deg,
+            keypoints,
+            images,
+        })
+    }
+}
+
+/// How frames are assigned to splits: consecutive blocks in the order given; frames left over
+/// are `train`.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct SplitPlan {
+    /// `(split, count)` blocks, in order.
+    pub blocks: Vec<(Split, usize)>,
+}
+
+impl SplitPlan {
+    /// Parse `adapt=300,val=50` (names `train`, `adapt`, `val`, each at most once).
+    pub fn parse(spec: &str) -> Result<Self, SynthError> {
+        let bad = |reason: String| SynthError::Splits {
+            spec: spec.to_string(),
+            reason,
+        };
+        let mut blocks: Vec<(Split, usize)> = Vec::new();
+        if spec.trim().is_empty() {
+            return Err(bad("empty; expected e.g. `adapt=300,val=50`".into()));
+        }
+        for part in spec.split(',') {
+            let (name, count) = part
+                .split_once('=')
+                .ok_or_else(|| bad(format!("`{part}` is not NAME=COUNT (e.g. `val=50`)")))?;
+            let split = match name.trim() {
+                "train" => Split::Train,
+                "adapt" => Split::Adapt,
+                "val" => Split::Val,
+                other => return Err(bad(format!("unknown split `{other}` (train, adapt, val)"))),
+            };
+            let count: usize = count.trim().parse().map_err(|_| {
+                bad(format!(
+                    "count `{}` of `{}` is not a whole number",
+                    count.trim(),
+                    name.trim()
+                ))
+            })?;
+            if blocks.iter().any(|(s, _)| *s == split) {
+                return Err(bad(format!("split `{}` is given twice", split.as_str())));
+            }
+            blocks.push((split, count));
+        }
+        Ok(Self { blocks })
+    }
+
+    /// The split of each of `frames` frames.
+    pub fn assign(&self, frames: usize) -> Result<Vec<Split>, SynthError> {
+        let total: usize = self.blocks.iter().map(|(_, n)| n).sum();
+        if total > frames {
+            let spec: Vec<String> = self
+                .blocks
+                .iter()
+                .map(|(s, n)| format!("{}={n}", s.as_str()))
+                .collect();
+            return Err(SynthError::Splits {
+                spec: spec.join(","),
+                reason: format!(
+                    "the splits ask for {total} frames but only {frames} are rendered (--frames)"
+                ),
+            });
+        }
+        let mut out = Vec::with_capacity(frames);
+        for (s, n) in &self.blocks {
+            out.extend(std::iter::repeat_n(*s, *n));
+        }
+        out.resize(frames, Split::Train);
+        Ok(out)
+    }
+}
+
+/// What to generate.
+#[derive(Debug, Clone)]
+pub struct GenerateSpec {
+    /// Number of frames.
+    pub frames: usize,
+    /// Dataset seed.
+    pub seed: u64,
+    /// Split assignment.
+    pub splits: SplitPlan,
+    /// Pose ranges.
+    pub poses: PoseRanges,
+}
+
+fn encode_png(img: &RgbImage, path: &Path) -> Result<Vec<u8>, SynthError> {
+    use image::ImageEncoder;
+    use image::codecs::png::{CompressionType, FilterType, PngEncoder};
+    let mut buf = Vec::new();
+    PngEncoder::new_with_quality(&mut buf, CompressionType::Default, FilterType::Adaptive)
+        .write_image(
+            img.as_raw(),
+            img.width(),
+            img.height(),
+            image::ExtendedColorType::Rgb8,
+        )
+        .map_err(|e| SynthError::Png {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+    Ok(buf)
+}
+
+fn write_file(path: &Path, bytes: &[u8]) -> Result<(), SynthError> {
+    write_atomic(path, bytes).map_err(|source| SynthError::Io {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+/// Render a dataset into `out` (created if needed): `left/NNNNNN.png`, `right/NNNNNN.png`,
+/// `domain.json` (the resolved domain) and, last, `dataset.json`. Frames render in parallel
+/// on the current rayon pool.
+pub fn generate(
+    synth: &Synthesizer,
+    spec: &GenerateSpec,
+    out: &Path,
+    progress: &dyn Progress,
+) -> Result<Dataset, SynthError> {
+    spec.poses.validate()?;
+    if spec.frames == 0 {
+        return Err(SynthError::Request("--frames must be at least 1".into()));
+    }
+    let splits = spec.splits.assign(spec.frames)?;
+    let stereo = synth.rig.camera.is_stereo();
+    for sub in ["left", "right"].iter().take(if stereo { 2 } else { 1 }) {
+        let dir = out.join(sub);
+        std::fs::create_dir_all(&dir).map_err(|source| SynthError::Io { path: dir, source })?;
+    }
+    progress.start(spec.frames as u64, "rendering");
+    let frames: Result<Vec<Frame>, SynthError> = (0..spec.frames)
+        .into_par_iter()
+        .map(|i| {
+            let r = synth.render_frame(spec.seed, i as u64, &spec.poses)?;
+            let id = format!("{i:06}");
+            let left_rel = format!("left/{id}.png");
+            let left_path = out.join(&left_rel);
+            write_file(&left_path, &encode_png(&r.images.left, &left_path)?)?;
+            let right_rel = match &r.images.right {
+                Some(img) => {
+                    let rel = format!("right/{id}.png");
+                    let path = out.join(&rel);
+                    write_file(&path, &encode_png(img, &path)?)?;
+                    Some(rel)
+                }
+                None => None,
+            };
+            progress.inc(1);
+            Ok(Frame {
+                id,
+                left: left_rel,
+                right: right_rel,
+                imu_roll_deg: Some(r.imu_roll_deg),
+                split: splits[i],
+                keypoints: Some(FrameKeypoints {
+                    left: r.keypoints.left,
+                    right: r.keypoints.right,
+                }),
+                pose: Some(PoseRecord::from_pose(&r.pose)),
+            })
+        })
+        .collect();
+    let frames = frames?;
+    progress.finish();
+    let dataset = Dataset {
+        format: FORMAT_VERSION.to_string(),
+        name: synth.domain.name.clone(),
+        rig: synth.rig,
+        frames,
+    };
+    write_file(
+        &out.join("domain.json"),
+        synth.domain.to_json_pretty().as_bytes(),
+    )?;
+    let json = serde_json::to_string_pretty(&dataset)
+        .map_err(|e| SynthError::Request(format!("cannot serialise dataset.json: {e}")))?;
+    write_file(&out.join("dataset.json"), json.as_bytes())?;
+    Ok(dataset)
+}

@@ -1,0 +1,454 @@
+//! Rendering one camera view of a scene: analytic sky and textured ground per sample, z-buffered
+//! rasterisation of the scene's triangles (clipped against the near plane) with supersampling,
+//! distance haze, then exposure, white balance, vignetting, tone curve and sensor noise.
+//!
+//! Pixel convention: pixel centres at integer coordinates; with supersampling factor `k` the
+//! sample `(i, j)` sits at image position `((i + 0.5) / k - 0.5, (j + 0.5) / k - 0.5)`, so the
+//! `k x k` box average of a pixel's samples is centred on the pixel centre.
+
+use adacrop_geometry::CameraView;
+use image::RgbImage;
+use rand::RngCore;
+use rand_chacha::ChaCha8Rng;
+
+use crate::color::{Lin, SrgbLut, mix3};
+use crate::scene::{Look, Scene, Tri, V3, dot};
+use crate::texture::{GroundTexture, fbm};
+
+/// Near clipping plane, metres in front of the camera.
+const NEAR: f32 = 0.03;
+
+/// Relative depth tolerance: a triangle within this fraction of the stored depth still wins
+/// (ground decals such as the debug markers and fallen leaves lie on the ground plane).
+const DEPTH_EPS: f32 = 1e-3;
+
+struct Target {
+    w: usize,
+    h: usize,
+    color: Vec<Lin>,
+    depth: Vec<f32>,
+}
+
+/// A camera view prepared for rendering, in f32.
+struct ViewF {
+    /// camera_from_world rotation, row-major.
+    rt: [[f32; 3]; 3],
+    centre: V3,
+    fx: f32,
+    fy: f32,
+    cx: f32,
+    cy: f32,
+    k: f32,
+}
+
+impl ViewF {
+    fn new(view: &CameraView, k: usize) -> Self {
+        let r = view.world_from_camera;
+        let mut rt = [[0.0; 3]; 3];
+        for (i, row) in rt.iter_mut().enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = r[(j, i)] as f32;
+            }
+        }
+        let c = view.centre_world;
+        let i = view.intrinsics;
+        Self {
+            rt,
+            centre: [c.x as f32, c.y as f32, c.z as f32],
+            fx: i.fx as f32,
+            fy: i.fy as f32,
+            cx: i.cx as f32,
+            cy: i.cy as f32,
+            k: k as f32,
+        }
+    }
+
+    #[inline]
+    fn to_camera(&self, p: V3) -> V3 {
+        let d = [
+            p[0] - self.centre[0],
+            p[1] - self.centre[1],
+            p[2] - self.centre[2],
+        ];
+        [dot(self.rt[0], d), dot(self.rt[1], d), dot(self.rt[2], d)]
+    }
+
+    /// World direction of the camera ray `(x, y, 1)`.
+    #[inline]
+    fn world_dir(&self, x: f32, y: f32) -> V3 {
+        // world_from_camera = rt^T.
+        [
+            self.rt[0][0] * x + self.rt[1][0] * y + self.rt[2][0],
+            self.rt[0][1] * x + self.rt[1][1] * y + self.rt[2][1],
+            self.rt[0][2] * x + self.rt[1][2] * y + self.rt[2][2],
+        ]
+    }
+}
+
+/// Render the linear radiance of one view at `k x k` supersampling and box-filter it down to
+/// the image size. Returns `width * height` linear RGB values (before exposure and noise).
+pub(crate) fn render_view(
+    scene: &Scene,
+    look: &Look,
+    tex: &GroundTexture,
+    view: &CameraView,
+    k: usize,
+) -> (usize, usize, Vec<Lin>) {
+    let iw = view.intrinsics.width as usize;
+    let ih = view.intrinsics.height as usize;
+    let (w, h) = (iw * k, ih * k);
+    let vf = ViewF::new(view, k);
+    let mut t = Target {
+        w,
+        h,
+        color: vec![[0.0; 3]; w * h],
+        depth: vec![f32::INFINITY; w * h],
+    };
+    background(&mut t, scene, look, tex, &vf);
+    triangles(&mut t, scene, &vf);
+    haze(&mut t, look, &vf);
+    // Box filter.
+    let mut out = vec![[0.0_f32; 3]; iw * ih];
+    let norm = 1.0 / (k * k) as f32;
+    for y in 0..ih {
+        for x in 0..iw {
+            let mut s = [0.0; 3];
+            for dy in 0..k {
+                let row = (y * k + dy) * w + x * k;
+                for dx in 0..k {
+                    let c = t.color[row + dx];
+                    s[0] += c[0];
+                    s[1] += c[1];
+                    s[2] += c[2];
+                }
+            }
+            out[y * iw + x] = [s[0] * norm, s[1] * norm, s[2] * norm];
+        }
+    }
+    (iw, ih, out)
+}
+
+/// Sky and ground, analytically per sample.
+fn background(t: &mut Target, scene: &Scene, look: &Look, tex: &GroundTexture, v: &ViewF) {
+    let s = scene.row_spacing;
+    let rows_extent = scene.rows_per_side as f32 * s;
+    let fk = v.fx * v.k;
+    let sun_z = look.sun[2].max(0.0);
+    let cover = look.cloud_cover;
+    for j in 0..t.h {
+        let yc = ((j as f32 + 0.5) / v.k - 0.5 - v.cy) / v.fy;
+        for i in 0..t.w {
+            let xc = ((i as f32 + 0.5) / v.k - 0.5 - v.cx) / v.fx;
+            let d = v.world_dir(xc, yc);
+            let idx = j * t.w + i;
+            let len = dot(d, d).sqrt();
+            if d[2] < -1e-6 {
+                let tt = -v.centre[2] / d[2];
+                let px = v.centre[0] + tt * d[0];
+                let py = v.centre[1] + tt * d[1];
+                t.depth[idx] = tt;
+                let dist = tt * len;
+                if dist > 12.0 * look.haze_distance {
+                    t.color[idx] = look.haze;
+                    continue;
+                }
+                let grazing = (-d[2] / len).max(0.02);
+                let footprint = tt * len / fk / grazing.sqrt();
+                let albedo =
+                    tex.sample(px + look.tex_offset[0], py + look.tex_offset[1], footprint);
+                // Ambient occlusion near the rows.
+                let mut ao = 1.0;
+                if px.abs() < rows_extent + 0.5 * s {
+                    let r = px / s - 0.5;
+                    let dr = (r - r.round()).abs() * s;
+                    let w = 0.2 * s.min(1.5);
+                    ao = 1.0 - look.row_occlusion * (-(dr / w) * (dr / w)).exp();
+                }
+                let lit = 1.0 - scene.shadow.at(px, py);
+                let mut c = [0.0; 3];
+                for ch in 0..3 {
+                    c[ch] = albedo[ch] * ao * (look.ambient[ch] + look.sun_rad[ch] * sun_z * lit);
+                }
+                t.color[idx] = c;
+            } else {
+                let dn = [d[0] / len, d[1] / len, d[2] / len];
+                let e = dn[2].max(0.0);
+                let mut c = mix3(look.sky_horizon, look.sky_zenith, e.sqrt());
+                if cover > 0.0 && dn[2] > 0.02 {
+                    let u = dn[0] / dn[2] * 1.5 + look.cloud_offset[0];
+                    let w = dn[1] / dn[2] * 1.5 + look.cloud_offset[1];
+                    let n = fbm(u, w, 3, 0, 77);
+                    let m = ((n - (1.0 - cover)) / 0.25).clamp(0.0, 1.0);
+                    let cloud = [
+                        look.sky_horizon[0] * 1.2,
+                        look.sky_horizon[1] * 1.2,
+                        look.sky_horizon[2] * 1.2,
+                    ];
+                    c = mix3(c, cloud, m * (1.0 - (-dn[2] * 8.0).exp()));
+                }
+                let cs = dot(dn, look.sun).max(0.0);
+                let glow = 0.15 * cs.powi(8) + 3.0 * cs.powi(512);
+                for ch in 0..3 {
+                    c[ch] += look.sun_rad[ch] * glow;
+                }
+                t.color[idx] = c;
+            }
+        }
+    }
+}
+
+/// Visibility of a bounding sphere (camera coordinates) against the view frustum.
+fn sphere_visible(c: V3, r: f32, planes: &[V3; 4]) -> bool {
+    if c[2] + r < NEAR {
+        return false;
+    }
+    planes.iter().all(|n| dot(*n, c) >= -r)
+}
+
+fn triangles(t: &mut Target, scene: &Scene, v: &ViewF) {
+    let iw = t.w as f32 / v.k;
+    let ih = t.h as f32 / v.k;
+    // Inward plane normals through the optical centre, for the image borders (with a margin).
+    let ul = (-1.0 - v.cx) / v.fx;
+    let ur = (iw - v.cx) / v.fx;
+    let vt = (-1.0 - v.cy) / v.fy;
+    let vb = (ih - v.cy) / v.fy;
+    let nrm = |a: V3| {
+        let l = dot(a, a).sqrt();
+        [a[0] / l, a[1] / l, a[2] / l]
+    };
+    let planes = [
+        nrm([1.0, 0.0, -ul]),
+        nrm([-1.0, 0.0, ur]),
+        nrm([0.0, 1.0, -vt]),
+        nrm([0.0, -1.0, vb]),
+    ];
+    for g in &scene.groups {
+        let c = v.to_camera(g.centre);
+        if !sphere_visible(c, g.radius, &planes) {
+            continue;
+        }
+        let fully_in_front = c[2] - g.radius > NEAR;
+        for tri in &scene.tris[g.start..g.end] {
+            draw_tri(t, tri, v, fully_in_front);
+        }
+    }
+}
+
+/// A vertex in camera space with its colour.
+#[derive(Clone, Copy)]
+struct CVert {
+    p: V3,
+    c: Lin,
+}
+
+fn draw_tri(t: &mut Target, tri: &Tri, v: &ViewF, fully_in_front: bool) {
+    let a = CVert {
+        p: v.to_camera(tri.p[0]),
+        c: tri.c[0],
+    };
+    let b = CVert {
+        p: v.to_camera(tri.p[1]),
+        c: tri.c[1],
+    };
+    let c = CVert {
+        p: v.to_camera(tri.p[2]),
+        c: tri.c[2],
+    };
+    if fully_in_front || (a.p[2] >= NEAR && b.p[2] >= NEAR && c.p[2] >= NEAR) {
+        raster(t, v, [a, b, c]);
+        return;
+    }
+    // Clip the polygon against z = NEAR (Sutherland-Hodgman, one plane).
+    let poly = [a, b, c];
+    let mut out: [CVert; 4] = [a; 4];
+    let mut n = 0;
+    for i in 0..3 {
+        let p = poly[i];
+        let q = poly[(i + 1) % 3];
+        let pin = p.p[2] >= NEAR;
+        let qin = q.p[2] >= NEAR;
+        if pin {
+            out[n] = p;
+            n += 1;
+        }
+        if pin != qin {
+            let s = (NEAR - p.p[2]) / (q.p[2] - p.p[2]);
+            let lerp = |x: V3, y: V3| {
+                [
+                    x[0] + (y[0] - x[0]) * s,
+                    x[1] + (y[1] - x[1]) * s,
+                    x[2] + (y[2] - x[2]) * s,
+                ]
+            };
+            out[n] = CVert {
+                p: lerp(p.p, q.p),
+                c: lerp(p.c, q.c),
+            };
+            out[n].p[2] = NEAR;
+            n += 1;
+        }
+    }
+    if n >= 3 {
+        raster(t, v, [out[0], out[1], out[2]]);
+    }
+    if n == 4 {
+        raster(t, v, [out[0], out[2], out[3]]);
+    }
+}
+
+/// Rasterise a triangle whose vertices are all in front of the near plane.
+fn raster(t: &mut Target, v: &ViewF, verts: [CVert; 3]) {
+    let fxs = v.fx * v.k;
+    let fys = v.fy * v.k;
+    let cxs = (v.cx + 0.5) * v.k - 0.5;
+    let cys = (v.cy + 0.5) * v.k - 0.5;
+    let mut sx = [0.0_f32; 3];
+    let mut sy = [0.0_f32; 3];
+    let mut iz = [0.0_f32; 3];
+    for k in 0..3 {
+        let p = verts[k].p;
+        iz[k] = 1.0 / p[2];
+        sx[k] = fxs * p[0] * iz[k] + cxs;
+        sy[k] = fys * p[1] * iz[k] + cys;
+    }
+    let area = (sx[1] - sx[0]) * (sy[2] - sy[0]) - (sx[2] - sx[0]) * (sy[1] - sy[0]);
+    if !(area.abs() > 1e-9) {
+        return;
+    }
+    let minx = sx[0].min(sx[1]).min(sx[2]).ceil().max(0.0);
+    let maxx = sx[0].max(sx[1]).max(sx[2]).floor().min(t.w as f32 - 1.0);
+    let miny = sy[0].min(sy[1]).min(sy[2]).ceil().max(0.0);
+    let maxy = sy[0].max(sy[1]).max(sy[2]).floor().min(t.h as f32 - 1.0);
+    if minx > maxx || miny > maxy {
+        return;
+    }
+    let inv = 1.0 / area;
+    // Edge functions e_k(x, y) = A_k x + B_k y + C_k, weight of vertex k.
+    let edge = |i: usize, j: usize| {
+        let a = (sy[i] - sy[j]) * inv;
+        let b = (sx[j] - sx[i]) * inv;
+        let c = (sx[i] * sy[j] - sx[j] * sy[i]) * inv;
+        (a, b, c)
+    };
+    let e0 = edge(1, 2);
+    let e1 = edge(2, 0);
+    let e2 = edge(0, 1);
+    // Perspective-correct attributes: interpolate 1/z and c/z linearly in screen space.
+    let cz: [[f32; 3]; 3] = [
+        [
+            verts[0].c[0] * iz[0],
+            verts[0].c[1] * iz[0],
+            verts[0].c[2] * iz[0],
+        ],
+        [
+            verts[1].c[0] * iz[1],
+            verts[1].c[1] * iz[1],
+            verts[1].c[2] * iz[1],
+        ],
+        [
+            verts[2].c[0] * iz[2],
+            verts[2].c[1] * iz[2],
+            verts[2].c[2] * iz[2],
+        ],
+    ];
+    let (x0, x1, y0, y1) = (minx as usize, maxx as usize, miny as usize, maxy as usize);
+    for y in y0..=y1 {
+        let fy = y as f32;
+        let fx0 = x0 as f32;
+        let mut w0 = e0.0 * fx0 + e0.1 * fy + e0.2;
+        let mut w1 = e1.0 * fx0 + e1.1 * fy + e1.2;
+        let mut w2 = e2.0 * fx0 + e2.1 * fy + e2.2;
+        let row = y * t.w;
+        for x in x0..=x1 {
+            if w0 >= 0.0 && w1 >= 0.0 && w2 >= 0.0 {
+                let izp = w0 * iz[0] + w1 * iz[1] + w2 * iz[2];
+                let z = 1.0 / izp;
+                let idx = row + x;
+                if z < t.depth[idx] * (1.0 + DEPTH_EPS) {
+                    t.depth[idx] = z;
+                    let mut col = [0.0; 3];
+                    for ch in 0..3 {
+                        col[ch] = (w0 * cz[0][ch] + w1 * cz[1][ch] + w2 * cz[2][ch]) * z;
+                    }
+                    t.color[idx] = col;
+                }
+            }
+            w0 += e0.0;
+            w1 += e1.0;
+            w2 += e2.0;
+        }
+    }
+}
+
+/// Blend towards the haze colour with distance (sky samples keep their colour).
+fn haze(t: &mut Target, look: &Look, v: &ViewF) {
+    let inv = 1.0 / look.haze_distance.max(1e-3);
+    for j in 0..t.h {
+        let yc = ((j as f32 + 0.5) / v.k - 0.5 - v.cy) / v.fy;
+        for i in 0..t.w {
+            let idx = j * t.w + i;
+            let z = t.depth[idx];
+            if !z.is_finite() {
+                continue;
+            }
+            let xc = ((i as f32 + 0.5) / v.k - 0.5 - v.cx) / v.fx;
+            let dist = z * (1.0 + xc * xc + yc * yc).sqrt();
+            let f = 1.0 - (-dist * inv).exp();
+            t.color[idx] = mix3(t.color[idx], look.haze, f);
+        }
+    }
+}
+
+/// A fast approximately Gaussian number (Irwin-Hall sum of four uniforms), unit variance.
+#[inline]
+fn gauss(bits: u64) -> f32 {
+    let mut s = 0.0;
+    for k in 0..4 {
+        s += ((bits >> (16 * k)) & 0xffff) as f32 / 65535.0;
+    }
+    (s - 2.0) * 1.732_050_8
+}
+
+/// Exposure, white balance, vignetting, tone curve, sRGB encoding and sensor noise.
+pub(crate) fn finish(
+    w: usize,
+    h: usize,
+    radiance: &[Lin],
+    look: &Look,
+    rng: &mut ChaCha8Rng,
+) -> RgbImage {
+    let lut = SrgbLut::new();
+    let mut img = RgbImage::new(w as u32, h as u32);
+    let cxn = 0.5 * (w as f32 - 1.0);
+    let cyn = 0.5 * (h as f32 - 1.0);
+    let rmax2 = cxn * cxn + cyn * cyn;
+    let sigma = look.noise_sigma;
+    let buf: &mut [u8] = &mut img;
+    for y in 0..h {
+        for x in 0..w {
+            let dx = x as f32 - cxn;
+            let dy = y as f32 - cyn;
+            let vig = 1.0 - look.vignetting * (dx * dx + dy * dy) / rmax2;
+            let c = radiance[y * w + x];
+            let bits = if sigma > 0.0 { rng.next_u64() } else { 0 };
+            let shared = gauss(bits.rotate_left(7) ^ 0x9e37_79b9_7f4a_7c15);
+            for ch in 0..3 {
+                let mut e = c[ch] * look.exposure * look.white_balance[ch] * vig;
+                // Soft shoulder instead of hard clipping.
+                if e > 0.8 {
+                    e = 0.8 + 0.2 * (1.0 - (-(e - 0.8) / 0.2).exp());
+                }
+                let mut s = lut.encode(e);
+                if sigma > 0.0 {
+                    let g = gauss(bits.rotate_left(21 * ch as u32));
+                    // Luma-correlated plus per-channel noise, larger in brighter pixels (shot noise).
+                    let level = 0.6 + 0.8 * (s / 255.0).sqrt();
+                    s += sigma * level * (0.75 * g + 0.45 * shared);
+                }
+                buf[(y * w + x) * 3 + ch] = s.round().clamp(0.0, 255.0) as u8;
+            }
+        }
+    }
+    img
+}
