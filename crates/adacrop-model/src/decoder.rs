@@ -1,1 +1,529 @@
-//! (being written: see the model issue).
+//! The paper's trainable keypoint decoder: two bilinear up-sampling conv blocks and a 1x1 head
+//! that turn a frozen token grid `[N, D, h, w]` into three keypoint heatmaps `[N, 3, 4h, 4w]`,
+//! plus the training phases (which parameters each phase updates) and parameter-count listings.
+//!
+//! Architecture for `D = 384` (the paper's ViT-S/14 width), parameter counts in brackets:
+//! - `block1` [590,336]: bilinear x2 (half-pixel, PyTorch `align_corners=False`), conv3x3
+//!   384->128 (no bias) + BN + ReLU, conv3x3 128->128 (no bias) + BN + ReLU;
+//! - `block2` [110,848]: bilinear x2, conv3x3 128->64 + BN + ReLU, conv3x3 64->64 + BN + ReLU;
+//! - `head` [195]: conv1x1 64->3 with bias, raw heatmaps (no activation).
+//!
+//! Output channel order: vanishing point, left intercept, right intercept (see [`crate::codec`]
+//! for what each channel's peak means). Batch-norm running statistics are buffers, not
+//! parameters, and are not counted.
+
+use burn::config::Config;
+use burn::module::{Module, ModuleVisitor, Param, ParamId};
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
+use burn::tensor::activation::relu;
+use burn::tensor::module::interpolate;
+use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
+use burn::tensor::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+/// Number of keypoints (heatmap channels): vanishing point, left intercept, right intercept.
+pub const NUM_KEYPOINTS: usize = 3;
+
+/// Total up-sampling factor of the decoder: heatmaps are 4x the token grid in each dimension.
+pub const UPSAMPLE: usize = 4;
+
+/// Configuration of the [`KeypointDecoder`].
+#[derive(Config, Debug, PartialEq)]
+pub struct KeypointDecoderConfig {
+    /// Feature width D of the encoder tokens (384 for ViT-S/14 and the built-in encoder).
+    #[config(default = 384)]
+    pub in_channels: usize,
+    /// Channels of up-sampling block 1 (paper: 128).
+    #[config(default = 128)]
+    pub block1_channels: usize,
+    /// Channels of up-sampling block 2 (paper: 64).
+    #[config(default = 64)]
+    pub block2_channels: usize,
+    /// Number of output heatmaps (3: VP, left, right).
+    #[config(default = 3)]
+    pub num_keypoints: usize,
+    /// Batch-norm epsilon (PyTorch default 1e-5).
+    #[config(default = 1e-5)]
+    pub bn_epsilon: f64,
+    /// Batch-norm running-statistics momentum (PyTorch default 0.1).
+    #[config(default = 0.1)]
+    pub bn_momentum: f64,
+}
+
+/// One up-sampling block: bilinear x2, then twice (conv3x3 without bias, batch norm, ReLU).
+#[derive(Module, Debug)]
+pub struct UpBlock {
+    /// First 3x3 convolution (`in -> out`, no bias).
+    pub conv1: Conv2d,
+    /// Batch norm after `conv1`.
+    pub bn1: BatchNorm,
+    /// Second 3x3 convolution (`out -> out`, no bias).
+    pub conv2: Conv2d,
+    /// Batch norm after `conv2`.
+    pub bn2: BatchNorm,
+}
+
+impl UpBlock {
+    fn new(
+        channels_in: usize,
+        channels_out: usize,
+        config: &KeypointDecoderConfig,
+        device: &Device,
+    ) -> Self {
+        let conv = |cin: usize| {
+            Conv2dConfig::new([cin, channels_out], [3, 3])
+                .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                .with_bias(false)
+                .init(device)
+        };
+        let bn = || {
+            BatchNormConfig::new(channels_out)
+                .with_epsilon(config.bn_epsilon)
+                .with_momentum(config.bn_momentum)
+                .init(device)
+        };
+        Self {
+            conv1: conv(channels_in),
+            bn1: bn(),
+            conv2: conv(channels_out),
+            bn2: bn(),
+        }
+    }
+
+    /// Apply the block.
+    ///
+    /// # Shapes
+    /// - `x`: `[N, C_in, h, w]`
+    /// - returns: `[N, C_out, 2h, 2w]`
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let [_, _, h, w] = x.dims();
+        let x = interpolate(
+            x,
+            InterpolateOptions::new(InterpolateMode::Bilinear)
+                .with_align_corners(false)
+                .with_output_size([2 * h, 2 * w]),
+        );
+        let x = relu(self.bn1.forward(self.conv1.forward(x)));
+        relu(self.bn2.forward(self.conv2.forward(x)))
+    }
+
+    /// Set gradient tracking of the two convolutions (batch norms untouched).
+    fn with_convs_trainable(mut self, trainable: bool) -> Self {
+        self.conv1 = set_trainable(self.conv1, trainable);
+        self.conv2 = set_trainable(self.conv2, trainable);
+        self
+    }
+
+    /// Set gradient tracking (and batch-statistics mode) of the two batch norms.
+    fn with_norms_trainable(mut self, trainable: bool) -> Self {
+        self.bn1 = set_trainable(self.bn1, trainable);
+        self.bn2 = set_trainable(self.bn2, trainable);
+        self
+    }
+}
+
+/// A trainable part is unfrozen (gradients, batch statistics); a frozen one uses burn's
+/// `freeze` (no gradients, and a frozen batch norm normalises with its running statistics
+/// and leaves them unchanged).
+fn set_trainable<M: Module>(module: M, trainable: bool) -> M {
+    if trainable {
+        module.unfreeze()
+    } else {
+        module.freeze()
+    }
+}
+
+/// The keypoint decoder (see the module docs for the architecture).
+#[derive(Module, Debug)]
+pub struct KeypointDecoder {
+    /// Up-sampling block 1 (`D -> 128`).
+    pub block1: UpBlock,
+    /// Up-sampling block 2 (`128 -> 64`).
+    pub block2: UpBlock,
+    /// 1x1 head (`64 -> 3`, with bias).
+    pub head: Conv2d,
+}
+
+impl KeypointDecoderConfig {
+    /// Initialise a decoder with fresh weights (PyTorch-default Kaiming-uniform convolutions,
+    /// batch norms at identity) on `device`.
+    pub fn init(&self, device: &Device) -> KeypointDecoder {
+        KeypointDecoder {
+            block1: UpBlock::new(self.in_channels, self.block1_channels, self, device),
+            block2: UpBlock::new(self.block1_channels, self.block2_channels, self, device),
+            head: Conv2dConfig::new([self.block2_channels, self.num_keypoints], [1, 1])
+                .with_bias(true)
+                .init(device),
+        }
+    }
+
+    /// Heatmap size `(height, width)` for a token grid `(h, w)`.
+    pub fn heatmap_size(&self, grid: (usize, usize)) -> (usize, usize) {
+        (grid.0 * UPSAMPLE, grid.1 * UPSAMPLE)
+    }
+}
+
+impl KeypointDecoder {
+    /// Raw heatmaps (logits; trained towards the codec's Gaussian targets).
+    ///
+    /// # Shapes
+    /// - `tokens`: `[N, D, h, w]` (the encoder's token grid)
+    /// - returns: `[N, 3, 4h, 4w]`, channels VP, left intercept, right intercept
+    pub fn forward(&self, tokens: Tensor<4>) -> Tensor<4> {
+        let x = self.block1.forward(tokens);
+        let x = self.block2.forward(x);
+        self.head.forward(x)
+    }
+
+    /// Feature width D this decoder expects.
+    pub fn in_channels(&self) -> usize {
+        self.block1.conv1.weight.lazy_shape().as_slice()[1]
+    }
+
+    /// Freeze everything except what `parts` names (see [`TrainableParts`]).
+    pub fn with_trainable(mut self, parts: TrainableParts) -> Self {
+        self.block1 = self
+            .block1
+            .with_convs_trainable(parts.block1_convs)
+            .with_norms_trainable(parts.block1_norms);
+        self.block2 = self
+            .block2
+            .with_convs_trainable(parts.block2)
+            .with_norms_trainable(parts.block2);
+        self.head = set_trainable(self.head, parts.head);
+        self
+    }
+
+    /// Freeze everything except the default parameters of `phase`
+    /// (`with_trainable(phase.default_parts())`).
+    pub fn for_phase(self, phase: TrainPhase) -> Self {
+        self.with_trainable(phase.default_parts())
+    }
+
+    /// Every parameter (batch-norm running statistics excluded) with its dotted path, e.g.
+    /// `block1.conv1.weight`, in declaration order.
+    pub fn parameters(&self) -> Vec<ParamEntry> {
+        let mut visitor = ParamCollector::default();
+        self.visit(&mut visitor);
+        visitor.entries
+    }
+
+    /// Parameter counts per module (see [`ParamCounts`]), measured on this decoder's tensors.
+    pub fn param_counts(&self) -> ParamCounts {
+        let params = self.parameters();
+        let sum = |pred: &dyn Fn(&str) -> bool| -> usize {
+            params
+                .iter()
+                .filter(|p| pred(&p.path))
+                .map(|p| p.num_elements)
+                .sum()
+        };
+        let is_norm = |p: &str| p.contains(".bn1.") || p.contains(".bn2.");
+        ParamCounts {
+            block1: sum(&|p| p.starts_with("block1.")),
+            block1_convs: sum(&|p| p.starts_with("block1.") && !is_norm(p)),
+            block1_norms: sum(&|p| p.starts_with("block1.") && is_norm(p)),
+            block2: sum(&|p| p.starts_with("block2.")),
+            head: sum(&|p| p.starts_with("head.")),
+            total: sum(&|_| true),
+        }
+    }
+
+    /// Number of parameters `parts` updates.
+    pub fn trainable_count(&self, parts: TrainableParts) -> usize {
+        self.parameters()
+            .iter()
+            .filter(|p| parts.contains(&p.path))
+            .map(|p| p.num_elements)
+            .sum()
+    }
+}
+
+/// One decoder parameter.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ParamEntry {
+    /// Dotted path, e.g. `block2.bn1.gamma`.
+    pub path: String,
+    /// Shape.
+    pub shape: Vec<usize>,
+    /// Number of scalars.
+    pub num_elements: usize,
+    /// burn's parameter id (stable for the lifetime of the module, used to match gradients).
+    #[serde(skip)]
+    pub id: Option<ParamId>,
+}
+
+/// Parameter counts of the decoder's modules (batch-norm running statistics excluded).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ParamCounts {
+    /// Up block 1 (paper: 590,336 for D = 384).
+    pub block1: usize,
+    /// The two convolutions of block 1.
+    pub block1_convs: usize,
+    /// The two batch norms (gamma, beta) of block 1 (512).
+    pub block1_norms: usize,
+    /// Up block 2 (paper: 110,848).
+    pub block2: usize,
+    /// The 1x1 head (paper: 195).
+    pub head: usize,
+    /// Everything.
+    pub total: usize,
+}
+
+#[derive(Default)]
+struct ParamCollector {
+    path: Vec<String>,
+    entries: Vec<ParamEntry>,
+}
+
+impl ModuleVisitor for ParamCollector {
+    fn enter_module(&mut self, name: &str, _container_type: &str) {
+        self.path.push(name.to_string());
+    }
+
+    fn exit_module(&mut self, _name: &str, _container_type: &str) {
+        self.path.pop();
+    }
+
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let path = self.path.join(".");
+        // Running statistics are visited like parameters by burn, but are buffers.
+        if path.ends_with("running_mean") || path.ends_with("running_var") {
+            return;
+        }
+        let shape = param.lazy_shape().to_vec();
+        self.entries.push(ParamEntry {
+            num_elements: shape.iter().product(),
+            shape,
+            path,
+            id: Some(param.id),
+        });
+    }
+}
+
+/// Which parts of the decoder a training phase updates; everything else is frozen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TrainableParts {
+    /// The two convolutions of block 1.
+    pub block1_convs: bool,
+    /// The two batch norms of block 1 (gamma, beta; running statistics follow).
+    pub block1_norms: bool,
+    /// All of block 2 (convolutions and batch norms).
+    pub block2: bool,
+    /// The head (weight and bias).
+    pub head: bool,
+}
+
+impl TrainableParts {
+    /// Every decoder parameter.
+    pub const ALL: Self = Self {
+        block1_convs: true,
+        block1_norms: true,
+        block2: true,
+        head: true,
+    };
+
+    /// Whether the parameter at dotted `path` is trainable under these parts.
+    pub fn contains(&self, path: &str) -> bool {
+        if let Some(rest) = path.strip_prefix("block1.") {
+            if rest.starts_with("bn") {
+                self.block1_norms
+            } else {
+                self.block1_convs
+            }
+        } else if path.starts_with("block2.") {
+            self.block2
+        } else if path.starts_with("head.") {
+            self.head
+        } else {
+            false
+        }
+    }
+}
+
+/// A training phase of AdaCropFollow.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TrainPhase {
+    /// Supervised source-domain training: the whole decoder (701,379 parameters for D = 384).
+    Source,
+    /// Adaptation stage 1 (stereo vanishing-point consistency): by default the whole decoder;
+    /// use [`KeypointDecoder::with_trainable`] for another choice.
+    AdaptStage1,
+    /// Adaptation stage 2 (pseudo-labelled intercepts): head + block 2 + block-1 batch norms
+    /// (111,555 parameters; the paper's 111,360 leaves out the head's 195).
+    AdaptStage2,
+}
+
+impl TrainPhase {
+    /// All phases, in training order.
+    pub const ALL: [TrainPhase; 3] = [
+        TrainPhase::Source,
+        TrainPhase::AdaptStage1,
+        TrainPhase::AdaptStage2,
+    ];
+
+    /// Stable name (`source`, `adapt-stage1`, `adapt-stage2`).
+    pub fn name(self) -> &'static str {
+        match self {
+            TrainPhase::Source => "source",
+            TrainPhase::AdaptStage1 => "adapt-stage1",
+            TrainPhase::AdaptStage2 => "adapt-stage2",
+        }
+    }
+
+    /// The parts this phase updates by default.
+    pub fn default_parts(self) -> TrainableParts {
+        match self {
+            TrainPhase::Source | TrainPhase::AdaptStage1 => TrainableParts::ALL,
+            TrainPhase::AdaptStage2 => TrainableParts {
+                block1_convs: false,
+                block1_norms: true,
+                block2: true,
+                head: true,
+            },
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backend::{default_autodiff_device, default_device};
+    use burn::optim::{AdamWConfig, GradientsParams};
+    use burn::tensor::Distribution;
+
+    #[test]
+    fn paper_parameter_counts() {
+        let decoder = KeypointDecoderConfig::new().init(&default_device());
+        let counts = decoder.param_counts();
+        assert_eq!(counts.block1, 590_336);
+        assert_eq!(counts.block2, 110_848);
+        assert_eq!(counts.head, 195);
+        assert_eq!(counts.block1_norms, 512);
+        assert_eq!(counts.block1_convs + counts.block1_norms, counts.block1);
+        assert_eq!(counts.total, 590_336 + 110_848 + 195);
+        let stage2 = decoder.trainable_count(TrainPhase::AdaptStage2.default_parts());
+        assert_eq!(stage2, 111_555);
+        // The paper's figure: block 2 plus the batch norms of block 1.
+        assert_eq!(counts.block2 + counts.block1_norms, 111_360);
+        assert_eq!(
+            decoder.trainable_count(TrainPhase::Source.default_parts()),
+            counts.total
+        );
+    }
+
+    #[test]
+    fn first_conv_follows_feature_width() {
+        let decoder = KeypointDecoderConfig::new()
+            .with_in_channels(768)
+            .init(&default_device());
+        assert_eq!(decoder.in_channels(), 768);
+        assert_eq!(
+            decoder.param_counts().block1,
+            768 * 128 * 9 + 128 * 128 * 9 + 512
+        );
+    }
+
+    #[test]
+    fn output_shape_is_four_times_the_grid() {
+        let device = default_device();
+        let decoder = KeypointDecoderConfig::new()
+            .with_in_channels(8)
+            .init(&device);
+        let tokens = Tensor::<4>::random([2, 8, 3, 5], Distribution::Normal(0.0, 1.0), &device);
+        assert_eq!(decoder.forward(tokens).dims(), [2, 3, 12, 20]);
+    }
+
+    fn values(decoder: &KeypointDecoder) -> Vec<(String, Vec<f32>)> {
+        struct V(Vec<String>, Vec<(String, Vec<f32>)>);
+        impl ModuleVisitor for V {
+            fn enter_module(&mut self, name: &str, _: &str) {
+                self.0.push(name.to_string());
+            }
+            fn exit_module(&mut self, _: &str, _: &str) {
+                self.0.pop();
+            }
+            fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+                let data = param
+                    .val()
+                    .into_data()
+                    .try_to_vec::<f32>()
+                    .unwrap_or_default();
+                self.1.push((self.0.join("."), data));
+            }
+        }
+        let mut v = V(Vec::new(), Vec::new());
+        decoder.visit(&mut v);
+        v.1
+    }
+
+    /// One AdamW step under each phase changes exactly the phase's parameters (and the running
+    /// statistics only of batch norms that train).
+    #[test]
+    fn training_step_updates_exactly_the_phase_parameters() {
+        let device = default_autodiff_device();
+        let config = KeypointDecoderConfig::new()
+            .with_in_channels(6)
+            .with_block1_channels(8)
+            .with_block2_channels(4);
+        for phase in TrainPhase::ALL {
+            let decoder = config.init(&device).for_phase(phase);
+            let before = values(&decoder);
+            let tokens = Tensor::<4>::random([2, 6, 2, 3], Distribution::Normal(0.0, 1.0), &device);
+            let target =
+                Tensor::<4>::random([2, 3, 8, 12], Distribution::Normal(0.0, 1.0), &device);
+            let loss = (decoder.forward(tokens) - target).powi_scalar(2).mean();
+            let grads = GradientsParams::from_grads(loss.backward(), &decoder);
+            let mut optim = AdamWConfig::new().init();
+            let decoder = optim.step(1e-2, decoder, grads);
+            // `valid()` syncs the batch norms' running statistics (burn updates them lazily).
+            let after = values(&decoder.valid());
+            assert_eq!(before.len(), after.len());
+            let parts = phase.default_parts();
+            let mut changed_params = 0;
+            for ((path, b), (path_after, a)) in before.iter().zip(&after) {
+                assert_eq!(path, path_after);
+                let changed = b.iter().zip(a).any(|(x, y)| x != y);
+                let expected = if let Some(bn) = path
+                    .strip_suffix(".running_mean")
+                    .or_else(|| path.strip_suffix(".running_var"))
+                {
+                    parts.contains(&format!("{bn}.gamma"))
+                } else {
+                    parts.contains(path)
+                };
+                assert_eq!(
+                    changed,
+                    expected,
+                    "{}: {path} changed = {changed}",
+                    phase.name()
+                );
+                if changed && !path.contains("running_") {
+                    changed_params += b.len();
+                }
+            }
+            assert_eq!(changed_params, decoder.trainable_count(parts));
+        }
+    }
+
+    #[test]
+    fn bilinear_upsampling_is_half_pixel() {
+        // PyTorch align_corners=False on [0, 1] -> [0, 0.25, 0.75, 1].
+        let device = default_device();
+        let x = Tensor::<4>::from_floats([[[[0.0, 1.0]]]], &device);
+        let y = interpolate(
+            x,
+            InterpolateOptions::new(InterpolateMode::Bilinear)
+                .with_align_corners(false)
+                .with_output_size([2, 4]),
+        );
+        let v = y.into_data().try_to_vec::<f32>().unwrap_or_default();
+        let expected = [0.0, 0.25, 0.75, 1.0, 0.0, 0.25, 0.75, 1.0];
+        assert_eq!(v.len(), 8);
+        for (a, b) in v.iter().zip(expected) {
+            assert!((a - b).abs() < 1e-6, "{v:?}");
+        }
+    }
+}
