@@ -684,8 +684,10 @@ fn blob(
     }
 }
 
+/// A flat dash centred exactly on the row line; it widens with distance (to ~1 mrad) so that far
+/// dashes still cover a pixel, staying symmetric about the line.
 fn marker(b: &mut Builder, m: &MarkerPlant, x: f32, y: f32) {
-    let hw = 0.5 * m.width_m as f32;
+    let hw = 0.5 * (m.width_m as f32).max(0.012 * y.abs());
     let len = m.length_m as f32;
     let col = b.look.shade_ground(lin(m.color), 1.0);
     b.quad(
