@@ -6,10 +6,18 @@
 //! - [`trainer`]: AdamW + learning-rate schedule over the parameters that require gradients,
 //!   with save / restore for `--resume`.
 //! - [`metrics`]: mean / median L1 per keypoint and PCK at 5 / 10 / 20 px.
+//! - [`source`]: `train-source` (run folder and log in [`runlog`], features in [`features`]).
+//! - [`model`]: a trained decoder with codec, encoder and camera: checkpoints, checks, prediction.
 
 pub mod config;
 pub mod error;
+pub mod evaluate;
+pub mod features;
+pub mod loss;
 pub mod metrics;
+pub mod model;
+pub mod runlog;
+pub mod source;
 pub mod trainer;
 
 pub use config::{ConfigError, SourceTrainConfig};

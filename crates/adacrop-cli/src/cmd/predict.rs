@@ -1,10 +1,203 @@
-//! `adacrop predict` (being written).
+//! `adacrop predict`: keypoints, confidences, heading and lateral offset per image of a dataset
+//! split or of loose image files, as JSON (written atomically) plus overlay PNGs.
+
+use std::path::{Path, PathBuf};
+
+use adacrop_geometry::Rig;
+use adacrop_model::backend::default_device;
+use adacrop_model::encoder::EncoderSpec;
+use adacrop_train::config::ImageSelection;
+use adacrop_train::evaluate::{ImagePrediction, predict_files, predict_split};
+use adacrop_train::model::TrainedModel;
+use anyhow::Context;
+use serde::Serialize;
+
+use crate::cmd::eval::SplitChoice;
+use crate::draw::{BACKGROUND, Style, draw_triple, hstack, pad};
+use crate::progress::Bar;
+
+/// Optional encoder override shared by `eval` and `predict`: when given it must be the
+/// checkpoint's encoder (a different one is refused).
+#[derive(Debug, Clone, clap::Args)]
+pub struct EncoderArgs {
+    /// Encoder name (`builtin`, `dinov2-small`, ...); default: the checkpoint's.
+    #[arg(long, value_name = "NAME")]
+    pub encoder: Option<String>,
+    /// Encoder weights (DINOv2).
+    #[arg(long, value_name = "PATH", requires = "encoder")]
+    pub weights: Option<PathBuf>,
+    /// Encoder input size HxW (multiples of 14).
+    #[arg(long, value_name = "HxW", requires = "encoder")]
+    pub input_size: Option<String>,
+}
+
+impl EncoderArgs {
+    /// The encoder spec these flags name, if any.
+    pub fn spec(&self) -> anyhow::Result<Option<EncoderSpec>> {
+        let Some(name) = &self.encoder else {
+            return Ok(None);
+        };
+        let input_size = match &self.input_size {
+            None => None,
+            Some(text) => Some(parse_size(text)?),
+        };
+        Ok(Some(EncoderSpec {
+            name: name.clone(),
+            weights: self.weights.clone(),
+            input_size,
+        }))
+    }
+}
+
+/// Parse `HxW` (e.g. `224x308`).
+pub fn parse_size(text: &str) -> anyhow::Result<(usize, usize)> {
+    let (h, w) = text
+        .split_once(['x', 'X'])
+        .with_context(|| format!("--input-size `{text}`: expected HxW, e.g. 224x308"))?;
+    let h: usize = h
+        .trim()
+        .parse()
+        .with_context(|| format!("--input-size `{text}`: bad height"))?;
+    let w: usize = w
+        .trim()
+        .parse()
+        .with_context(|| format!("--input-size `{text}`: bad width"))?;
+    Ok((h, w))
+}
 
 /// Arguments.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+#[command(group(clap::ArgGroup::new("input").required(true).args(["data", "images"])))]
+pub struct Args {
+    /// Run folder (its checkpoint/) or checkpoint folder.
+    #[arg(long, value_name = "RUN")]
+    pub checkpoint: PathBuf,
+    /// Dataset folder (predicts the left and right images of --split).
+    #[arg(long, value_name = "DIR")]
+    pub data: Option<PathBuf>,
+    /// Split of --data.
+    #[arg(long, value_enum, default_value = "val", requires = "data")]
+    pub split: SplitChoice,
+    /// Image files (the training camera's size).
+    #[arg(long, value_name = "PNG", num_args = 1..)]
+    pub images: Vec<PathBuf>,
+    /// Rig of --images, for heading and lateral offset (its camera must be the checkpoint's).
+    #[arg(long, value_name = "FILE", conflicts_with = "data")]
+    pub rig: Option<PathBuf>,
+    /// Output folder: predictions.json and overlays/.
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Encoder override (must equal the checkpoint's encoder).
+    #[command(flatten)]
+    pub encoder: EncoderArgs,
+}
+
+#[derive(Debug, Serialize)]
+struct PredictJson<'a> {
+    format: &'static str,
+    checkpoint: String,
+    encoder: String,
+    source: String,
+    images: &'a [ImagePrediction],
+}
 
 /// Run the subcommand.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`adacrop predict` is not implemented yet")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let model = TrainedModel::load(&args.checkpoint, &default_device())
+        .with_context(|| format!("loading checkpoint {}", args.checkpoint.display()))?;
+    let spec = args.encoder.spec()?;
+    let bar = Bar::new();
+    let (predictions, base, source) = match &args.data {
+        Some(data) => (
+            predict_split(
+                &model,
+                data,
+                args.split.split(),
+                ImageSelection::LeftAndRight,
+                spec.as_ref(),
+                &bar,
+            )?,
+            Some(data.clone()),
+            format!("{} split {}", data.display(), args.split.split().as_str()),
+        ),
+        None => {
+            let rig = match &args.rig {
+                Some(path) => Some(Rig::from_json_file(path)?),
+                None => None,
+            };
+            let paths: Vec<&Path> = args.images.iter().map(PathBuf::as_path).collect();
+            (
+                predict_files(&model, &paths, rig.as_ref(), spec.as_ref(), &bar)?,
+                None,
+                format!("{} image files", paths.len()),
+            )
+        }
+    };
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let json = PredictJson {
+        format: "adacrop-predictions/1",
+        checkpoint: args.checkpoint.display().to_string(),
+        encoder: model.meta.encoder_id.slug(),
+        source,
+        images: &predictions,
+    };
+    let path = args.out.join("predictions.json");
+    let text = serde_json::to_string_pretty(&json)?;
+    adacrop_data::write_atomic(&path, format!("{text}\n").as_bytes())
+        .with_context(|| format!("writing {}", path.display()))?;
+    let overlay_dir = args.out.join("overlays");
+    match &base {
+        Some(base) => write_overlays(&overlay_dir, base, &predictions)?,
+        None => write_overlays(&overlay_dir, Path::new(""), &predictions)?,
+    }
+    println!(
+        "{} predictions -> {} (overlays in {})",
+        predictions.len(),
+        path.display(),
+        overlay_dir.display()
+    );
+    Ok(())
+}
+
+/// Margin around each overlay panel, so intercepts a little beyond the border stay visible.
+const OVERLAY_PAD: u32 = 64;
+
+/// One PNG per prediction in `dir`: the label (yellow) on the left panel when there is one,
+/// the prediction (magenta) on the right; images are read relative to `base`.
+pub fn write_overlays(
+    dir: &Path,
+    base: &Path,
+    predictions: &[ImagePrediction],
+) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    for p in predictions {
+        let image = adacrop_data::read_rgb(&base.join(&p.image))?;
+        let origin = (OVERLAY_PAD as i32, OVERLAY_PAD as i32);
+        let mut predicted = pad(&image, OVERLAY_PAD, BACKGROUND);
+        draw_triple(&mut predicted, &p.keypoints, origin, &Style::prediction());
+        let canvas = match &p.label {
+            Some(label) => {
+                let mut labelled = pad(&image, OVERLAY_PAD, BACKGROUND);
+                draw_triple(&mut labelled, label, origin, &Style::label());
+                hstack(&[&labelled, &predicted], 8, BACKGROUND)
+            }
+            None => predicted,
+        };
+        let name = format!("{}_{}.png", sanitize(&p.frame_id), p.side);
+        adacrop_data::write_png_atomic(&dir.join(name), &canvas)?;
+    }
+    Ok(())
+}
+
+fn sanitize(id: &str) -> String {
+    id.chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect()
 }

@@ -1,0 +1,180 @@
+//! Frozen-encoder features of the images a run trains or evaluates on: which images of a split
+//! are samples ([`ImageRef`]), and a [`FeatureTable`] that holds each image's token grid, plain
+//! and horizontally flipped, so epochs never re-run the encoder.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use adacrop_data::{Dataset, Progress, Side, Split};
+use adacrop_geometry::KeypointTriple;
+use adacrop_model::encoder::{Encoder, PATCH};
+use adacrop_model::preprocess::preprocess_items;
+use burn::tensor::{Device, Tensor, TensorData};
+use image::RgbImage;
+
+use crate::config::ImageSelection;
+use crate::error::TrainError;
+
+/// One image of a dataset used as a monocular sample.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ImageRef {
+    /// Frame index in `dataset.frames`.
+    pub frame: usize,
+    /// Left or right image.
+    pub side: Side,
+    /// Its path relative to the dataset folder.
+    pub path: String,
+    /// Its labels in dataset pixels (`None` when unlabelled).
+    pub keypoints: Option<KeypointTriple>,
+}
+
+/// The images of `split`: left images, plus right images when `selection` asks for them and the
+/// frame has one. With `labelled_only`, images without labels are skipped.
+pub fn split_images(
+    dataset: &Dataset,
+    split: Split,
+    selection: ImageSelection,
+    labelled_only: bool,
+) -> Vec<ImageRef> {
+    let mut out = Vec::new();
+    for (index, frame) in dataset.split_frames(split) {
+        let left_kp = frame.keypoints.map(|k| k.left);
+        if !labelled_only || left_kp.is_some() {
+            out.push(ImageRef {
+                frame: index,
+                side: Side::Left,
+                path: frame.left.clone(),
+                keypoints: left_kp,
+            });
+        }
+        if selection == ImageSelection::LeftAndRight {
+            if let Some(right) = &frame.right {
+                let right_kp = frame.keypoints.and_then(|k| k.right);
+                if !labelled_only || right_kp.is_some() {
+                    out.push(ImageRef {
+                        frame: index,
+                        side: Side::Right,
+                        path: right.clone(),
+                        keypoints: right_kp,
+                    });
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Token grids of a list of images, plain and (optionally) flipped, kept in memory.
+pub struct FeatureTable {
+    dim: usize,
+    grid: (usize, usize),
+    rows: HashMap<(usize, bool), Vec<f32>>,
+}
+
+impl FeatureTable {
+    /// Feature width D.
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    /// Token grid `(h, w)`.
+    pub fn grid(&self) -> (usize, usize) {
+        self.grid
+    }
+
+    /// Encode `images` (plain, and flipped too when `with_flips`) with `encoder`, `batch` images
+    /// per encoder call. Image `i` of the list is addressed as `i` in [`FeatureTable::batch`].
+    pub fn encode(
+        encoder: &dyn Encoder,
+        images: &[&RgbImage],
+        with_flips: bool,
+        batch: usize,
+        device: &Device,
+        progress: &dyn Progress,
+    ) -> Result<Self, TrainError> {
+        let (ih, iw) = encoder.input_size();
+        let grid = (ih / PATCH, iw / PATCH);
+        let dim = encoder.dim();
+        let per = dim * grid.0 * grid.1;
+        let mut items: Vec<(usize, bool)> = (0..images.len()).map(|i| (i, false)).collect();
+        if with_flips {
+            items.extend((0..images.len()).map(|i| (i, true)));
+        }
+        progress.start(items.len() as u64, "encoding");
+        let mut rows = HashMap::with_capacity(items.len());
+        for chunk in items.chunks(batch.max(1)) {
+            let inputs: Vec<(&RgbImage, bool)> =
+                chunk.iter().map(|&(i, f)| (images[i], f)).collect();
+            let x = preprocess_items(&inputs, (ih, iw), device)
+                .map_err(|e| TrainError::Model(e.to_string()))?;
+            let y = encoder.encode(x);
+            let values = y
+                .into_data()
+                .try_into_vec_as::<f32>()
+                .map_err(|e| TrainError::Model(format!("encoder output: {e:?}")))?;
+            if values.len() != per * chunk.len() {
+                return Err(TrainError::Model(format!(
+                    "encoder returned {} values for {} images of {per}",
+                    values.len(),
+                    chunk.len()
+                )));
+            }
+            for (item, row) in chunk.iter().zip(values.chunks(per)) {
+                rows.insert(*item, row.to_vec());
+            }
+            progress.inc(chunk.len() as u64);
+        }
+        progress.finish();
+        Ok(Self { dim, grid, rows })
+    }
+
+    /// Features of `items` (`(image index, flipped)`) as a batch.
+    ///
+    /// # Shapes
+    /// - returns: `[items.len(), D, h, w]`
+    pub fn batch(&self, items: &[(usize, bool)], device: &Device) -> Result<Tensor<4>, TrainError> {
+        let per = self.dim * self.grid.0 * self.grid.1;
+        let mut data = Vec::with_capacity(per * items.len());
+        for item in items {
+            let row = self.rows.get(item).ok_or_else(|| {
+                TrainError::Model(format!(
+                    "no features for image {} (flipped {})",
+                    item.0, item.1
+                ))
+            })?;
+            data.extend_from_slice(row);
+        }
+        Ok(Tensor::from_data(
+            TensorData::new(data, [items.len(), self.dim, self.grid.0, self.grid.1]),
+            device,
+        ))
+    }
+}
+
+/// Decode the images `refs` point to (in parallel, in order).
+pub fn load_images(
+    dataset: &Dataset,
+    dir: &Path,
+    refs: &[ImageRef],
+    progress: &dyn Progress,
+) -> Result<Vec<RgbImage>, TrainError> {
+    let mut frames: Vec<usize> = refs.iter().map(|r| r.frame).collect();
+    frames.sort_unstable();
+    frames.dedup();
+    let loaded = dataset.load_frames(dir, &frames, progress)?;
+    let by_index: HashMap<usize, &adacrop_data::LoadedFrame> =
+        loaded.iter().map(|f| (f.index, f)).collect();
+    refs.iter()
+        .map(|r| {
+            let frame = by_index
+                .get(&r.frame)
+                .ok_or_else(|| TrainError::Model(format!("frame {} was not loaded", r.frame)))?;
+            match r.side {
+                Side::Left => Ok(frame.left.clone()),
+                Side::Right => frame.right.clone().ok_or_else(|| {
+                    TrainError::Model(format!("frame {} has no right image", r.frame))
+                }),
+            }
+        })
+        .collect()
+}
