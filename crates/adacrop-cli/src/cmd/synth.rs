@@ -1,10 +1,102 @@
-//! `adacrop synth` (being written).
+//! `adacrop synth`: render a synthetic stereo under-canopy field dataset with exact labels.
+
+use std::path::PathBuf;
+
+use adacrop_geometry::Rig;
+use adacrop_synth::{Domain, GenerateSpec, PoseRanges, RenderOptions, SplitPlan, Synthesizer};
+use anyhow::Context;
+
+use crate::progress::Bar;
 
 /// Arguments.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// Domain: a shipped name (early-corn, late-green-corn, late-brown-corn, orchard,
+    /// debug-markers) or a path to a domain .json file.
+    #[arg(long)]
+    pub domain: String,
+    /// Number of frames to render.
+    #[arg(long)]
+    pub frames: usize,
+    /// Dataset seed (same seed, domain and rig = byte-identical output).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Rig JSON (default: the built-in default rig, as configs/rigs/default.json).
+    #[arg(long)]
+    pub rig: Option<PathBuf>,
+    /// Split blocks in order, e.g. `adapt=300,val=50`; frames left over are `train`
+    /// (default: all frames are `train`).
+    #[arg(long)]
+    pub splits: Option<String>,
+    /// Output folder (created; existing files with the same names are replaced).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Largest |lateral offset|, metres (default: the physical bound s/2 - robot_width/2).
+    #[arg(long)]
+    pub max_offset_m: Option<f64>,
+    /// Largest |heading|, degrees.
+    #[arg(long, default_value_t = 15.0)]
+    pub heading_deg: f64,
+    /// Largest |pitch|, degrees.
+    #[arg(long, default_value_t = 3.0)]
+    pub pitch_deg: f64,
+    /// Largest |roll|, degrees.
+    #[arg(long, default_value_t = 6.0)]
+    pub roll_deg: f64,
+    /// Standard deviation of the IMU roll error, degrees.
+    #[arg(long, default_value_t = 0.5)]
+    pub imu_sigma_deg: f64,
+    /// Supersampling factor per axis (1..=4; 2 is the default quality).
+    #[arg(long, default_value_t = 2)]
+    pub supersample: usize,
+}
 
 /// Run the subcommand.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`adacrop synth` is not implemented yet")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let rig = match &args.rig {
+        Some(path) => Rig::from_json_file(path)?,
+        None => Rig::default_rig(),
+    };
+    let domain = Domain::resolve(&args.domain)?;
+    let splits = match &args.splits {
+        Some(s) => SplitPlan::parse(s)?,
+        None => SplitPlan::default(),
+    };
+    let spec = GenerateSpec {
+        frames: args.frames,
+        seed: args.seed,
+        splits,
+        poses: PoseRanges {
+            max_offset_m: args.max_offset_m,
+            heading_deg: args.heading_deg,
+            pitch_deg: args.pitch_deg,
+            roll_deg: args.roll_deg,
+            imu_sigma_deg: args.imu_sigma_deg,
+        },
+    };
+    // Validate everything cheap before the texture is painted.
+    spec.poses.validate()?;
+    spec.splits.assign(spec.frames)?;
+    let synth = Synthesizer::new(
+        domain,
+        &rig,
+        RenderOptions {
+            supersample: args.supersample,
+        },
+    )?;
+    let bar = Bar::new();
+    let dataset = adacrop_synth::generate(&synth, &spec, &args.out, &bar)
+        .with_context(|| format!("rendering into {}", args.out.display()))?;
+    let count = |s: adacrop_data::Split| dataset.frames.iter().filter(|f| f.split == s).count();
+    eprintln!(
+        "wrote {} frames of `{}` to {} (train {}, adapt {}, val {}; row spacing {} m)",
+        dataset.frames.len(),
+        dataset.name,
+        args.out.join("dataset.json").display(),
+        count(adacrop_data::Split::Train),
+        count(adacrop_data::Split::Adapt),
+        count(adacrop_data::Split::Val),
+        dataset.rig.field.row_spacing_m
+    );
+    Ok(())
 }
