@@ -19,7 +19,8 @@ use thiserror::Error;
 #[derive(Debug, Error)]
 pub enum RigError {
     /// The file could not be read.
-    #[error("{path}: cannot read rig file: {source}")]
+    /// (The cause is the error's `source()`, so `{:#}` prints it once.)
+    #[error("{path}: cannot read rig file")]
     Io {
         /// The file.
         path: PathBuf,
@@ -613,14 +614,16 @@ mod tests {
             "{msg}"
         );
         let path = Path::new("/nonexistent/adacrop/rig.json");
-        let msg = Rig::from_json_file(path)
-            .map(|_| ())
-            .err()
-            .map(|e| e.to_string())
-            .unwrap_or_default();
+        let err = Rig::from_json_file(path).map(|_| ()).err();
+        let msg = err.as_ref().map(|e| e.to_string()).unwrap_or_default();
         assert!(
             msg.starts_with("/nonexistent/adacrop/rig.json: cannot read"),
             "{msg}"
         );
+        let cause = err
+            .as_ref()
+            .and_then(std::error::Error::source)
+            .map(|c| c.to_string());
+        assert!(cause.is_some_and(|c| !msg.contains(&c)), "{msg}");
     }
 }
