@@ -287,7 +287,11 @@ pub fn save_checkpoint(
         )));
     }
     std::fs::create_dir_all(dir).map_err(|e| io_error(dir, e))?;
-    let mut store = SafetensorsStore::from_bytes(None).metadata("format", CHECKPOINT_FORMAT);
+    // One metadata key only: burn keeps metadata in a HashMap, so several keys would be
+    // serialised in a random order and the bytes (and hash) would vary between saves.
+    let mut store = SafetensorsStore::from_bytes(None)
+        .clear_metadata()
+        .metadata("format", CHECKPOINT_FORMAT);
     decoder
         .valid()
         .save_into(&mut store)
@@ -304,6 +308,24 @@ pub fn save_checkpoint(
         message: e.to_string(),
     })?;
     adacrop_data::write_atomic(&meta_path, json.as_bytes()).map_err(|e| io_error(&meta_path, e))
+}
+
+/// Sub-folder of a run folder that holds its checkpoint.
+pub const RUN_CHECKPOINT_DIR: &str = "checkpoint";
+
+/// What the user pointed at, as a checkpoint folder: `path` itself when it holds
+/// [`META_FILE`], else `path/checkpoint` when that does.
+pub fn resolve_checkpoint_dir(path: &Path) -> Result<PathBuf, CheckpointError> {
+    if path.join(META_FILE).is_file() {
+        return Ok(path.to_path_buf());
+    }
+    let inner = path.join(RUN_CHECKPOINT_DIR);
+    if inner.join(META_FILE).is_file() {
+        return Ok(inner);
+    }
+    Err(CheckpointError::MissingFile {
+        path: path.join(META_FILE),
+    })
 }
 
 /// Read and validate only the meta of the checkpoint in `dir`.
@@ -488,6 +510,43 @@ mod tests {
             .try_to_vec::<f32>()
             .unwrap_or_default();
         assert_ne!(c, d);
+        Ok(())
+    }
+
+    #[test]
+    fn saved_bytes_depend_only_on_the_weights() -> TestResult {
+        let meta = meta(6);
+        let decoder = trained(&meta);
+        let (a, b) = (tempfile::tempdir()?, tempfile::tempdir()?);
+        save_checkpoint(a.path(), &decoder, &meta)?;
+        // A copy with fresh parameter ids (a reload) saves to the same bytes.
+        let (reloaded, _) = load_checkpoint(a.path(), &default_device())?;
+        save_checkpoint(&b.path().join(RUN_CHECKPOINT_DIR), &reloaded, &meta)?;
+        let bytes_a = std::fs::read(a.path().join(WEIGHTS_FILE))?;
+        let bytes_b = std::fs::read(b.path().join(RUN_CHECKPOINT_DIR).join(WEIGHTS_FILE))?;
+        let (ta, tb) = (
+            safetensors::SafeTensors::deserialize(&bytes_a)?,
+            safetensors::SafeTensors::deserialize(&bytes_b)?,
+        );
+        let mut names = ta.names();
+        names.sort();
+        for name in names {
+            assert_eq!(ta.tensor(name)?.data(), tb.tensor(name)?.data(), "{name}");
+        }
+        assert!(
+            sha256_hex(&bytes_a) == sha256_hex(&bytes_b),
+            "same tensors, different bytes"
+        );
+        assert_eq!(
+            resolve_checkpoint_dir(b.path())?,
+            b.path().join(RUN_CHECKPOINT_DIR)
+        );
+        assert_eq!(resolve_checkpoint_dir(a.path())?, a.path().to_path_buf());
+        let empty = tempfile::tempdir()?;
+        assert!(matches!(
+            resolve_checkpoint_dir(empty.path()),
+            Err(CheckpointError::MissingFile { .. })
+        ));
         Ok(())
     }
 
