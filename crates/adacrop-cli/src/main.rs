@@ -35,6 +35,8 @@ enum Command {
     Eval(cmd::eval::Args),
     /// Predict keypoints, confidences, heading and lateral offset for a dataset or images.
     Predict(cmd::predict::Args),
+    /// Adapt a source checkpoint to an unlabelled stereo target (two-stage AdaCropFollow).
+    Adapt(cmd::adapt::Args),
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
@@ -47,6 +49,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::TrainSource(args) => cmd::train_source::run(args),
         Command::Eval(args) => cmd::eval::run(args),
         Command::Predict(args) => cmd::predict::run(args),
+        Command::Adapt(args) => cmd::adapt::run(args),
     }
 }
 

@@ -9,6 +9,7 @@
 //! - [`source`]: `train-source` (run folder and log in [`runlog`], features in [`features`]).
 //! - [`model`]: a trained decoder with codec, encoder and camera: checkpoints, checks, prediction.
 
+pub mod adapt;
 pub mod config;
 pub mod error;
 pub mod evaluate;

@@ -1,5 +1,6 @@
 //! One module per subcommand: each has an `Args` (clap) and a `run(Args)`.
 
+pub mod adapt;
 pub mod cache;
 pub mod eval;
 pub mod inspect;

@@ -1,0 +1,1 @@
+//! Two-stage self-supervised adaptation (AdaCropFollow) and its baselines (being written).
