@@ -96,7 +96,7 @@ pub enum FrameProblem {
     },
     /// An intercept is not on the bottom image row `v = height - 1`.
     #[error(
-        "{field} has v = {v} but intercepts lie on the bottom image row v = {bottom} (compute intercepts on that row: see "Labelling" in docs/datasets.md)"
+        "{field} has v = {v} but intercepts lie on the bottom image row v = {bottom} (compute intercepts on that row: see 'Labelling' in docs/datasets.md)"
     )]
     InterceptOffBottomRow {
         /// The dotted field name, e.g. `keypoints.right.left_intercept`.
