@@ -34,7 +34,10 @@ pub enum TrainError {
     /// burn could not serialise or restore a module or optimiser record.
     #[error("model/optimiser record: {0}")]
     Record(String),
-    /// The model crate failed (encoder, cache, checkpoint, codec).
+    /// A checkpoint could not be saved or loaded.
+    #[error(transparent)]
+    Checkpoint(#[from] adacrop_model::checkpoint::CheckpointError),
+    /// The model crate failed (encoder, cache, codec).
     #[error("{0}")]
     Model(String),
     /// The loss became NaN or infinite.

@@ -10,6 +10,7 @@ use std::time::Instant;
 use adacrop_data::{Dataset, Progress, Split, flip_triple_horizontal};
 use adacrop_geometry::KeypointTriple;
 use adacrop_model::backend::{default_autodiff_device, default_device};
+use adacrop_model::checkpoint::CheckpointMeta;
 use adacrop_model::codec::{HeatmapCodec, HeatmapCodecConfig};
 use adacrop_model::decoder::{KeypointDecoder, KeypointDecoderConfig, TrainPhase};
 use adacrop_model::encoder::build_encoder;
@@ -24,7 +25,7 @@ use crate::error::TrainError;
 use crate::features::{FeatureTable, ImageRef, load_images, split_images};
 use crate::loss::weighted_heatmap_mse;
 use crate::metrics::ErrorAccumulator;
-use crate::model::{CHECKPOINT_FORMAT, CheckpointMeta, TrainedModel};
+use crate::model::TrainedModel;
 use crate::runlog::{
     EpochRecord, ResumeState, RunFolder, STATE_FORMAT, TrainLog, read_json, write_bytes, write_json,
 };
@@ -43,6 +44,9 @@ pub struct SourceOptions<'a> {
     pub resume: bool,
     /// Progress of encoding and of each epoch (status: loss and val L1).
     pub progress: &'a dyn Progress,
+    /// Stop after this many completed epochs (of the configured schedule), leaving a resumable
+    /// run; `None` trains to the end.
+    pub stop_after_epochs: Option<usize>,
 }
 
 /// The order of one epoch: `(sample index, flipped)`, shuffled, flips drawn with probability
@@ -197,18 +201,19 @@ pub fn train_source(
     }
     log.cache_seconds = cache_seconds;
 
-    let meta = |trained_by: String| CheckpointMeta {
-        format: CHECKPOINT_FORMAT.to_string(),
-        encoder_id: encoder.id(),
-        encoder_spec: spec.clone(),
+    let base_meta = CheckpointMeta::new(
+        decoder_config.clone(),
+        codec_config.clone(),
+        encoder.id(),
+        spec.clone(),
         camera,
-        decoder: decoder_config.clone(),
-        codec: codec_config.clone(),
-        trained_by,
-    };
+    );
 
     let width = camera.width;
-    for epoch in start_epoch..config.epochs {
+    let end_epoch = opts
+        .stop_after_epochs
+        .map_or(config.epochs, |n| n.min(config.epochs));
+    for epoch in start_epoch..end_epoch {
         let t_epoch = Instant::now();
         opts.progress.start(
             steps_per_epoch as u64,
@@ -271,7 +276,16 @@ pub fn train_source(
             let model = TrainedModel {
                 decoder: trainer.model().valid(),
                 codec: codec.clone(),
-                meta: meta(format!("source epoch {}", epoch + 1)),
+                meta: CheckpointMeta {
+                    provenance: serde_json::json!({
+                        "trained_by": "train-source",
+                        "data": opts.data_dir.display().to_string(),
+                        "epoch": epoch + 1,
+                        "val_l1_px": val_l1,
+                        "seed": config.seed,
+                    }),
+                    ..base_meta.clone()
+                },
             };
             model.save(&run.checkpoint())?;
             log.best_epoch = Some(epoch + 1);

@@ -60,6 +60,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         out: &args.out,
         resume: args.resume,
         progress: &bar,
+        stop_after_epochs: None,
     };
     let mut plot_error = None;
     let log = train_source(&config, &options, &mut |run, log| {
