@@ -949,4 +949,50 @@ mod tests {
         ));
         Ok(())
     }
+
+    proptest::proptest! {
+        /// One intercept of one image moved by `delta` in the canonical frame: that image fails
+        /// the base width by exactly `delta`, the mate passes, and the transfer restores the
+        /// exact keypoints.
+        #[test]
+        fn perturbed_intercept_is_rejected_and_replaced(
+            o in -0.22f64..0.22, psi in -20f64..20.0, th in -5f64..5.0, ph in -8f64..8.0,
+            magnitude in 20f64..60.0, negative in proptest::bool::ANY,
+            right_image in proptest::bool::ANY, right_intercept in proptest::bool::ANY,
+        ) {
+            let fail = |e: &dyn std::fmt::Display| proptest::test_runner::TestCaseError::fail(e.to_string());
+            let rig = Rig::default_rig();
+            let sel = labeler().map_err(|e| fail(&e))?;
+            let pose = Pose::from_degrees(o, psi, th, ph);
+            let (l, r) = exact(&pose).map_err(|e| fail(&e))?;
+            let delta = if negative { -magnitude } else { magnitude };
+            let (camera, target) = if right_image { (Camera::Right, r) } else { (Camera::Left, l) };
+            let att = pose.attitude();
+            let c = canonical_from_image_triple(&target, &att, &rig, camera).map_err(|e| fail(&e))?;
+            let moved_c = if right_intercept { shift(&c, 0.0, delta) } else { shift(&c, delta, 0.0) };
+            let moved = image_from_canonical_triple(&moved_c, &att, &rig, camera).map_err(|e| fail(&e))?;
+            let pair = if right_image {
+                StereoKeypoints { left: l, right: Some(moved) }
+            } else {
+                StereoKeypoints { left: moved, right: Some(r) }
+            };
+            let s = sel.select(&pair, pose.roll);
+            let (bad, good, label, exact_bad) = if right_image {
+                (s.right.clone(), Some(s.left.clone()), s.right_label, r)
+            } else {
+                (Some(s.left.clone()), s.right.clone(), s.left_label, l)
+            };
+            let bad = bad.ok_or_else(|| fail(&"no check"))?;
+            let want = if right_intercept { delta } else { -delta };
+            proptest::prop_assert!(
+                bad.violations.iter().any(|v| matches!(v,
+                    Violation::BaseWidth { error_px, .. } if (error_px - want).abs() < 1e-6)),
+                "{:?}", bad.violations
+            );
+            proptest::prop_assert!(good.is_some_and(|g| g.passed()));
+            let label = label.ok_or_else(|| fail(&"no label"))?;
+            proptest::prop_assert_eq!(label.source, LabelSource::Transferred);
+            proptest::prop_assert!(close(&label.keypoints, &exact_bad, 1e-6));
+        }
+    }
 }
