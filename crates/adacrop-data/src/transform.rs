@@ -424,6 +424,32 @@ mod tests {
     }
 
     #[test]
+    fn image_resize_there_and_back_keeps_smooth_images() -> TestResult {
+        // A smooth image survives 2x up and back down within rounding.
+        let src = RgbImage::from_fn(24, 16, |x, y| {
+            let (fx, fy) = (f64::from(x) / 24.0, f64::from(y) / 16.0);
+            let g = 128.0 + 60.0 * (3.0 * fx).sin() * (2.0 * fy).cos();
+            Rgb([
+                g as u8,
+                (40.0 + 150.0 * fx) as u8,
+                (200.0 - 120.0 * fy) as u8,
+            ])
+        });
+        let up = Resize::new((24, 16), (48, 32))?;
+        let back = up.inverse().resize_image(&up.resize_image(&src)?)?;
+        // Compare away from the border, where the filters see clamped edge pixels.
+        for y in 2..14 {
+            for x in 2..22 {
+                for c in 0..3 {
+                    let d = i32::from(back.get_pixel(x, y)[c]) - i32::from(src.get_pixel(x, y)[c]);
+                    assert!(d.abs() <= 3, "pixel ({x}, {y}) channel {c} changed by {d}");
+                }
+            }
+        }
+        Ok(())
+    }
+
+    #[test]
     fn image_shrink_is_antialiased() -> TestResult {
         // A one-pixel checkerboard shrunk 4x must average to mid grey, not alias to black/white.
         let src = RgbImage::from_fn(64, 32, |x, y| {
