@@ -37,6 +37,8 @@ enum Command {
     Predict(cmd::predict::Args),
     /// Adapt a source checkpoint to an unlabelled stereo target (two-stage AdaCropFollow).
     Adapt(cmd::adapt::Args),
+    /// The main job end to end: synthesise source and target fields, train, adapt, evaluate, report.
+    Demo(cmd::demo::Args),
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
@@ -50,6 +52,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Eval(args) => cmd::eval::run(args),
         Command::Predict(args) => cmd::predict::run(args),
         Command::Adapt(args) => cmd::adapt::run(args),
+        Command::Demo(args) => cmd::demo::run(args),
     }
 }
 

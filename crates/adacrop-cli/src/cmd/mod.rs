@@ -2,6 +2,7 @@
 
 pub mod adapt;
 pub mod cache;
+pub mod demo;
 pub mod eval;
 pub mod inspect;
 pub mod predict;
