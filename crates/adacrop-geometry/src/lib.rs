@@ -7,6 +7,11 @@
 //! of AdaCropFollow that selects pseudo-labels. It has no dependency on any learning framework or
 //! image I/O.
 //!
+//! Where to find things: [`canonical`] (the canonical triangle in closed form), [`homography`]
+//! (pitch/heading from the VP, `canonical_from_image`), [`prior`] (the geometric prior),
+//! [`pseudo_label`] (pseudo-label selection and transfer), [`navigation`] (heading and offset for
+//! a controller), [`projection`] (exact keypoints of a pose), [`rig`] (the rig JSON).
+//!
 //! Transforms are named `target_from_source`, so `p_world = world_from_camera * p_camera` reads
 //! right to left.
 
@@ -23,12 +28,17 @@ pub mod rig;
 #[cfg(test)]
 mod test_util;
 
+pub use canonical::{canonical_triangle, canonical_triangle_at};
 pub use error::GeometryError;
+pub use homography::{
+    canonical_from_image, canonical_from_image_triple, image_from_canonical,
+    image_from_canonical_triple, recover_pitch_heading,
+};
 pub use keypoints::{Keypoint, KeypointTriple, StereoKeypoints};
 pub use navigation::{Navigation, navigation_from_keypoints, navigation_from_stereo};
 pub use pose::{Attitude, Pose};
 pub use prior::{CameraPrior, GeometricPrior};
-pub use projection::{Camera, CameraView};
+pub use projection::{Camera, CameraView, stereo_keypoints};
 pub use pseudo_label::{
     PairSelection, PseudoLabel, PseudoLabelTolerances, PseudoLabeler, Violation,
 };

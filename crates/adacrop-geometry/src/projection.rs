@@ -182,4 +182,44 @@ mod tests {
         assert!((right.left_intercept[0] + 92.0).abs() < 1.0);
         Ok(())
     }
+
+    /// Degenerate views are typed errors, never NaN.
+    #[test]
+    fn degenerate_views_are_typed_errors() {
+        let rig = Rig::default_rig();
+        // Facing back down the rows: the VP is behind the camera.
+        let back = CameraView::new(
+            &rig,
+            &Pose::from_degrees(0.0, 120.0, 0.0, 0.0),
+            Camera::Left,
+        );
+        assert!(matches!(
+            back.keypoints(0.76),
+            Err(GeometryError::VanishingPointBehindCamera { z_cam }) if z_cam < 0.0
+        ));
+        // Across the rows: the row direction is parallel to the image plane.
+        let across = CameraView::new(&rig, &Pose::from_degrees(0.0, 90.0, 0.0, 0.0), Camera::Left);
+        assert!(matches!(
+            across.keypoints(0.76),
+            Err(GeometryError::VanishingPointBehindCamera { .. })
+        ));
+        // A horizontal image line never meets the bottom row.
+        let horizontal = Vector3::new(0.0, 1.0, -100.0);
+        assert_eq!(
+            line_at_row(&horizontal, 223.0, "left crop row"),
+            Err(GeometryError::LineParallelToRow {
+                what: "left crop row",
+                row_v: 223.0
+            })
+        );
+        assert!(line_through_at_row([0.0, 5.0], [10.0, 5.0], 223.0, "x").is_err());
+        assert!(line_through_at_row([3.0, 5.0], [3.0, 5.0], 223.0, "x").is_err());
+        // A monocular rig has no right keypoints.
+        let mut mono = rig;
+        mono.camera.baseline_m = None;
+        assert!(matches!(
+            stereo_keypoints(&mono, &Pose::default()),
+            Ok(StereoKeypoints { right: None, .. })
+        ));
+    }
 }
