@@ -1,0 +1,282 @@
+//! Decoder benchmark (`cargo xtask bench decoder`): forward ms/image and training-step ms/image
+//! (forward + MSE + backward + AdamW) of the paper's decoder at batch 16 and 64 for token grids
+//! 16x16, 16x22 and 8x11, with the step split into forward / backward / optimiser, a per-layer
+//! profile, and the same measurements of PyTorch (`benches/decoder_torch.py`) in the same run.
+//!
+//! Environment: `ADACROP_BENCH_REPS` (timed repetitions, default 3), `ADACROP_BENCH_TORCH=0`
+//! skips PyTorch, `ADACROP_BENCH_QUICK=1` runs batch 16 on 16x16 only (add
+//! `ADACROP_BENCH_PROFILE=1` for the per-layer profile).
+
+use std::collections::BTreeMap;
+use std::process::Command;
+use std::time::Instant;
+
+use adacrop_model::backend::{default_autodiff_device, default_device};
+use adacrop_model::decoder::{KeypointDecoder, KeypointDecoderConfig, TrainPhase};
+use burn::module::Module;
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::tensor::{Device, Distribution, Tensor};
+
+fn reps() -> usize {
+    std::env::var("ADACROP_BENCH_REPS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .filter(|&r| r > 0)
+        .unwrap_or(3)
+}
+
+/// Block until every queued operation on `t` has run (reading one value forces it).
+fn sync<const D: usize>(t: &Tensor<D>) {
+    let _ = t.clone().sum().into_scalar::<f32>();
+}
+
+/// Best-of-`reps` seconds of `f` after one warm-up call.
+fn time(reps: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    (0..reps)
+        .map(|_| {
+            let start = Instant::now();
+            f();
+            start.elapsed().as_secs_f64()
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
+#[derive(Default, Clone, Copy)]
+struct StepTimes {
+    forward: f64,
+    backward: f64,
+    optim: f64,
+    total: f64,
+}
+
+fn inputs(device: &Device, n: usize, grid: (usize, usize)) -> (Tensor<4>, Tensor<4>) {
+    let x = Tensor::<4>::random(
+        [n, 384, grid.0, grid.1],
+        Distribution::Normal(0.0, 1.0),
+        device,
+    );
+    let y = Tensor::<4>::random(
+        [n, 3, 4 * grid.0, 4 * grid.1],
+        Distribution::Uniform(0.0, 1.0),
+        device,
+    );
+    (x, y)
+}
+
+fn bench_forward(n: usize, grid: (usize, usize), reps: usize) -> f64 {
+    let device = default_device();
+    let decoder = KeypointDecoderConfig::new().init(&device).valid();
+    let (x, _) = inputs(&device, n, grid);
+    time(reps, || sync(&decoder.forward(x.clone())))
+}
+
+fn bench_step(n: usize, grid: (usize, usize), reps: usize) -> StepTimes {
+    let device = default_autodiff_device();
+    let mut decoder: KeypointDecoder = KeypointDecoderConfig::new()
+        .init(&device)
+        .for_phase(TrainPhase::Source);
+    let mut optim = AdamWConfig::new().init();
+    let (x, y) = inputs(&device, n, grid);
+    let mut best = StepTimes {
+        total: f64::INFINITY,
+        ..Default::default()
+    };
+    for rep in 0..=reps {
+        let t0 = Instant::now();
+        let loss = (decoder.forward(x.clone()) - y.clone())
+            .powi_scalar(2)
+            .mean();
+        sync(&loss);
+        let t1 = Instant::now();
+        let grads = GradientsParams::from_grads(loss.backward(), &decoder);
+        let t2 = Instant::now();
+        decoder = optim.step(1e-3, decoder, grads);
+        sync(&decoder.head.weight.val());
+        let t3 = Instant::now();
+        let times = StepTimes {
+            forward: (t1 - t0).as_secs_f64(),
+            backward: (t2 - t1).as_secs_f64(),
+            optim: (t3 - t2).as_secs_f64(),
+            total: (t3 - t0).as_secs_f64(),
+        };
+        if rep > 0 && times.total < best.total {
+            best = times;
+        }
+    }
+    best
+}
+
+/// Forward and forward+backward time of each layer kind in isolation (batch 16, grid 16x16).
+fn profile_layers(reps: usize) {
+    use burn::nn::conv::Conv2dConfig;
+    use burn::nn::{BatchNormConfig, PaddingConfig2d};
+    use burn::tensor::module::interpolate;
+    use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
+    let device = default_autodiff_device();
+    let n = 16;
+    let up = |x: Tensor<4>| {
+        let [_, _, h, w] = x.dims();
+        interpolate(
+            x,
+            InterpolateOptions::new(InterpolateMode::Bilinear)
+                .with_align_corners(false)
+                .with_output_size([2 * h, 2 * w]),
+        )
+    };
+    println!("\nper-layer profile, batch {n}, grid 16x16 (ms/image: forward | forward+backward)");
+    let rand = |shape: [usize; 4]| {
+        Tensor::<4>::random(shape, Distribution::Normal(0.0, 1.0), &device).require_grad()
+    };
+    let report = |name: &str, fwd: f64, both: f64| {
+        println!(
+            "  {name:<34} {:>7.2} | {:>7.2}",
+            1e3 * fwd / n as f64,
+            1e3 * both / n as f64
+        );
+    };
+    {
+        let x = rand([n, 384, 16, 16]);
+        let fwd = time(reps, || sync(&up(x.clone())));
+        let both = time(reps, || {
+            let _ = up(x.clone()).sum().backward();
+        });
+        report("bilinear x2 384ch 16x16", fwd, both);
+    }
+    for (cin, cout, hw) in [(384, 128, 32), (128, 128, 32), (128, 64, 64), (64, 64, 64)] {
+        let conv = Conv2dConfig::new([cin, cout], [3, 3])
+            .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+            .with_bias(false)
+            .init(&device);
+        let x = rand([n, cin, hw, hw]);
+        let fwd = time(reps, || sync(&conv.forward(x.clone())));
+        let both = time(reps, || {
+            let _ = conv.forward(x.clone()).sum().backward();
+        });
+        report(&format!("conv3x3 {cin}->{cout} at {hw}x{hw}"), fwd, both);
+    }
+    for (c, hw) in [(128, 32), (64, 64)] {
+        let bn = BatchNormConfig::new(c).init(&device);
+        let x = rand([n, c, hw, hw]);
+        let fwd = time(reps, || sync(&bn.forward(x.clone())));
+        let both = time(reps, || {
+            let _ = bn.forward(x.clone()).sum().backward();
+        });
+        report(&format!("batch norm (train) {c}ch {hw}x{hw}"), fwd, both);
+        let fwd = time(reps, || sync(&burn::tensor::activation::relu(x.clone())));
+        let both = time(reps, || {
+            let _ = burn::tensor::activation::relu(x.clone()).sum().backward();
+        });
+        report(&format!("relu {c}ch {hw}x{hw}"), fwd, both);
+    }
+}
+
+/// Run the PyTorch twin and parse its `key value` lines (ms/image).
+fn torch_results(quick: bool) -> Option<BTreeMap<String, f64>> {
+    if std::env::var("ADACROP_BENCH_TORCH").is_ok_and(|v| v == "0") {
+        return None;
+    }
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/benches/decoder_torch.py");
+    let mut cmd = Command::new("python3");
+    cmd.arg(script)
+        .arg("--threads")
+        .arg("2")
+        .arg("--reps")
+        .arg(reps().to_string());
+    if quick {
+        cmd.arg("--quick");
+    }
+    let out = match cmd.output() {
+        Ok(out) if out.status.success() => out,
+        Ok(out) => {
+            eprintln!(
+                "PyTorch benchmark failed (is torch installed? `pip install torch`): {}",
+                String::from_utf8_lossy(&out.stderr)
+                    .lines()
+                    .last()
+                    .unwrap_or("")
+            );
+            return None;
+        }
+        Err(e) => {
+            eprintln!("cannot run python3: {e}");
+            return None;
+        }
+    };
+    let text = String::from_utf8_lossy(&out.stdout);
+    let mut map = BTreeMap::new();
+    for line in text.lines() {
+        if let Some(rest) = line.strip_prefix("RESULT ") {
+            let mut parts = rest.split_whitespace();
+            if let (Some(k), Some(v)) = (parts.next(), parts.next().and_then(|v| v.parse().ok())) {
+                map.insert(k.to_string(), v);
+            }
+        } else {
+            println!("  [torch] {line}");
+        }
+    }
+    Some(map)
+}
+
+fn main() {
+    let reps = reps();
+    let quick = std::env::var("ADACROP_BENCH_QUICK").is_ok_and(|v| v == "1");
+    let threads = rayon::current_num_threads();
+    println!(
+        "decoder benchmark: burn 0.22.1 flex, {threads} threads, best of {reps} after 1 warm-up, ms/image"
+    );
+    let grids: &[(usize, usize)] = if quick {
+        &[(16, 16)]
+    } else {
+        &[(16, 16), (16, 22), (8, 11)]
+    };
+    let batches: &[usize] = if quick { &[16] } else { &[16, 64] };
+    let mut ours = BTreeMap::new();
+    println!(
+        "  {:<16} {:>9} {:>9} {:>9} {:>9} {:>9}",
+        "config", "forward", "step", "step.fwd", "step.bwd", "step.opt"
+    );
+    for &grid in grids {
+        for &n in batches {
+            let fwd = bench_forward(n, grid, reps);
+            let step = bench_step(n, grid, reps);
+            let per = |s: f64| 1e3 * s / n as f64;
+            let key = format!("{}x{}_b{n}", grid.0, grid.1);
+            println!(
+                "  {key:<16} {:>9.2} {:>9.2} {:>9.2} {:>9.2} {:>9.2}",
+                per(fwd),
+                per(step.total),
+                per(step.forward),
+                per(step.backward),
+                per(step.optim)
+            );
+            ours.insert(format!("decoder_forward_{key}"), per(fwd));
+            ours.insert(format!("decoder_step_{key}"), per(step.total));
+        }
+    }
+    if !quick || std::env::var("ADACROP_BENCH_PROFILE").is_ok_and(|v| v == "1") {
+        profile_layers(reps);
+    }
+    println!("\nPyTorch (benches/decoder_torch.py), same machine, same run:");
+    let Some(torch) = torch_results(quick) else {
+        println!("  skipped");
+        return;
+    };
+    println!(
+        "\n  {:<34} {:>9} {:>9} {:>12}",
+        "measurement", "burn", "torch", "burn/torch"
+    );
+    for (key, burn_ms) in &ours {
+        if let Some(torch_ms) = torch.get(key) {
+            println!(
+                "  {key:<34} {burn_ms:>9.2} {torch_ms:>9.2} {:>12.2}",
+                burn_ms / torch_ms
+            );
+        }
+    }
+    for (key, torch_ms) in &torch {
+        if key.starts_with("vit") {
+            println!("  {key:<34} {:>9} {torch_ms:>9.2}", "-");
+        }
+    }
+}
