@@ -1,10 +1,59 @@
-//! `adacrop demo` (being written).
+//! `adacrop demo`: the main job end to end — synthesise the early-corn source field and the
+//! three target fields, train the source model, evaluate, adapt to every target (`geometric`,
+//! `entropy`, `oracle`), evaluate again, and write `report.md`, `report.json`, `figure.png` and
+//! the plots into one folder (see `docs/reproduce.md`). The pipeline lives in
+//! `crates/adacrop-cli/src/demo/`.
+
+use std::path::PathBuf;
+
+#[path = "../demo/mod.rs"]
+pub mod pipeline;
+
+use pipeline::plan::{Plan, Preset};
+
+use crate::progress::Bar;
 
 /// Arguments.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// A smaller run for a first look (under 3 minutes on 2 cores).
+    #[arg(long, conflicts_with = "full")]
+    pub quick: bool,
+    /// Paper-scale sets: 1000 source frames, 300 adaptation pairs and 50 labelled val images per
+    /// target, 30 source epochs.
+    #[arg(long)]
+    pub full: bool,
+    /// Output folder. An earlier demo's outputs there are replaced; any other non-empty folder
+    /// is refused.
+    #[arg(long, value_name = "DIR", default_value = "runs/demo")]
+    pub out: PathBuf,
+    /// Seed of every dataset, of training and of adaptation.
+    #[arg(long, value_name = "S", default_value_t = 1)]
+    pub seed: u64,
+}
 
 /// Run the subcommand.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`adacrop demo` is not implemented yet")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let preset = match (args.quick, args.full) {
+        (true, _) => Preset::Quick,
+        (_, true) => Preset::Full,
+        _ => Preset::Default,
+    };
+    let plan = Plan::new(preset, args.seed);
+    eprintln!(
+        "adacrop demo ({} preset, seed {}) into {}",
+        preset.name(),
+        args.seed,
+        args.out.display()
+    );
+    let bar = Bar::new();
+    let report = pipeline::run_demo(&plan, &args.out, &bar)?;
+    println!("{}", pipeline::report::summary_table(&report));
+    println!(
+        "wrote {}, {} and {}",
+        args.out.join("report.md").display(),
+        args.out.join("report.json").display(),
+        args.out.join("figure.png").display()
+    );
+    Ok(())
 }

@@ -1,0 +1,487 @@
+//! The `adacrop demo` pipeline: synthesise the source field and three target fields, train the
+//! source model, evaluate it on each target, adapt to each target with every planned method,
+//! evaluate again, and write the report, the figure and the plots into one self-contained
+//! folder. Each step is a library call (`adacrop_synth::generate`, `train_source`,
+//! `evaluate_split`, `adapt`); this module only sequences them and measures their time.
+
+pub mod figure;
+pub mod plan;
+pub mod report;
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use adacrop_data::{Progress, Split};
+use adacrop_geometry::Rig;
+use adacrop_model::backend::default_device;
+use adacrop_synth::{Domain, GenerateSpec, PoseRanges, RenderOptions, SplitPlan, Synthesizer};
+use adacrop_train::adapt::{AdaptOptions, AdaptReport, AdaptRun, Method, adapt};
+use adacrop_train::evaluate::{Evaluation, evaluate_split};
+use adacrop_train::model::TrainedModel;
+use adacrop_train::runlog::RunFolder;
+use adacrop_train::source::{SourceOptions, train_source};
+use anyhow::Context;
+
+use crate::plot::{Panel, Series, write_panels};
+use plan::{ORCHARD_RIG_JSON, Plan};
+use report::{
+    DEMO_REPORT_FORMAT, DemoReport, IterationDigest, MethodResult, SourceSummary, TargetResult,
+    Timing, improves_every_target, ratio,
+};
+
+/// Marker file of a demo folder: a folder holding it may be cleared by the next demo run.
+pub const MARKER: &str = "demo.json";
+
+/// The entries a demo run writes into its folder (and removes from an earlier demo's folder).
+pub const OUTPUTS: [&str; 6] = [
+    "data",
+    "runs",
+    "figure.png",
+    "report.md",
+    "report.json",
+    MARKER,
+];
+
+/// Layout of a demo folder.
+#[derive(Debug, Clone)]
+pub struct DemoFolder {
+    /// The folder (`runs/demo` by default).
+    pub root: PathBuf,
+}
+
+impl DemoFolder {
+    /// The dataset folder of `domain`.
+    pub fn data(&self, domain: &str) -> PathBuf {
+        self.root.join("data").join(domain)
+    }
+    /// The source training run.
+    pub fn source_run(&self) -> PathBuf {
+        self.root.join("runs").join("source")
+    }
+    /// The adaptation run of `domain` with `method`.
+    pub fn adapt_run(&self, domain: &str, method: &str) -> PathBuf {
+        self.root.join("runs").join(format!("{domain}-{method}"))
+    }
+    /// `report.json`.
+    pub fn report_json(&self) -> PathBuf {
+        self.root.join("report.json")
+    }
+    /// `report.md`.
+    pub fn report_md(&self) -> PathBuf {
+        self.root.join("report.md")
+    }
+    /// `figure.png`.
+    pub fn figure(&self) -> PathBuf {
+        self.root.join("figure.png")
+    }
+}
+
+/// Make `root` ready for a fresh run: create it, or clear the outputs of an earlier demo
+/// (recognised by [`MARKER`]); refuse a non-empty folder that is not a demo folder.
+pub fn prepare_folder(root: &Path) -> anyhow::Result<DemoFolder> {
+    if root.exists() {
+        anyhow::ensure!(root.is_dir(), "--out {}: not a folder", root.display());
+        let mut entries = std::fs::read_dir(root)
+            .with_context(|| format!("--out {}: cannot list the folder", root.display()))?;
+        let empty = entries.next().is_none();
+        if !empty {
+            anyhow::ensure!(
+                root.join(MARKER).is_file(),
+                "--out {}: the folder holds files but no {MARKER} (not a demo folder); choose another --out",
+                root.display()
+            );
+            for name in OUTPUTS {
+                let p = root.join(name);
+                if p.is_dir() {
+                    std::fs::remove_dir_all(&p)
+                        .with_context(|| format!("clearing the earlier demo's {}", p.display()))?;
+                } else if p.exists() {
+                    std::fs::remove_file(&p)
+                        .with_context(|| format!("clearing the earlier demo's {}", p.display()))?;
+                }
+            }
+        }
+    }
+    std::fs::create_dir_all(root)
+        .with_context(|| format!("--out {}: cannot create", root.display()))?;
+    Ok(DemoFolder {
+        root: root.to_path_buf(),
+    })
+}
+
+/// Wall-clock bookkeeping of the phases, printed as they finish.
+struct Clock {
+    start: Instant,
+    timings: Vec<Timing>,
+    step: usize,
+    steps: usize,
+}
+
+impl Clock {
+    fn phase<T>(&mut self, name: &str, f: impl FnOnce() -> anyhow::Result<T>) -> anyhow::Result<T> {
+        self.step += 1;
+        eprintln!("[{}/{}] {name}", self.step, self.steps);
+        let t = Instant::now();
+        let out = f()?;
+        let seconds = t.elapsed().as_secs_f64();
+        eprintln!("      done in {seconds:.1} s");
+        self.timings.push(Timing {
+            phase: name.to_string(),
+            seconds,
+        });
+        Ok(out)
+    }
+}
+
+fn synthesize(
+    domain_name: &str,
+    rig: &Rig,
+    frames: usize,
+    splits: &str,
+    seed: u64,
+    supersample: usize,
+    out: &Path,
+    progress: &dyn Progress,
+) -> anyhow::Result<adacrop_data::Dataset> {
+    let domain = Domain::resolve(domain_name)?;
+    let synth = Synthesizer::new(domain, rig, RenderOptions { supersample })?;
+    let spec = GenerateSpec {
+        frames,
+        seed,
+        splits: SplitPlan::parse(splits)?,
+        poses: PoseRanges::default(),
+    };
+    Ok(adacrop_synth::generate(&synth, &spec, out, progress)
+        .with_context(|| format!("rendering {domain_name} into {}", out.display()))?)
+}
+
+/// Draw an adaptation run's plots: `stage1.png` (loss and batch VP disparity per step) and
+/// `labels.png` (pseudo-labelled images and rejected pairs per iteration).
+pub fn plot_adapt(run: &AdaptRun, report: &AdaptReport) -> anyhow::Result<()> {
+    if let Some(s1) = report.stage1.as_ref().filter(|s| !s.steps.is_empty()) {
+        let series =
+            |label: &str, f: &dyn Fn(&adacrop_train::adapt::report::Stage1Step) -> f64| Series {
+                label: label.into(),
+                points: s1.steps.iter().map(|s| (s.step as f64, f(s))).collect(),
+            };
+        write_panels(
+            &run.stage1_plot(),
+            &[
+                Panel {
+                    series: vec![series("loss", &|s| s.loss)],
+                    log_y: false,
+                },
+                Panel {
+                    series: vec![
+                        series("VP disparity px", &|s| s.disparity_px),
+                        series("tether px", &|s| s.tether_px),
+                    ],
+                    log_y: false,
+                },
+            ],
+        )?;
+    }
+    if !report.iterations.is_empty() {
+        let series =
+            |label: &str, f: &dyn Fn(&adacrop_train::adapt::LabelCounts) -> usize| Series {
+                label: label.into(),
+                points: report
+                    .iterations
+                    .iter()
+                    .map(|i| (i.iteration as f64, f(&i.counts) as f64))
+                    .collect(),
+            };
+        write_panels(
+            &run.labels_plot(),
+            &[Panel {
+                series: vec![
+                    series("images labelled", &|c| c.images),
+                    series("both", &|c| c.both),
+                    series("transferred", &|c| c.transferred),
+                    series("rejected pairs", &|c| c.rejected),
+                ],
+                log_y: false,
+            }],
+        )?;
+    }
+    Ok(())
+}
+
+fn target_rig(plan: &plan::TargetPlan) -> anyhow::Result<Rig> {
+    Ok(match plan.rig {
+        Some(name) if name.ends_with("orchard.json") => Rig::from_json_str(ORCHARD_RIG_JSON, name)?,
+        Some(name) => Rig::from_json_file(Path::new(name))?,
+        None => Rig::default_rig(),
+    })
+}
+
+/// Run the whole demo into `root` with `plan`; `progress` renders each phase. Returns the
+/// report (also written as `report.json` and `report.md`).
+pub fn run_demo(plan: &Plan, root: &Path, progress: &dyn Progress) -> anyhow::Result<DemoReport> {
+    let folder = prepare_folder(root)?;
+    adacrop_data::write_atomic(
+        &root.join(MARKER),
+        serde_json::to_string_pretty(plan)?.as_bytes(),
+    )
+    .with_context(|| format!("writing {}", root.join(MARKER).display()))?;
+    let n_targets = plan.targets.len();
+    let mut clock = Clock {
+        start: Instant::now(),
+        timings: Vec::new(),
+        step: 0,
+        steps: 1 + n_targets + 1 + 1 + n_targets * plan.methods.len() + 1,
+    };
+    let source_rig = Rig::default_rig();
+
+    // 1. Data.
+    let source_dir = folder.data(plan.source_domain);
+    clock.phase(
+        &format!(
+            "synth {} (source, {} frames)",
+            plan.source_domain, plan.source_frames
+        ),
+        || {
+            synthesize(
+                plan.source_domain,
+                &source_rig,
+                plan.source_frames,
+                &format!("val={}", plan.source_val),
+                plan.seed,
+                plan.supersample,
+                &source_dir,
+                progress,
+            )
+        },
+    )?;
+    let mut target_rigs = Vec::new();
+    for (k, t) in plan.targets.iter().enumerate() {
+        let rig = target_rig(t)?;
+        let dataset = clock.phase(
+            &format!(
+                "synth {} (target, {} adapt + {} val)",
+                t.domain, plan.target_adapt, plan.target_val
+            ),
+            || {
+                synthesize(
+                    t.domain,
+                    &rig,
+                    plan.target_adapt + plan.target_val,
+                    &format!("adapt={},val={}", plan.target_adapt, plan.target_val),
+                    plan.seed.wrapping_mul(1000).wrapping_add(k as u64 + 1),
+                    plan.supersample,
+                    &folder.data(t.domain),
+                    progress,
+                )
+            },
+        )?;
+        target_rigs.push(dataset.rig);
+    }
+
+    // 2. Source training.
+    let train_config = plan.train_config();
+    let source_run = folder.source_run();
+    let log = clock.phase(
+        &format!(
+            "train-source on {} ({} epochs)",
+            plan.source_domain, plan.epochs
+        ),
+        || {
+            let options = SourceOptions {
+                data_dir: &source_dir,
+                out: &source_run,
+                resume: false,
+                progress,
+                stop_after_epochs: None,
+            };
+            let mut plot_error = None;
+            let log = train_source(&train_config, &options, &mut |run, log| {
+                if let Err(e) = crate::cmd::train_source::plot_log(&run.plot(), log) {
+                    plot_error = Some(e);
+                }
+            })?;
+            if let Some(e) = plot_error {
+                return Err(e.context("drawing the source loss plot"));
+            }
+            Ok(log)
+        },
+    )?;
+    let source_model = TrainedModel::load(&source_run, &default_device()).with_context(|| {
+        format!(
+            "loading {}",
+            RunFolder::new(&source_run).checkpoint().display()
+        )
+    })?;
+    let best = log
+        .epochs
+        .iter()
+        .find(|e| Some(e.epoch) == log.best_epoch)
+        .and_then(|e| e.val_l1_px);
+    let source = SourceSummary {
+        domain: plan.source_domain.to_string(),
+        train_samples: log.train_samples,
+        val_images: log.val_images,
+        epochs: log.epochs.len(),
+        best_epoch: log.best_epoch,
+        val_l1_px: best,
+        encoder: source_model.meta.encoder_id.slug(),
+    };
+
+    // 3. The source model on every target.
+    let before: Vec<Evaluation> = clock.phase("eval the source model on every target", || {
+        plan.targets
+            .iter()
+            .map(|t| {
+                Ok(evaluate_split(
+                    &source_model,
+                    &folder.data(t.domain),
+                    Split::Val,
+                    None,
+                    progress,
+                )?)
+            })
+            .collect::<anyhow::Result<Vec<_>>>()
+    })?;
+
+    // 4. Adaptation, then eval of each adapted model.
+    let mut targets = Vec::new();
+    let mut geometric_evals: Vec<Option<Evaluation>> = Vec::new();
+    for (k, t) in plan.targets.iter().enumerate() {
+        let data = folder.data(t.domain);
+        let mut methods = Vec::new();
+        let mut geometric_eval = None;
+        for &method_name in &plan.methods {
+            let method = Method::parse(method_name)
+                .with_context(|| format!("unknown adaptation method `{method_name}`"))?;
+            let config = plan.adapt_config(method);
+            let out = folder.adapt_run(t.domain, method_name);
+            let (report, eval, seconds) = clock.phase(
+                &format!("adapt to {} ({method_name}) and eval", t.domain),
+                || {
+                    let t0 = Instant::now();
+                    let options = AdaptOptions {
+                        checkpoint: &source_run,
+                        target: &data,
+                        out: &out,
+                        eval: Some(&data),
+                        resume: false,
+                        diagnose_labels: false,
+                        progress,
+                        stop_after_steps: None,
+                    };
+                    let mut plot_error = None;
+                    let report = adapt(&config, &options, &mut |run, report| {
+                        if let Err(e) = plot_adapt(run, report) {
+                            plot_error = Some(e);
+                        }
+                    })?;
+                    if let Some(e) = plot_error {
+                        return Err(e.context("drawing the adaptation plots"));
+                    }
+                    let seconds = t0.elapsed().as_secs_f64();
+                    let adapted = TrainedModel::load(&out, &default_device())?;
+                    let eval = evaluate_split(&adapted, &data, Split::Val, None, progress)?;
+                    Ok((report, eval, seconds))
+                },
+            )?;
+            let before_l1 = before[k].metrics.keypoints.iter().map(|m| m.mean_l1_px);
+            let before_l1: Vec<f64> = before_l1.collect();
+            let after: Vec<f64> = eval
+                .metrics
+                .keypoints
+                .iter()
+                .map(|m| m.mean_l1_px)
+                .collect();
+            let (before_l1, after) = (to3(&before_l1)?, to3(&after)?);
+            methods.push(MethodResult {
+                method: method_name.to_string(),
+                run: format!("runs/{}-{method_name}", t.domain),
+                after_l1_px: after,
+                ratio: ratio(&after, &before_l1),
+                gate: report.gate.clone(),
+                stage1: report.stage1.as_ref().map(|s| s.status.clone()),
+                stage1_final_disparity_px: report
+                    .stage1
+                    .as_ref()
+                    .and_then(|s| s.steps.last())
+                    .map(|s| s.disparity_px),
+                iterations: report
+                    .iterations
+                    .iter()
+                    .map(|i| IterationDigest {
+                        iteration: i.iteration,
+                        counts: i.counts.clone(),
+                    })
+                    .collect(),
+                stopped: report.stopped.clone(),
+                seconds,
+            });
+            if method == Method::Geometric {
+                geometric_eval = Some(eval);
+            }
+        }
+        let before_l1: Vec<f64> = before[k]
+            .metrics
+            .keypoints
+            .iter()
+            .map(|m| m.mean_l1_px)
+            .collect();
+        targets.push(TargetResult {
+            domain: t.domain.to_string(),
+            row_spacing_m: target_rigs[k].field.row_spacing_m,
+            adapt_pairs: plan.target_adapt,
+            val_images: before[k].metrics.images,
+            before_l1_px: to3(&before_l1)?,
+            methods,
+        });
+        geometric_evals.push(geometric_eval);
+    }
+
+    // 5. Figure.
+    let figure_path = folder.figure();
+    clock.phase("figure.png", || {
+        let datas: Vec<PathBuf> = plan.targets.iter().map(|t| folder.data(t.domain)).collect();
+        let mut panels = Vec::new();
+        for (k, data) in datas.iter().enumerate() {
+            let after = geometric_evals[k].as_ref().unwrap_or(&before[k]);
+            let chosen = figure::spread(before[k].predictions.len(), plan.figure_images);
+            let images = chosen
+                .into_iter()
+                .filter_map(|i| Some((before[k].predictions.get(i)?, after.predictions.get(i)?)))
+                .collect();
+            panels.push(figure::TargetPanel { data, images });
+        }
+        figure::write(&figure_path, &panels).map(|_| ())
+    })?;
+
+    // 6. Report.
+    let geometric_improves_every_target = improves_every_target(&targets, "geometric");
+    let report = DemoReport {
+        format: DEMO_REPORT_FORMAT.to_string(),
+        plan: plan.clone(),
+        threads: rayon::current_num_threads(),
+        source,
+        targets,
+        geometric_improves_every_target,
+        timings: clock.timings.clone(),
+        total_seconds: clock.start.elapsed().as_secs_f64(),
+    };
+    write_report(&folder, &report)?;
+    Ok(report)
+}
+
+/// Write `report.json` and `report.md` atomically.
+pub fn write_report(folder: &DemoFolder, report: &DemoReport) -> anyhow::Result<()> {
+    let json = serde_json::to_string_pretty(report)?;
+    adacrop_data::write_atomic(&folder.report_json(), json.as_bytes())
+        .with_context(|| format!("writing {}", folder.report_json().display()))?;
+    adacrop_data::write_atomic(&folder.report_md(), report::markdown(report).as_bytes())
+        .with_context(|| format!("writing {}", folder.report_md().display()))?;
+    Ok(())
+}
+
+fn to3(v: &[f64]) -> anyhow::Result<[f64; 3]> {
+    match v {
+        [a, b, c] => Ok([*a, *b, *c]),
+        _ => anyhow::bail!("expected 3 keypoint metrics, got {}", v.len()),
+    }
+}

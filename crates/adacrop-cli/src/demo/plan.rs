@@ -1,0 +1,206 @@
+//! The demo's sizes per preset (`--quick`, default, `--full`) and the training and adaptation
+//! configs they resolve to; everything a demo run does is fixed by its [`Plan`].
+
+use adacrop_train::SourceTrainConfig;
+use adacrop_train::adapt::{AdaptConfig, Method};
+use adacrop_train::config::EncoderSection;
+use serde::Serialize;
+
+/// Which size of demo to run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Preset {
+    /// A first look (under 3 minutes on 2 cores).
+    Quick,
+    /// The default (under 15 minutes on 2 cores).
+    Default,
+    /// Paper-scale sets (300 adaptation pairs and 50 labelled val images per target).
+    Full,
+}
+
+impl Preset {
+    /// Stable name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Preset::Quick => "quick",
+            Preset::Default => "default",
+            Preset::Full => "full",
+        }
+    }
+}
+
+/// One target field of the demo.
+#[derive(Debug, Clone, Serialize)]
+pub struct TargetPlan {
+    /// Shipped domain name (also the dataset folder name under `data/`).
+    pub domain: &'static str,
+    /// Rig of the target (`None`: the default rig). The orchard uses `configs/rigs/orchard.json`
+    /// (higher, more tilted camera; its domain file sets the 5 m row spacing).
+    pub rig: Option<&'static str>,
+}
+
+/// Everything that decides what a demo run computes.
+#[derive(Debug, Clone, Serialize)]
+pub struct Plan {
+    /// The preset the sizes come from.
+    pub preset: Preset,
+    /// Seed of every dataset, of training and of adaptation.
+    pub seed: u64,
+    /// The source domain.
+    pub source_domain: &'static str,
+    /// Source frames in total (`source_val` of them are `val`, the rest `train`).
+    pub source_frames: usize,
+    /// Labelled source val frames.
+    pub source_val: usize,
+    /// Target `adapt` frames (stereo pairs; their labels are never used except by `oracle`).
+    pub target_adapt: usize,
+    /// Labelled target `val` frames (Table I is measured on them).
+    pub target_val: usize,
+    /// Renderer supersampling per axis.
+    pub supersample: usize,
+    /// Source training epochs.
+    pub epochs: usize,
+    /// Stage-1 optimiser steps.
+    pub stage1_steps: usize,
+    /// Stage-2 pseudo-labelling iterations.
+    pub stage2_iterations: usize,
+    /// Stage-2 epochs per iteration.
+    pub stage2_epochs: usize,
+    /// Adaptation methods run on every target, in order.
+    pub methods: Vec<&'static str>,
+    /// The targets.
+    pub targets: Vec<TargetPlan>,
+    /// Val images per target in `figure.png`.
+    pub figure_images: usize,
+}
+
+/// The orchard rig as shipped in `configs/rigs/orchard.json` (compiled in, so the demo does not
+/// depend on the working directory).
+pub const ORCHARD_RIG_JSON: &str = include_str!("../../../../configs/rigs/orchard.json");
+
+impl Plan {
+    /// The sizes of `preset`, with `seed`.
+    pub fn new(preset: Preset, seed: u64) -> Self {
+        let targets = vec![
+            TargetPlan {
+                domain: "late-green-corn",
+                rig: None,
+            },
+            TargetPlan {
+                domain: "late-brown-corn",
+                rig: None,
+            },
+            TargetPlan {
+                domain: "orchard",
+                rig: Some("configs/rigs/orchard.json"),
+            },
+        ];
+        let methods = vec!["geometric", "entropy", "oracle"];
+        let base = Plan {
+            preset,
+            seed,
+            source_domain: "early-corn",
+            source_frames: 200,
+            source_val: 40,
+            target_adapt: 100,
+            target_val: 30,
+            supersample: 2,
+            epochs: 12,
+            stage1_steps: 20,
+            stage2_iterations: 5,
+            stage2_epochs: 2,
+            methods,
+            targets,
+            figure_images: 3,
+        };
+        match preset {
+            Preset::Default => base,
+            Preset::Quick => Plan {
+                source_frames: 60,
+                source_val: 12,
+                target_adapt: 32,
+                target_val: 12,
+                supersample: 1,
+                epochs: 5,
+                stage1_steps: 8,
+                stage2_iterations: 3,
+                stage2_epochs: 1,
+                figure_images: 2,
+                ..base
+            },
+            Preset::Full => Plan {
+                source_frames: 1000,
+                source_val: 100,
+                target_adapt: 300,
+                target_val: 50,
+                epochs: 30,
+                stage1_steps: 30,
+                stage2_iterations: 5,
+                stage2_epochs: 3,
+                ..base
+            },
+        }
+    }
+
+    /// The source training config: `configs/train-source.json`'s defaults (built-in encoder at
+    /// 112x154) with the plan's epochs and seed.
+    pub fn train_config(&self) -> SourceTrainConfig {
+        SourceTrainConfig {
+            encoder: EncoderSection::default(),
+            epochs: self.epochs,
+            seed: self.seed,
+            ..SourceTrainConfig::default()
+        }
+    }
+
+    /// The adaptation config of `method`: `configs/adapt.json`'s defaults with the plan's step
+    /// counts and seed.
+    pub fn adapt_config(&self, method: Method) -> AdaptConfig {
+        let mut c = AdaptConfig {
+            method,
+            seed: self.seed,
+            ..AdaptConfig::default()
+        };
+        c.stage1.steps = self.stage1_steps;
+        c.stage2.iterations = self.stage2_iterations;
+        c.stage2.epochs_per_iteration = self.stage2_epochs;
+        c
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_grow_and_configs_validate() {
+        let q = Plan::new(Preset::Quick, 1);
+        let d = Plan::new(Preset::Default, 1);
+        let f = Plan::new(Preset::Full, 1);
+        assert!(q.source_frames < d.source_frames && d.source_frames < f.source_frames);
+        assert!(q.target_adapt < d.target_adapt && d.target_adapt < f.target_adapt);
+        assert_eq!(f.target_adapt, 300, "paper-scale adaptation set");
+        assert_eq!(f.target_val, 50, "paper-scale labelled val set");
+        for p in [&q, &d, &f] {
+            assert!(p.source_val < p.source_frames);
+            p.train_config()
+                .validate()
+                .map_err(|e| e.to_string())
+                .unwrap_or_else(|e| panic!("{e}"));
+            for m in &p.methods {
+                let method = Method::parse(m).unwrap_or_else(|| panic!("method {m}"));
+                let c = p.adapt_config(method);
+                assert_eq!(c.method, method);
+                assert_eq!(c.stage2.iterations, p.stage2_iterations);
+                c.validate().unwrap_or_else(|e| panic!("{e}"));
+            }
+        }
+    }
+
+    #[test]
+    fn orchard_rig_is_the_shipped_file() {
+        let rig = adacrop_geometry::Rig::from_json_str(ORCHARD_RIG_JSON, "orchard")
+            .unwrap_or_else(|e| panic!("{e}"));
+        assert!(rig.field.row_spacing_m > 1.0);
+    }
+}
