@@ -1,1 +1,877 @@
-//! Two-stage self-supervised adaptation (AdaCropFollow) and its baselines (being written).
+//! Two-stage self-supervised adaptation (AdaCropFollow, `adacrop adapt`) and its baselines.
+//!
+//! On the target's `adapt` split (stereo pairs, IMU roll, the target's own rig; never its
+//! labels, except with `--method oracle`):
+//! 1. **Gate + stage 1** ([`stage1`]): the source model predicts every pair; if the left/right VP
+//!    disparity exceeds `gate.vp_disparity_px` on more than `gate.min_fraction` of the pairs,
+//!    the decoder is trained on the stereo VP loss `|VP_left - VP_right|` (soft-argmax, batch
+//!    of 64 pairs, AdamW with weight decay 0.01) plus a tether to the source VPs; otherwise
+//!    stage 1 is skipped and the report says so with the fraction.
+//! 2. **Stage 2** ([`stage2`]): for `stage2.iterations` iterations, predict all pairs, select
+//!    pseudo-labels with the geometric prior (`PseudoLabeler::select`: attitude from the VP
+//!    and roll, canonical intercepts, bounds, base width, stereo disparity, transfer to the
+//!    mate), and fine-tune head + block 2 + block-1 batch norms on them with flip augmentation.
+//!
+//! Baselines ([`Method`]): `entropy` (stage 2 selects by heatmap confidence alone), `none`,
+//! `oracle` (true labels). Run folder:
+//!
+//! ```text
+//! runs/NAME/
+//!   config.json        the resolved AdaptConfig (method included)
+//!   checkpoint/        the adapted decoder (adacrop-model's checkpoint format), last good step
+//!   report.json        AdaptReport, rewritten after every completed step
+//!   table.md           before/after mean L1 per keypoint (with --eval)
+//!   stage1.png, labels.png   plots (drawn by the CLI)
+//!   state/progress.json, state/model/   resume point: the last completed step
+//! ```
+
+pub mod config;
+pub mod report;
+pub mod stage1;
+pub mod stage2;
+
+#[cfg(test)]
+mod tests;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use adacrop_data::{Dataset, Progress, Side, Split, flip_triple_horizontal};
+use adacrop_geometry::{KeypointTriple, PseudoLabeler};
+use adacrop_model::backend::{default_autodiff_device, default_device};
+use adacrop_model::codec::{DecodedKeypoints, HeatmapCodec};
+use adacrop_model::decoder::{KeypointDecoder, TrainableParts};
+use adacrop_model::encoder::build_encoder;
+use burn::module::Module;
+use burn::tensor::Device;
+use serde::{Deserialize, Serialize};
+
+pub use config::{AdaptConfig, Method};
+pub use report::{AdaptReport, EvalPoint, GateDecision, IterationReport, LabelCounts};
+pub use stage2::{Sample, Selection, TargetPair};
+
+use crate::config::{ImageSelection, ScheduleConfig, ScheduleKind};
+use crate::error::TrainError;
+use crate::features::{FeatureTable, ImageRef, load_images, split_images};
+use crate::loss::weighted_heatmap_mse;
+use crate::model::TrainedModel;
+use crate::runlog::{read_json, write_json};
+use crate::source::{INFERENCE_BATCH, epoch_order, validate};
+use crate::trainer::Trainer;
+use report::{REPORT_FORMAT, Stage1Report, Stage1Step, table_markdown};
+
+/// Format tag of `state/progress.json`.
+pub const PROGRESS_FORMAT: &str = "adacrop-adapt-state/1";
+
+/// Paths of an adaptation run folder.
+#[derive(Debug, Clone)]
+pub struct AdaptRun {
+    /// The folder.
+    pub root: PathBuf,
+}
+
+impl AdaptRun {
+    /// The run folder at `root` (nothing is created).
+    pub fn new(root: impl Into<PathBuf>) -> Self {
+        Self { root: root.into() }
+    }
+    /// `config.json`.
+    pub fn config(&self) -> PathBuf {
+        self.root.join("config.json")
+    }
+    /// `checkpoint/`.
+    pub fn checkpoint(&self) -> PathBuf {
+        self.root.join("checkpoint")
+    }
+    /// `report.json`.
+    pub fn report(&self) -> PathBuf {
+        self.root.join("report.json")
+    }
+    /// `table.md`.
+    pub fn table(&self) -> PathBuf {
+        self.root.join("table.md")
+    }
+    /// `stage1.png`.
+    pub fn stage1_plot(&self) -> PathBuf {
+        self.root.join("stage1.png")
+    }
+    /// `labels.png`.
+    pub fn labels_plot(&self) -> PathBuf {
+        self.root.join("labels.png")
+    }
+    /// `state/progress.json`.
+    pub fn progress(&self) -> PathBuf {
+        self.root.join("state").join("progress.json")
+    }
+    /// `state/model/` (checkpoint of the last completed step).
+    pub fn state_model(&self) -> PathBuf {
+        self.root.join("state").join("model")
+    }
+}
+
+/// `state/progress.json`: the last completed step.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProgressState {
+    /// Always [`PROGRESS_FORMAT`].
+    pub format: String,
+    /// Stage 1 is done (run or skipped).
+    pub stage1_done: bool,
+    /// Completed stage-2 iterations.
+    pub iterations_done: usize,
+    /// Stage 2 ended early (no pseudo-label): nothing is left to do.
+    pub finished: bool,
+}
+
+/// How to run.
+pub struct AdaptOptions<'a> {
+    /// The source checkpoint (folder, or a run folder holding `checkpoint/`); only read.
+    pub checkpoint: &'a Path,
+    /// The target dataset folder (its `adapt` split is used).
+    pub target: &'a Path,
+    /// The run folder to create (or continue with `resume`).
+    pub out: &'a Path,
+    /// A labelled dataset whose `val` split is evaluated after every step.
+    pub eval: Option<&'a Path>,
+    /// Continue the run in `out` from its last completed step.
+    pub resume: bool,
+    /// Diagnostics: read the adapt split's labels to log each iteration's pseudo-label error
+    /// (never used for selection or training). Off by default.
+    pub diagnose_labels: bool,
+    /// Progress.
+    pub progress: &'a dyn Progress,
+    /// Simulated kill: stop after this many completed steps (stage 1 is step 1, iteration k is
+    /// step 1 + k), leaving a resumable run.
+    pub stop_after_steps: Option<usize>,
+}
+
+/// The adapt split of a target, encoded.
+pub struct PreparedTarget {
+    /// The dataset (its rig defines the prior).
+    pub dataset: Dataset,
+    /// The pairs.
+    pub pairs: Vec<TargetPair>,
+    /// Features of every image (rows as in `pairs`), plain and flipped.
+    pub table: FeatureTable,
+    /// True labels per row: only filled for `oracle` or label diagnostics, else all `None`.
+    pub truth: Vec<Option<KeypointTriple>>,
+    /// Whether the target is stereo (stereo rig and right images).
+    pub stereo: bool,
+}
+
+/// A labelled evaluation split, encoded.
+pub struct PreparedEval {
+    /// The labelled left images of `val`.
+    pub refs: Vec<ImageRef>,
+    /// Their features.
+    pub table: FeatureTable,
+}
+
+fn model_err(e: impl std::fmt::Display) -> TrainError {
+    TrainError::Model(e.to_string())
+}
+
+/// Load the target's `adapt` split and encode it with the source checkpoint's encoder. The
+/// target's camera must be the checkpoint's. Labels are read only when `read_labels`.
+pub fn prepare_target(
+    model: &TrainedModel,
+    dir: &Path,
+    read_labels: bool,
+    progress: &dyn Progress,
+) -> Result<PreparedTarget, TrainError> {
+    let dataset = Dataset::load(dir)?;
+    model.check_camera(
+        &dataset.rig.camera.intrinsics(),
+        &format!("target {}", dir.display()),
+    )?;
+    let mut refs = Vec::new();
+    let mut pairs = Vec::new();
+    let mut truth = Vec::new();
+    let stereo_rig = dataset.rig.camera.is_stereo();
+    for (index, frame) in dataset.split_frames(Split::Adapt) {
+        let left = refs.len();
+        refs.push(ImageRef {
+            frame: index,
+            side: Side::Left,
+            path: frame.left.clone(),
+            keypoints: None,
+        });
+        truth.push(
+            read_labels
+                .then(|| frame.keypoints.map(|k| k.left))
+                .flatten(),
+        );
+        let right = match (&frame.right, stereo_rig) {
+            (Some(path), true) => {
+                refs.push(ImageRef {
+                    frame: index,
+                    side: Side::Right,
+                    path: path.clone(),
+                    keypoints: None,
+                });
+                truth.push(
+                    read_labels
+                        .then(|| frame.keypoints.and_then(|k| k.right))
+                        .flatten(),
+                );
+                Some(left + 1)
+            }
+            _ => None,
+        };
+        pairs.push(TargetPair {
+            frame: index,
+            left,
+            right,
+            roll: frame.imu_roll_deg.unwrap_or(0.0).to_radians(),
+        });
+    }
+    if pairs.is_empty() {
+        return Err(TrainError::EmptySplit(format!(
+            "{}: the `adapt` split has no frame",
+            dir.display()
+        )));
+    }
+    let stereo = pairs.iter().any(|p| p.right.is_some());
+    let infer = default_device();
+    let encoder = build_encoder(&model.meta.encoder_spec, &infer).map_err(model_err)?;
+    model.check_encoder(&encoder.id())?;
+    let images = load_images(&dataset, dir, &refs, progress)?;
+    let image_refs: Vec<&image::RgbImage> = images.iter().collect();
+    let table = FeatureTable::encode(
+        encoder.as_ref(),
+        &image_refs,
+        true,
+        INFERENCE_BATCH,
+        &infer,
+        progress,
+    )?;
+    Ok(PreparedTarget {
+        dataset,
+        pairs,
+        table,
+        truth,
+        stereo,
+    })
+}
+
+/// Load and encode the labelled left images of `dir`'s `val` split.
+pub fn prepare_eval(
+    model: &TrainedModel,
+    dir: &Path,
+    progress: &dyn Progress,
+) -> Result<PreparedEval, TrainError> {
+    let dataset = Dataset::load(dir)?;
+    model.check_camera(
+        &dataset.rig.camera.intrinsics(),
+        &format!("--eval {}", dir.display()),
+    )?;
+    let refs = split_images(&dataset, Split::Val, ImageSelection::Left, true);
+    if refs.is_empty() {
+        return Err(TrainError::EmptySplit(format!(
+            "--eval {}: the `val` split has no labelled image",
+            dir.display()
+        )));
+    }
+    let infer = default_device();
+    let encoder = build_encoder(&model.meta.encoder_spec, &infer).map_err(model_err)?;
+    model.check_encoder(&encoder.id())?;
+    let images = load_images(&dataset, dir, &refs, progress)?;
+    let image_refs: Vec<&image::RgbImage> = images.iter().collect();
+    let table = FeatureTable::encode(
+        encoder.as_ref(),
+        &image_refs,
+        false,
+        INFERENCE_BATCH,
+        &infer,
+        progress,
+    )?;
+    Ok(PreparedEval { refs, table })
+}
+
+/// Decoded predictions of every row `0..rows` of `table`.
+pub fn predict_rows(
+    decoder: &KeypointDecoder,
+    codec: &HeatmapCodec,
+    table: &FeatureTable,
+    rows: usize,
+    device: &Device,
+) -> Result<Vec<DecodedKeypoints>, TrainError> {
+    let model = decoder.valid();
+    let items: Vec<(usize, bool)> = (0..rows).map(|i| (i, false)).collect();
+    let mut out = Vec::with_capacity(rows);
+    for chunk in items.chunks(INFERENCE_BATCH) {
+        out.extend(
+            codec
+                .decode_batch(model.forward(table.batch(chunk, device)?))
+                .map_err(model_err)?,
+        );
+    }
+    Ok(out)
+}
+
+/// Soft-argmax VPs of every row `0..rows` (inference mode).
+fn soft_vps(
+    decoder: &KeypointDecoder,
+    codec: &HeatmapCodec,
+    table: &FeatureTable,
+    rows: usize,
+    device: &Device,
+) -> Result<Vec<[f32; 2]>, TrainError> {
+    let model = decoder.valid();
+    let items: Vec<(usize, bool)> = (0..rows).map(|i| (i, false)).collect();
+    let mut out = Vec::with_capacity(rows);
+    for chunk in items.chunks(INFERENCE_BATCH) {
+        let v = stage1::soft_vp(&model, codec, table.batch(chunk, device)?)
+            .into_data()
+            .try_into_vec_as::<f32>()
+            .map_err(|e| model_err(format!("{e:?}")))?;
+        out.extend(v.chunks(2).map(|c| [c[0], c[1]]));
+    }
+    Ok(out)
+}
+
+fn stereo_predictions(
+    pairs: &[TargetPair],
+    predicted: &[DecodedKeypoints],
+) -> Vec<(KeypointTriple, KeypointTriple)> {
+    pairs
+        .iter()
+        .filter_map(|p| {
+            p.right
+                .map(|r| (predicted[p.left].keypoints, predicted[r].keypoints))
+        })
+        .collect()
+}
+
+fn std_u(points: impl Iterator<Item = f64>) -> f64 {
+    let v: Vec<f64> = points.filter(|x| x.is_finite()).collect();
+    if v.len() < 2 {
+        return 0.0;
+    }
+    let mean = v.iter().sum::<f64>() / v.len() as f64;
+    (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / v.len() as f64).sqrt()
+}
+
+/// The whole command: load the source checkpoint, prepare target (and eval), adapt, write the run
+/// folder. Returns the report.
+pub fn adapt(
+    config: &AdaptConfig,
+    opts: &AdaptOptions<'_>,
+    on_step: &mut dyn FnMut(&AdaptRun, &AdaptReport),
+) -> Result<AdaptReport, TrainError> {
+    config.validate()?;
+    let t0 = Instant::now();
+    let device = default_autodiff_device();
+    let source = TrainedModel::load(opts.checkpoint, &device)?;
+    let read_labels = config.method == Method::Oracle || opts.diagnose_labels;
+    let target = prepare_target(&source, opts.target, read_labels, opts.progress)?;
+    let encoding = t0.elapsed().as_secs_f64();
+    let t_eval = Instant::now();
+    let eval = opts
+        .eval
+        .map(|dir| prepare_eval(&source, dir, opts.progress))
+        .transpose()?;
+    let eval_seconds = t_eval.elapsed().as_secs_f64();
+    let mut report = adapt_prepared(&source, &target, eval.as_ref(), config, opts, on_step)?;
+    report.timings.insert("encoding".into(), encoding);
+    *report.timings.entry("eval".into()).or_default() += eval_seconds;
+    report
+        .timings
+        .insert("total".into(), t0.elapsed().as_secs_f64());
+    write_json(&AdaptRun::new(opts.out).report(), &report)?;
+    Ok(report)
+}
+
+struct Ctx<'a> {
+    run: AdaptRun,
+    source: &'a TrainedModel,
+    target: &'a PreparedTarget,
+    eval: Option<&'a PreparedEval>,
+    config: &'a AdaptConfig,
+    opts: &'a AdaptOptions<'a>,
+    infer: Device,
+    device: Device,
+}
+
+impl Ctx<'_> {
+    fn rows(&self) -> usize {
+        self.target.truth.len()
+    }
+
+    fn evaluate(
+        &self,
+        decoder: &KeypointDecoder,
+        after: &str,
+    ) -> Result<Option<EvalPoint>, TrainError> {
+        let Some(e) = self.eval else {
+            return Ok(None);
+        };
+        let acc = validate(decoder, &self.source.codec, &e.table, &e.refs, &self.infer)?;
+        Ok(Some(EvalPoint {
+            after: after.to_string(),
+            mean_l1_px: acc.mean_l1(),
+        }))
+    }
+
+    fn trained(&self, decoder: &KeypointDecoder, step: &str) -> TrainedModel {
+        let mut meta = self.source.meta.clone();
+        meta.provenance = serde_json::json!({
+            "trained_by": "adapt",
+            "method": self.config.method.name(),
+            "source_checkpoint": self.opts.checkpoint.display().to_string(),
+            "source_provenance": self.source.meta.provenance,
+            "target": self.opts.target.display().to_string(),
+            "step": step,
+            "seed": self.config.seed,
+        });
+        TrainedModel {
+            decoder: decoder.valid(),
+            codec: self.source.codec.clone(),
+            meta,
+        }
+    }
+
+    /// Commit a completed step: checkpoint, resume state, report.
+    fn commit(
+        &self,
+        decoder: &KeypointDecoder,
+        step: &str,
+        state: ProgressState,
+        report: &AdaptReport,
+    ) -> Result<(), TrainError> {
+        let model = self.trained(decoder, step);
+        model.save(&self.run.checkpoint())?;
+        model.save(&self.run.state_model())?;
+        write_json(&self.run.report(), report)?;
+        if let Some(parent) = self.run.progress().parent() {
+            std::fs::create_dir_all(parent).map_err(|e| TrainError::io(parent, e))?;
+        }
+        write_json(&self.run.progress(), &state)?;
+        if !report.eval.is_empty() {
+            adacrop_data::write_atomic(&self.run.table(), table_markdown(report).as_bytes())
+                .map_err(|e| TrainError::io(self.run.table(), e))?;
+        }
+        Ok(())
+    }
+}
+
+/// Adapt with an already prepared target (the benchmark's entry point: features cached). Writes
+/// the run folder `opts.out`; `on_step` runs after every completed step.
+pub fn adapt_prepared(
+    source: &TrainedModel,
+    target: &PreparedTarget,
+    eval: Option<&PreparedEval>,
+    config: &AdaptConfig,
+    opts: &AdaptOptions<'_>,
+    on_step: &mut dyn FnMut(&AdaptRun, &AdaptReport),
+) -> Result<AdaptReport, TrainError> {
+    config.validate()?;
+    let run = AdaptRun::new(opts.out);
+    let ctx = Ctx {
+        run: run.clone(),
+        source,
+        target,
+        eval,
+        config,
+        opts,
+        infer: default_device(),
+        device: default_autodiff_device(),
+    };
+    let mut state = ProgressState {
+        format: PROGRESS_FORMAT.to_string(),
+        stage1_done: false,
+        iterations_done: 0,
+        finished: false,
+    };
+    let mut decoder = source.decoder.clone();
+    let mut report;
+    if opts.resume {
+        if !run.progress().is_file() {
+            return Err(TrainError::RunFolder(format!(
+                "{}: nothing to resume (no state/progress.json; start the run without --resume)",
+                run.root.display()
+            )));
+        }
+        let stored: AdaptConfig = read_json(&run.config())?;
+        if stored != *config {
+            return Err(TrainError::RunFolder(format!(
+                "{}: the given config or method differs from the run's config.json; --resume continues with the run's own config",
+                run.root.display()
+            )));
+        }
+        state = read_json(&run.progress())?;
+        report = read_json(&run.report())?;
+        decoder = TrainedModel::load(&run.state_model(), &ctx.device)?.decoder;
+    } else {
+        if run.report().exists() || run.progress().exists() {
+            return Err(TrainError::RunFolder(format!(
+                "{}: already holds a run; use --resume to continue it or choose another --out",
+                run.root.display()
+            )));
+        }
+        std::fs::create_dir_all(&run.root).map_err(|e| TrainError::io(&run.root, e))?;
+        write_json(&run.config(), config)?;
+        report = AdaptReport {
+            format: REPORT_FORMAT.to_string(),
+            method: config.method.name().to_string(),
+            source_checkpoint: opts.checkpoint.display().to_string(),
+            target: opts.target.display().to_string(),
+            pairs: target.pairs.len(),
+            stereo: target.stereo,
+            notes: Vec::new(),
+            gate: None,
+            stage1: None,
+            iterations: Vec::new(),
+            stopped: None,
+            eval: Vec::new(),
+            timings: BTreeMap::new(),
+        };
+        if !target.stereo {
+            report.notes.push(
+                "monocular target (no right images or no stereo baseline): stage 1 and the stereo \
+                 disparity constraint are skipped"
+                    .to_string(),
+            );
+        }
+        // Until a step completes, the run's checkpoint is the source model itself.
+        ctx.trained(&decoder, "source").save(&run.checkpoint())?;
+        let t = Instant::now();
+        if let Some(p) = ctx.evaluate(&decoder, "before")? {
+            report.eval.push(p);
+        }
+        *report.timings.entry("eval".into()).or_default() += t.elapsed().as_secs_f64();
+    }
+    let mut steps_this_call = 0usize;
+    let stop_now = |n: usize| opts.stop_after_steps.is_some_and(|s| n >= s);
+
+    // ---- Stage 1.
+    if !state.stage1_done {
+        let t = Instant::now();
+        let s1 = run_stage1(&ctx, &mut decoder, &mut report)?;
+        let mut s1 = s1;
+        s1.seconds = t.elapsed().as_secs_f64();
+        let ran = s1.status == "ran";
+        report.stage1 = Some(s1);
+        report
+            .timings
+            .insert("stage1".into(), t.elapsed().as_secs_f64());
+        if ran {
+            let te = Instant::now();
+            if let Some(p) = ctx.evaluate(&decoder, "stage 1")? {
+                report.eval.push(p);
+            }
+            *report.timings.entry("eval".into()).or_default() += te.elapsed().as_secs_f64();
+        }
+        state.stage1_done = true;
+        if config.method == Method::None || config.stage2.iterations == 0 {
+            state.finished = true;
+        }
+        ctx.commit(&decoder, "stage1", state.clone(), &report)?;
+        on_step(&run, &report);
+        steps_this_call += 1;
+        if stop_now(steps_this_call) {
+            return Ok(report);
+        }
+    }
+
+    // ---- Stage 2.
+    let labeler = PseudoLabeler::new(&target.dataset.rig, config.stage2.tolerances)
+        .map_err(|e| model_err(format!("target rig {}: {e}", opts.target.display())))?;
+    while !state.finished && state.iterations_done < config.stage2.iterations {
+        let k = state.iterations_done + 1;
+        let t = Instant::now();
+        let predicted = predict_rows(
+            &decoder,
+            &source.codec,
+            &target.table,
+            ctx.rows(),
+            &ctx.infer,
+        )?;
+        let selection = match config.method {
+            Method::Geometric => stage2::select_geometric(&labeler, &target.pairs, &predicted),
+            Method::Entropy => {
+                stage2::select_confident(&target.pairs, &predicted, config.entropy.min_confidence)
+            }
+            Method::Oracle => stage2::select_oracle(&target.pairs, &target.truth),
+            Method::None => Selection::default(),
+        };
+        if selection.samples.is_empty() {
+            let msg = format!(
+                "stage 2 iteration {k}: no pseudo-label accepted ({} pairs; rejections {:?}); stopping with the weights of the last completed step",
+                selection.counts.pairs, selection.counts.rejections
+            );
+            report.stopped = Some(msg.clone());
+            report.notes.push(msg);
+            state.finished = true;
+            ctx.commit(
+                &decoder,
+                &format!("iteration {}", k - 1),
+                state.clone(),
+                &report,
+            )?;
+            on_step(&run, &report);
+            break;
+        }
+        let label_l1 = if opts.diagnose_labels {
+            stage2::label_errors(&selection.samples, &target.truth)
+        } else {
+            None
+        };
+        let loss = match run_stage2_iteration(&ctx, &mut decoder, &selection.samples, k) {
+            Ok(l) => l,
+            Err(TrainError::NonFiniteLoss { step, value }) => {
+                let msg = format!(
+                    "stage 2 iteration {k}: the loss is not finite ({value}) at step {step}; aborted, {} holds the last good weights",
+                    run.checkpoint().display()
+                );
+                report.stopped = Some(msg.clone());
+                report.notes.push(msg.clone());
+                write_json(&run.report(), &report)?;
+                return Err(TrainError::RunFolder(msg));
+            }
+            Err(e) => return Err(e),
+        };
+        report.iterations.push(IterationReport {
+            iteration: k,
+            counts: selection.counts,
+            loss,
+            label_l1_px: label_l1,
+            seconds: t.elapsed().as_secs_f64(),
+        });
+        *report.timings.entry("stage2".into()).or_default() += t.elapsed().as_secs_f64();
+        let te = Instant::now();
+        if let Some(p) = ctx.evaluate(&decoder, &format!("iteration {k}"))? {
+            report.eval.push(p);
+        }
+        *report.timings.entry("eval".into()).or_default() += te.elapsed().as_secs_f64();
+        state.iterations_done = k;
+        ctx.commit(&decoder, &format!("iteration {k}"), state.clone(), &report)?;
+        on_step(&run, &report);
+        steps_this_call += 1;
+        if stop_now(steps_this_call) {
+            return Ok(report);
+        }
+    }
+    Ok(report)
+}
+
+/// The gate and stage 1; `decoder` is updated when stage 1 runs.
+fn run_stage1(
+    ctx: &Ctx<'_>,
+    decoder: &mut KeypointDecoder,
+    report: &mut AdaptReport,
+) -> Result<Stage1Report, TrainError> {
+    let config = ctx.config;
+    let codec = &ctx.source.codec;
+    let target = ctx.target;
+    let skipped = |status: String| Stage1Report {
+        status,
+        steps: Vec::new(),
+        after: None,
+        vp_spread_px: [0.0; 2],
+        vp_shift_px: 0.0,
+        seconds: 0.0,
+    };
+    if !target.stereo {
+        return Ok(skipped("skipped: monocular target".into()));
+    }
+    let predicted = predict_rows(decoder, codec, &target.table, ctx.rows(), &ctx.infer)?;
+    let gate = stage1::gate(
+        &stereo_predictions(&target.pairs, &predicted),
+        config.gate.vp_disparity_px,
+        config.gate.min_fraction,
+    );
+    report.gate = Some(gate.clone());
+    match config.method {
+        Method::None => return Ok(skipped("skipped: method none".into())),
+        Method::Oracle => {
+            return Ok(skipped(
+                "skipped: method oracle (stage 2 fine-tunes on the true labels)".into(),
+            ));
+        }
+        _ => {}
+    }
+    if !gate.adapt {
+        let msg = format!(
+            "stage 1 skipped: {:.1} % of the pairs ({} of {}) have a VP disparity over {} px, not more than {:.0} %",
+            100.0 * gate.fraction,
+            gate.over_threshold,
+            gate.pairs,
+            gate.threshold_px,
+            100.0 * gate.min_fraction
+        );
+        report.notes.push(msg.clone());
+        return Ok(skipped(msg));
+    }
+    if config.stage1.steps == 0 {
+        return Ok(skipped("skipped: stage1.steps is 0".into()));
+    }
+    let spread_before = std_u(
+        target
+            .pairs
+            .iter()
+            .map(|p| predicted[p.left].keypoints.vanishing_point[0]),
+    );
+    let source_vp = soft_vps(decoder, codec, &target.table, ctx.rows(), &ctx.infer)?;
+    let stereo: Vec<&TargetPair> = target.pairs.iter().filter(|p| p.right.is_some()).collect();
+    let n = stereo.len();
+    let batch = config.stage1.batch_pairs.min(n).max(1);
+    let per_epoch = n.div_ceil(batch);
+    let s1 = &config.stage1;
+    let mut trainer = Trainer::new(
+        decoder
+            .clone()
+            .with_trainable(TrainableParts::from(s1.parts)),
+        &s1.optimizer,
+        s1.schedule,
+        s1.steps,
+    );
+    let mut steps = Vec::with_capacity(s1.steps);
+    ctx.opts
+        .progress
+        .start(s1.steps as u64, "stage 1 (stereo VP)");
+    for step in 0..s1.steps {
+        let order = epoch_order(n, config.seed, step / per_epoch, false);
+        let chunk: Vec<usize> = order
+            .chunks(batch)
+            .nth(step % per_epoch)
+            .map(|c| c.iter().map(|x| x.0).collect())
+            .unwrap_or_default();
+        let left_rows: Vec<usize> = chunk.iter().map(|&i| stereo[i].left).collect();
+        let right_rows: Vec<usize> = chunk.iter().filter_map(|&i| stereo[i].right).collect();
+        let li: Vec<(usize, bool)> = left_rows.iter().map(|&r| (r, false)).collect();
+        let ri: Vec<(usize, bool)> = right_rows.iter().map(|&r| (r, false)).collect();
+        let fl = target.table.batch(&li, &ctx.device)?;
+        let fr = target.table.batch(&ri, &ctx.device)?;
+        let sl = stage1::points_tensor(&source_vp, &left_rows, &ctx.device);
+        let sr = stage1::points_tensor(&source_vp, &right_rows, &ctx.device);
+        let mut terms = None;
+        let loss = trainer
+            .step(|m| {
+                let l = stage1::stage1_loss(m, codec, fl, fr, sl, sr, s1.tether_weight);
+                terms = Some((l.disparity.detach(), l.tether.detach(), l.pair_disparity));
+                l.total
+            })
+            .map_err(|e| match e {
+                TrainError::NonFiniteLoss { step, value } => TrainError::RunFolder(format!(
+                    "stage 1: the loss is not finite ({value}) at step {step}; aborted; the run's checkpoint/ keeps the last good (source) weights"
+                )),
+                other => other,
+            })?;
+        let (disparity, tether, per_pair) = terms.ok_or(TrainError::NothingToTrain)?;
+        let per_pair: Vec<f32> = per_pair
+            .into_data()
+            .try_into_vec_as::<f32>()
+            .map_err(|e| model_err(format!("{e:?}")))?;
+        let over = per_pair
+            .iter()
+            .filter(|d| !(f64::from(**d) <= config.gate.vp_disparity_px))
+            .count();
+        steps.push(Stage1Step {
+            step: step + 1,
+            loss,
+            disparity_px: f64::from(disparity.into_scalar::<f32>()),
+            tether_px: f64::from(tether.into_scalar::<f32>()),
+            fraction_over_threshold: over as f64 / per_pair.len().max(1) as f64,
+        });
+        ctx.opts.progress.inc(1);
+        ctx.opts.progress.status(&format!("loss {loss:.3}"));
+    }
+    ctx.opts.progress.finish();
+    *decoder = trainer.into_model();
+    let after_pred = predict_rows(decoder, codec, &target.table, ctx.rows(), &ctx.infer)?;
+    let after = stage1::gate(
+        &stereo_predictions(&target.pairs, &after_pred),
+        config.gate.vp_disparity_px,
+        config.gate.min_fraction,
+    );
+    let spread_after = std_u(
+        target
+            .pairs
+            .iter()
+            .map(|p| after_pred[p.left].keypoints.vanishing_point[0]),
+    );
+    let shift: Vec<f64> = target
+        .pairs
+        .iter()
+        .map(|p| {
+            stage1::distance(
+                predicted[p.left].keypoints.vanishing_point,
+                after_pred[p.left].keypoints.vanishing_point,
+            )
+        })
+        .filter(|d| d.is_finite())
+        .collect();
+    Ok(Stage1Report {
+        status: "ran".into(),
+        steps,
+        after: Some(after),
+        vp_spread_px: [spread_before, spread_after],
+        vp_shift_px: shift.iter().sum::<f64>() / shift.len().max(1) as f64,
+        seconds: 0.0,
+    })
+}
+
+/// One stage-2 fine-tuning pass over `samples`; returns the mean loss per epoch.
+fn run_stage2_iteration(
+    ctx: &Ctx<'_>,
+    decoder: &mut KeypointDecoder,
+    samples: &[Sample],
+    iteration: usize,
+) -> Result<Vec<f64>, TrainError> {
+    let s2 = &ctx.config.stage2;
+    let codec = &ctx.source.codec;
+    let width = codec.config().image_width;
+    let n = samples.len();
+    let per_epoch = n.div_ceil(s2.batch_size);
+    let mut trainer = Trainer::new(
+        decoder
+            .clone()
+            .with_trainable(TrainableParts::from(s2.parts)),
+        &s2.optimizer,
+        ScheduleConfig {
+            kind: ScheduleKind::Constant,
+            warmup_fraction: 0.0,
+            min_lr_ratio: 1.0,
+        },
+        per_epoch * s2.epochs_per_iteration,
+    );
+    let seed = ctx.config.seed ^ (iteration as u64).wrapping_mul(0xD1B5_4A32_D192_ED03);
+    let mut losses = Vec::with_capacity(s2.epochs_per_iteration);
+    ctx.opts.progress.start(
+        (per_epoch * s2.epochs_per_iteration) as u64,
+        &format!("stage 2 iteration {iteration} ({n} images)"),
+    );
+    for epoch in 0..s2.epochs_per_iteration {
+        let order = epoch_order(n, seed, epoch, s2.flip);
+        let mut sum = 0.0;
+        for chunk in order.chunks(s2.batch_size) {
+            let items: Vec<(usize, bool)> =
+                chunk.iter().map(|&(i, f)| (samples[i].row, f)).collect();
+            let labels: Vec<KeypointTriple> = chunk
+                .iter()
+                .map(|&(i, f)| {
+                    if f {
+                        flip_triple_horizontal(&samples[i].label, width)
+                    } else {
+                        samples[i].label
+                    }
+                })
+                .collect();
+            let features = ctx.target.table.batch(&items, &ctx.device)?;
+            let (targets, weights) = codec
+                .encode_batch(&labels, &ctx.device)
+                .map_err(model_err)?;
+            sum += trainer.step(|m| weighted_heatmap_mse(m.forward(features), targets, weights))?;
+            ctx.opts.progress.inc(1);
+        }
+        losses.push(sum / per_epoch as f64);
+        ctx.opts
+            .progress
+            .status(&format!("loss {:.4}", sum / per_epoch as f64));
+    }
+    ctx.opts.progress.finish();
+    *decoder = trainer.into_model();
+    Ok(losses)
+}

@@ -1,0 +1,396 @@
+//! The adaptation configuration (`configs/adapt.json`): method, stage-1 gate and VP loss,
+//! stage-2 pseudo-labelling and fine-tuning, the entropy baseline's threshold. Unknown fields are
+//! rejected by name; every field is documented with its default in `docs/adaptation.md`.
+
+use std::path::Path;
+
+use adacrop_geometry::PseudoLabelTolerances;
+use adacrop_model::decoder::{TrainPhase, TrainableParts};
+use serde::{Deserialize, Serialize};
+
+use crate::config::{ConfigError, OptimizerConfig, ScheduleConfig, ScheduleKind};
+
+fn invalid(field: &'static str, reason: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid {
+        field,
+        reason: reason.into(),
+    }
+}
+
+/// How pseudo-labels are chosen (`--method`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    /// The paper: stereo VP stage, then geometric-prior pseudo-labels.
+    Geometric,
+    /// Self-training baseline: the same stage 1, then pseudo-labels chosen by heatmap
+    /// confidence alone (FixMatch / TENT-style threshold), same parameters and iterations.
+    Entropy,
+    /// No adaptation: the source model, evaluated (for the table).
+    None,
+    /// Upper bound: the stage-2 parameters fine-tuned on the target's true labels.
+    Oracle,
+}
+
+impl Method {
+    /// Stable name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Geometric => "geometric",
+            Method::Entropy => "entropy",
+            Method::None => "none",
+            Method::Oracle => "oracle",
+        }
+    }
+
+    /// Parse a name (`geometric`, `entropy`, `none`, `oracle`).
+    pub fn parse(name: &str) -> Option<Self> {
+        match name {
+            "geometric" => Some(Method::Geometric),
+            "entropy" => Some(Method::Entropy),
+            "none" => Some(Method::None),
+            "oracle" => Some(Method::Oracle),
+            _ => None,
+        }
+    }
+}
+
+/// Which decoder parts a stage trains (the rest is frozen). Mirrors
+/// [`TrainableParts`] with unknown fields rejected.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PartsConfig {
+    /// The two convolutions of up-sampling block 1.
+    pub block1_convs: bool,
+    /// The two batch norms of block 1.
+    pub block1_norms: bool,
+    /// All of block 2.
+    pub block2: bool,
+    /// The 1x1 head.
+    pub head: bool,
+}
+
+impl From<TrainableParts> for PartsConfig {
+    fn from(p: TrainableParts) -> Self {
+        Self {
+            block1_convs: p.block1_convs,
+            block1_norms: p.block1_norms,
+            block2: p.block2,
+            head: p.head,
+        }
+    }
+}
+
+impl From<PartsConfig> for TrainableParts {
+    fn from(p: PartsConfig) -> Self {
+        TrainableParts {
+            block1_convs: p.block1_convs,
+            block1_norms: p.block1_norms,
+            block2: p.block2,
+            head: p.head,
+        }
+    }
+}
+
+impl PartsConfig {
+    fn any(&self) -> bool {
+        self.block1_convs || self.block1_norms || self.block2 || self.head
+    }
+}
+
+/// The stage-1 gate: adapt the VP only if the source model's left/right VP disparity is large
+/// on enough pairs.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GateConfig {
+    /// A pair counts as inconsistent when its predicted VPs are more than this far apart
+    /// (Euclidean, px). Paper: 10.
+    pub vp_disparity_px: f64,
+    /// Stage 1 runs when more than this fraction of pairs is inconsistent. Paper: 0.5.
+    pub min_fraction: f64,
+}
+
+impl Default for GateConfig {
+    fn default() -> Self {
+        Self {
+            vp_disparity_px: 10.0,
+            min_fraction: 0.5,
+        }
+    }
+}
+
+/// Stage 1: the stereo vanishing-point disparity loss.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Stage1Config {
+    /// Optimiser steps (each on one batch of pairs).
+    pub steps: usize,
+    /// Pairs per step. Paper: 64.
+    pub batch_pairs: usize,
+    /// AdamW (paper: weight decay 0.01).
+    pub optimizer: OptimizerConfig,
+    /// Learning-rate schedule.
+    pub schedule: ScheduleConfig,
+    /// The decoder parts stage 1 updates (default: the whole decoder, `TrainPhase::AdaptStage1`).
+    pub parts: PartsConfig,
+    /// Weight of the tether: mean L1 distance (px) of each image's soft-argmax VP from the source
+    /// model's VP for that image. Guards against the trivial minimum (both images agreeing on a
+    /// wrong point): with weight < 2 the two VPs may meet anywhere between the two source
+    /// predictions at no extra cost but pay for moving elsewhere. 0 disables it.
+    pub tether_weight: f64,
+}
+
+impl Default for Stage1Config {
+    fn default() -> Self {
+        Self {
+            steps: 30,
+            batch_pairs: 64,
+            optimizer: OptimizerConfig {
+                lr: 2e-4,
+                weight_decay: 0.01,
+                ..OptimizerConfig::default()
+            },
+            schedule: ScheduleConfig {
+                kind: ScheduleKind::Constant,
+                warmup_fraction: 0.0,
+                min_lr_ratio: 1.0,
+            },
+            parts: TrainPhase::AdaptStage1.default_parts().into(),
+            tether_weight: 0.5,
+        }
+    }
+}
+
+/// Stage 2: pseudo-label the intercepts and fine-tune.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Stage2Config {
+    /// Pseudo-labelling iterations (predict, select, fine-tune). Paper: 5.
+    pub iterations: usize,
+    /// Passes over the iteration's pseudo-labelled images.
+    pub epochs_per_iteration: usize,
+    /// Images per optimiser step.
+    pub batch_size: usize,
+    /// AdamW.
+    pub optimizer: OptimizerConfig,
+    /// The decoder parts stage 2 updates (default: head + block 2 + block-1 batch norms,
+    /// `TrainPhase::AdaptStage2`).
+    pub parts: PartsConfig,
+    /// Horizontal-flip augmentation (each sample flipped with probability 1/2 per epoch).
+    pub flip: bool,
+    /// The geometric-prior test (`geometric` only).
+    pub tolerances: PseudoLabelTolerances,
+}
+
+impl Default for Stage2Config {
+    fn default() -> Self {
+        Self {
+            iterations: 5,
+            epochs_per_iteration: 3,
+            batch_size: 16,
+            optimizer: OptimizerConfig {
+                lr: 1e-3,
+                weight_decay: 0.01,
+                ..OptimizerConfig::default()
+            },
+            parts: TrainPhase::AdaptStage2.default_parts().into(),
+            flip: true,
+            tolerances: PseudoLabelTolerances::default(),
+        }
+    }
+}
+
+/// The `entropy` baseline's selection.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EntropyConfig {
+    /// An image becomes a pseudo-label when every keypoint's heatmap peak is at least this
+    /// (targets peak at 1).
+    pub min_confidence: f64,
+}
+
+impl Default for EntropyConfig {
+    fn default() -> Self {
+        Self {
+            min_confidence: 0.5,
+        }
+    }
+}
+
+/// The whole adaptation configuration.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AdaptConfig {
+    /// Default method (`--method` overrides it).
+    pub method: Method,
+    /// Seed of batch order and flips.
+    pub seed: u64,
+    /// The stage-1 gate.
+    pub gate: GateConfig,
+    /// Stage 1.
+    pub stage1: Stage1Config,
+    /// Stage 2.
+    pub stage2: Stage2Config,
+    /// The `entropy` baseline.
+    pub entropy: EntropyConfig,
+}
+
+impl Default for AdaptConfig {
+    fn default() -> Self {
+        Self {
+            method: Method::Geometric,
+            seed: 1,
+            gate: GateConfig::default(),
+            stage1: Stage1Config::default(),
+            stage2: Stage2Config::default(),
+            entropy: EntropyConfig::default(),
+        }
+    }
+}
+
+impl AdaptConfig {
+    /// Parse and validate a JSON document; `context` names it in errors.
+    pub fn from_json(text: &str, context: &str) -> Result<Self, ConfigError> {
+        let config: Self = serde_json::from_str(text).map_err(|e| ConfigError::Json {
+            context: context.to_string(),
+            message: e.to_string(),
+        })?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Read, parse and validate a config file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_json(&text, &path.display().to_string())
+    }
+
+    /// Check every field's range; the error names the field.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let g = &self.gate;
+        if !(g.vp_disparity_px.is_finite() && g.vp_disparity_px >= 0.0) {
+            return Err(invalid(
+                "gate.vp_disparity_px",
+                format!("must be >= 0, got {}", g.vp_disparity_px),
+            ));
+        }
+        if !(0.0..=1.0).contains(&g.min_fraction) {
+            return Err(invalid(
+                "gate.min_fraction",
+                format!("must be in [0, 1], got {}", g.min_fraction),
+            ));
+        }
+        let s1 = &self.stage1;
+        if s1.batch_pairs == 0 {
+            return Err(invalid("stage1.batch_pairs", "must be at least 1"));
+        }
+        s1.optimizer.validate()?;
+        s1.schedule.validate()?;
+        if !s1.parts.any() {
+            return Err(invalid("stage1.parts", "must train at least one part"));
+        }
+        if !(s1.tether_weight.is_finite() && s1.tether_weight >= 0.0) {
+            return Err(invalid(
+                "stage1.tether_weight",
+                format!("must be >= 0, got {}", s1.tether_weight),
+            ));
+        }
+        let s2 = &self.stage2;
+        if s2.epochs_per_iteration == 0 {
+            return Err(invalid("stage2.epochs_per_iteration", "must be at least 1"));
+        }
+        if s2.batch_size == 0 {
+            return Err(invalid("stage2.batch_size", "must be at least 1"));
+        }
+        s2.optimizer.validate()?;
+        if !s2.parts.any() {
+            return Err(invalid("stage2.parts", "must train at least one part"));
+        }
+        s2.tolerances
+            .validate()
+            .map_err(|e| invalid("stage2.tolerances", e.to_string()))?;
+        let c = self.entropy.min_confidence;
+        if !c.is_finite() {
+            return Err(invalid(
+                "entropy.min_confidence",
+                format!("must be finite, got {c}"),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The resolved config as pretty JSON.
+    pub fn to_json(&self) -> String {
+        serde_json::to_string_pretty(self).unwrap_or_else(|_| "{}".to_string())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_round_trip_and_match_the_paper() -> Result<(), ConfigError> {
+        let c = AdaptConfig::from_json("{}", "t")?;
+        assert_eq!(c, AdaptConfig::default());
+        assert_eq!(AdaptConfig::from_json(&c.to_json(), "t")?, c);
+        assert_eq!(c.gate.vp_disparity_px, 10.0);
+        assert_eq!(c.gate.min_fraction, 0.5);
+        assert_eq!(c.stage1.batch_pairs, 64);
+        assert_eq!(c.stage1.optimizer.weight_decay, 0.01);
+        assert_eq!(c.stage2.iterations, 5);
+        assert_eq!(
+            TrainableParts::from(c.stage2.parts),
+            TrainPhase::AdaptStage2.default_parts()
+        );
+        Ok(())
+    }
+
+    #[test]
+    fn shipped_config_is_the_default() -> Result<(), ConfigError> {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/adapt.json");
+        assert_eq!(AdaptConfig::load(&path)?, AdaptConfig::default());
+        Ok(())
+    }
+
+    #[test]
+    fn unknown_fields_are_named() {
+        for (json, name) in [
+            (r#"{"stage3": {}}"#, "stage3"),
+            (r#"{"stage1": {"stepz": 3}}"#, "stepz"),
+            (r#"{"stage1": {"parts": {"block3": true}}}"#, "block3"),
+            (r#"{"stage2": {"tolerances": {"slack": 1}}}"#, "slack"),
+        ] {
+            let msg = AdaptConfig::from_json(json, "t")
+                .err()
+                .map(|e| e.to_string())
+                .unwrap_or_default();
+            assert!(msg.contains(name), "{json}: {msg}");
+        }
+    }
+
+    #[test]
+    fn out_of_range_values_name_their_field() {
+        for (json, field) in [
+            (r#"{"gate": {"min_fraction": 1.5}}"#, "gate.min_fraction"),
+            (r#"{"stage1": {"batch_pairs": 0}}"#, "stage1.batch_pairs"),
+            (
+                r#"{"stage1": {"tether_weight": -1}}"#,
+                "stage1.tether_weight",
+            ),
+            (
+                r#"{"stage2": {"parts": {"block1_convs": false, "block1_norms": false, "block2": false, "head": false}}}"#,
+                "stage2.parts",
+            ),
+            (r#"{"stage2": {"batch_size": 0}}"#, "stage2.batch_size"),
+        ] {
+            match AdaptConfig::from_json(json, "t") {
+                Err(ConfigError::Invalid { field: f, .. }) => assert_eq!(f, field, "{json}"),
+                other => panic!("{json}: expected Invalid({field}), got {other:?}"),
+            }
+        }
+    }
+}

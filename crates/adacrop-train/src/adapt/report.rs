@@ -1,0 +1,180 @@
+//! `report.json` of an adaptation run (gate decision, stage-1 curve, per-iteration pseudo-label
+//! counts and rejections, evaluations, timings) and the markdown before/after table
+//! (`table.md`, like the paper's Table I).
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::metrics::KEYPOINT_LABELS;
+
+/// Format tag of `report.json`.
+pub const REPORT_FORMAT: &str = "adacrop-adapt-report/1";
+
+/// The stage-1 gate's measurement and decision.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GateDecision {
+    /// Stereo pairs measured.
+    pub pairs: usize,
+    /// Pairs whose predicted VPs are more than `threshold_px` apart.
+    pub over_threshold: usize,
+    /// `over_threshold / pairs` (0 when there is no stereo pair).
+    pub fraction: f64,
+    /// The disparity threshold, px.
+    pub threshold_px: f64,
+    /// Stage 1 runs when `fraction > min_fraction`.
+    pub min_fraction: f64,
+    /// Mean VP disparity over the pairs, px.
+    pub mean_disparity_px: f64,
+    /// Whether stage 1 runs.
+    pub adapt: bool,
+}
+
+/// One stage-1 optimiser step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Stage1Step {
+    /// 1-based step.
+    pub step: usize,
+    /// Total loss (disparity + tether_weight * tether).
+    pub loss: f64,
+    /// Mean L1 soft-argmax VP disparity of the batch, px.
+    pub disparity_px: f64,
+    /// Mean L1 distance of the batch's VPs from the source model's, px.
+    pub tether_px: f64,
+    /// Fraction of the batch's pairs whose soft-argmax VPs are over the gate threshold.
+    pub fraction_over_threshold: f64,
+}
+
+/// Stage 1 as run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Stage1Report {
+    /// `ran`, or why it was skipped.
+    pub status: String,
+    /// Per step.
+    pub steps: Vec<Stage1Step>,
+    /// The gate's measurement on the adapted network (decoded VPs), when stage 1 ran.
+    pub after: Option<GateDecision>,
+    /// Spread (standard deviation of u, px) of the predicted left VPs over the pairs, before and
+    /// after stage 1: a collapse to one point for every image shows as a spread near 0.
+    pub vp_spread_px: [f64; 2],
+    /// Mean distance (px) of the adapted left VPs from the source model's.
+    pub vp_shift_px: f64,
+    /// Seconds.
+    pub seconds: f64,
+}
+
+/// Pseudo-label counts of one stage-2 iteration.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LabelCounts {
+    /// Pairs considered.
+    pub pairs: usize,
+    /// Pairs whose left image alone was accepted.
+    pub left_only: usize,
+    /// Pairs whose right image alone was accepted.
+    pub right_only: usize,
+    /// Pairs with both images accepted.
+    pub both: usize,
+    /// Labels completed on the mate image through the prior.
+    pub transferred: usize,
+    /// Images with a pseudo-label (predicted + transferred).
+    pub images: usize,
+    /// Pairs without any label.
+    pub rejected: usize,
+    /// Rejected pairs per violated constraint (a pair may count under several).
+    pub rejections: BTreeMap<String, usize>,
+}
+
+/// One stage-2 iteration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IterationReport {
+    /// 1-based iteration.
+    pub iteration: usize,
+    /// The pseudo-labels.
+    pub counts: LabelCounts,
+    /// Mean training loss per epoch.
+    pub loss: Vec<f64>,
+    /// Diagnostic only, computed only when `--eval` is given and the adapt split happens to be
+    /// labelled: mean L1 (px) of this iteration's pseudo-labels against the truth, measured
+    /// after selection (never used for selection or training); `null` otherwise.
+    pub label_l1_px: Option<[f64; 3]>,
+    /// Seconds.
+    pub seconds: f64,
+}
+
+/// An evaluation on the `--eval` split.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalPoint {
+    /// `before`, `stage1`, `iteration N`.
+    pub after: String,
+    /// Mean L1 per keypoint (VP, left, right), px.
+    pub mean_l1_px: [f64; 3],
+}
+
+/// `report.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AdaptReport {
+    /// Always [`REPORT_FORMAT`].
+    pub format: String,
+    /// The method.
+    pub method: String,
+    /// The source checkpoint.
+    pub source_checkpoint: String,
+    /// The target dataset.
+    pub target: String,
+    /// Adapt pairs (frames of the `adapt` split).
+    pub pairs: usize,
+    /// Whether the target is stereo.
+    pub stereo: bool,
+    /// Notes (skipped stages, monocular target, early stop ...), in order.
+    pub notes: Vec<String>,
+    /// The gate on the source model (`null` for `none` / `oracle` / monocular targets).
+    pub gate: Option<GateDecision>,
+    /// Stage 1 (`null` until it is done).
+    pub stage1: Option<Stage1Report>,
+    /// Completed stage-2 iterations.
+    pub iterations: Vec<IterationReport>,
+    /// Why stage 2 stopped early, if it did.
+    pub stopped: Option<String>,
+    /// Evaluations on `--eval` (empty without it).
+    pub eval: Vec<EvalPoint>,
+    /// Seconds: `encoding`, `stage1`, `stage2`, `eval`, `total`.
+    pub timings: BTreeMap<String, f64>,
+}
+
+/// The before/after table (markdown), like the paper's Table I: mean L1 per keypoint before,
+/// after each step, and the after/before ratio of the last.
+pub fn table_markdown(report: &AdaptReport) -> String {
+    let mut s = format!(
+        "# Adaptation of `{}` to `{}` ({})\n\nMean L1 error per keypoint (px) on the evaluation split.\n\n",
+        report.source_checkpoint, report.target, report.method
+    );
+    s.push_str("| Keypoint |");
+    for p in &report.eval {
+        s.push_str(&format!(" {} |", p.after));
+    }
+    s.push_str(" after / before |\n|---|");
+    for _ in &report.eval {
+        s.push_str("---:|");
+    }
+    s.push_str("---:|\n");
+    for (k, name) in KEYPOINT_LABELS.iter().enumerate() {
+        s.push_str(&format!("| {name} |"));
+        for p in &report.eval {
+            s.push_str(&format!(" {:.2} |", p.mean_l1_px[k]));
+        }
+        match (report.eval.first(), report.eval.last()) {
+            (Some(a), Some(b)) if a.mean_l1_px[k] > 0.0 => {
+                s.push_str(&format!(" {:.2} |\n", b.mean_l1_px[k] / a.mean_l1_px[k]))
+            }
+            _ => s.push_str(" - |\n"),
+        }
+    }
+    s
+}

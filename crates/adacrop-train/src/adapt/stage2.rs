@@ -1,0 +1,340 @@
+//! Stage 2 pseudo-labelling: which images get which labels in one iteration — the geometric
+//! prior (`PseudoLabeler::select` per pair, with transfer to the mate), the entropy baseline
+//! (heatmap-confidence threshold per image) or the oracle (true labels) — and the counts logged
+//! per iteration.
+
+use std::collections::BTreeSet;
+
+use adacrop_geometry::pseudo_label::LabelSource;
+use adacrop_geometry::{KeypointTriple, PseudoLabeler, StereoKeypoints};
+use adacrop_model::codec::DecodedKeypoints;
+
+use crate::adapt::report::LabelCounts;
+
+/// One adapt pair: its images' feature rows and the IMU roll.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TargetPair {
+    /// Frame index in the dataset.
+    pub frame: usize,
+    /// Feature row of the left image.
+    pub left: usize,
+    /// Feature row of the right image (`None`: monocular).
+    pub right: Option<usize>,
+    /// IMU roll, radians (0 when the frame has none).
+    pub roll: f64,
+}
+
+/// A training sample: a feature row and its (pseudo-)label.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sample {
+    /// Feature row.
+    pub row: usize,
+    /// The label, in image pixels.
+    pub label: KeypointTriple,
+    /// Index of its pair in the pair list.
+    pub pair: usize,
+}
+
+/// The pseudo-labels of one iteration.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Selection {
+    /// Training samples, in pair order (left before right).
+    pub samples: Vec<Sample>,
+    /// The counts.
+    pub counts: LabelCounts,
+}
+
+fn count_pair(counts: &mut LabelCounts, left: bool, right: bool, transferred: usize) {
+    counts.pairs += 1;
+    counts.transferred += transferred;
+    match (left, right) {
+        (true, true) if transferred == 0 => counts.both += 1,
+        (true, true) => {}
+        (true, false) => counts.left_only += 1,
+        (false, true) => counts.right_only += 1,
+        (false, false) => counts.rejected += 1,
+    }
+}
+
+/// Geometric-prior pseudo-labels: per pair, `labeler.select` on the predictions (`predicted[row]`)
+/// with the pair's roll. Accepted images keep their prediction (with the pair's shared VP as VP
+/// label), a mate completed through the prior gets the transferred label. A pair whose left image
+/// alone passed counts as `left_only` (and its right label as `transferred`).
+pub fn select_geometric(
+    labeler: &PseudoLabeler,
+    pairs: &[TargetPair],
+    predicted: &[DecodedKeypoints],
+) -> Selection {
+    let mut out = Selection::default();
+    for (p, pair) in pairs.iter().enumerate() {
+        let stereo = StereoKeypoints {
+            left: predicted[pair.left].keypoints,
+            right: pair.right.map(|r| predicted[r].keypoints),
+        };
+        let sel = labeler.select(&stereo, pair.roll);
+        let own = |l: &Option<adacrop_geometry::PseudoLabel>| {
+            l.is_some_and(|l| l.source == LabelSource::Predicted)
+        };
+        let transferred = [sel.left_label, sel.right_label]
+            .iter()
+            .filter(|l| l.is_some_and(|l| l.source == LabelSource::Transferred))
+            .count();
+        let (lp, rp) = (own(&sel.left_label), own(&sel.right_label));
+        out.counts.pairs += 1;
+        out.counts.transferred += transferred;
+        match (lp, rp) {
+            (true, true) => out.counts.both += 1,
+            (true, false) => out.counts.left_only += 1,
+            (false, true) => out.counts.right_only += 1,
+            (false, false) => {
+                out.counts.rejected += 1;
+                let kinds: BTreeSet<&str> = sel.all_violations().map(|v| v.kind()).collect();
+                if kinds.is_empty() {
+                    // Only possible when a transfer failed after a single image passed.
+                    *out.counts.rejections.entry("transfer".into()).or_default() += 1;
+                }
+                for k in kinds {
+                    *out.counts.rejections.entry(k.to_string()).or_default() += 1;
+                }
+            }
+        }
+        if let Some(l) = sel.left_label {
+            out.samples.push(Sample {
+                row: pair.left,
+                label: l.keypoints,
+                pair: p,
+            });
+        }
+        if let (Some(l), Some(row)) = (sel.right_label, pair.right) {
+            out.samples.push(Sample {
+                row,
+                label: l.keypoints,
+                pair: p,
+            });
+        }
+    }
+    out.counts.images = out.samples.len();
+    out
+}
+
+/// Entropy-baseline pseudo-labels: each image whose three heatmap peaks all reach
+/// `min_confidence` keeps its own decoded prediction as label (no prior, no transfer).
+pub fn select_confident(
+    pairs: &[TargetPair],
+    predicted: &[DecodedKeypoints],
+    min_confidence: f64,
+) -> Selection {
+    let mut out = Selection::default();
+    let confident = |d: &DecodedKeypoints| {
+        d.keypoints.is_finite() && d.confidence.iter().all(|&c| f64::from(c) >= min_confidence)
+    };
+    for (p, pair) in pairs.iter().enumerate() {
+        let l = confident(&predicted[pair.left]);
+        let r = pair.right.is_some_and(|r| confident(&predicted[r]));
+        count_pair(&mut out.counts, l, r, 0);
+        if !(l || r) {
+            *out.counts
+                .rejections
+                .entry("low_confidence".into())
+                .or_default() += 1;
+        }
+        if l {
+            out.samples.push(Sample {
+                row: pair.left,
+                label: predicted[pair.left].keypoints,
+                pair: p,
+            });
+        }
+        if let (true, Some(row)) = (r, pair.right) {
+            out.samples.push(Sample {
+                row,
+                label: predicted[row].keypoints,
+                pair: p,
+            });
+        }
+    }
+    out.counts.images = out.samples.len();
+    out
+}
+
+/// Oracle labels: every image with a true label (`truth[row]`).
+pub fn select_oracle(pairs: &[TargetPair], truth: &[Option<KeypointTriple>]) -> Selection {
+    let mut out = Selection::default();
+    for (p, pair) in pairs.iter().enumerate() {
+        let l = truth[pair.left];
+        let r = pair.right.and_then(|r| truth[r]);
+        count_pair(&mut out.counts, l.is_some(), r.is_some(), 0);
+        if let Some(label) = l {
+            out.samples.push(Sample {
+                row: pair.left,
+                label,
+                pair: p,
+            });
+        }
+        if let (Some(label), Some(row)) = (r, pair.right) {
+            out.samples.push(Sample {
+                row,
+                label,
+                pair: p,
+            });
+        }
+    }
+    if out.counts.rejected > 0 {
+        out.counts
+            .rejections
+            .insert("unlabelled".into(), out.counts.rejected);
+    }
+    out.counts.images = out.samples.len();
+    out
+}
+
+/// Mean L1 per keypoint of the samples' labels against `truth[row]` (diagnostics only), over the
+/// samples whose image is labelled; `None` if none is.
+pub fn label_errors(samples: &[Sample], truth: &[Option<KeypointTriple>]) -> Option<[f64; 3]> {
+    let mut sums = [0.0; 3];
+    let mut n = 0usize;
+    for s in samples {
+        if let Some(t) = truth[s.row] {
+            let (p, t) = (s.label.to_array(), t.to_array());
+            for k in 0..3 {
+                sums[k] += crate::metrics::l1_px(p[k], t[k]);
+            }
+            n += 1;
+        }
+    }
+    (n > 0).then(|| sums.map(|s| s / n as f64))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use adacrop_geometry::projection::stereo_keypoints;
+    use adacrop_geometry::{Pose, PseudoLabelTolerances, Rig};
+
+    fn decoded(k: KeypointTriple, c: f32) -> DecodedKeypoints {
+        DecodedKeypoints {
+            keypoints: k,
+            confidence: [c; 3],
+            heatmap_points: k.to_array(),
+            degenerate_lines: [false; 2],
+        }
+    }
+
+    fn shifted(k: KeypointTriple, du: f64) -> KeypointTriple {
+        KeypointTriple {
+            left_intercept: [k.left_intercept[0] + du, k.left_intercept[1]],
+            ..k
+        }
+    }
+
+    /// Three pairs from exact projections: intact, right image spoilt, both spoilt. The counts
+    /// and labels must be exactly what the geometry crate's `select` decides on each pair.
+    #[test]
+    fn geometric_selection_agrees_with_the_geometry_crate() -> Result<(), String> {
+        let rig = Rig::default_rig();
+        let labeler = PseudoLabeler::new(&rig, PseudoLabelTolerances::default())
+            .map_err(|e| e.to_string())?;
+        let poses = [
+            Pose::from_degrees(0.05, 4.0, 1.0, 2.0),
+            Pose::from_degrees(-0.1, -6.0, -1.0, -3.0),
+            Pose::from_degrees(0.0, 2.0, 0.5, 1.0),
+        ];
+        let mut predicted = Vec::new();
+        let mut pairs = Vec::new();
+        for (i, pose) in poses.iter().enumerate() {
+            let sk = stereo_keypoints(&rig, pose).map_err(|e| e.to_string())?;
+            let right = sk.right.ok_or("stereo rig")?;
+            let (l, r) = match i {
+                0 => (sk.left, right),
+                1 => (sk.left, shifted(right, 120.0)),
+                _ => (shifted(sk.left, -150.0), shifted(right, 120.0)),
+            };
+            pairs.push(TargetPair {
+                frame: i,
+                left: predicted.len(),
+                right: Some(predicted.len() + 1),
+                roll: pose.roll,
+            });
+            predicted.push(decoded(l, 1.0));
+            predicted.push(decoded(r, 1.0));
+        }
+        let sel = select_geometric(&labeler, &pairs, &predicted);
+        assert_eq!(sel.counts.pairs, 3);
+        assert_eq!(sel.counts.both, 1);
+        assert_eq!(sel.counts.left_only, 1);
+        assert_eq!(sel.counts.right_only, 0);
+        assert_eq!(sel.counts.transferred, 1);
+        assert_eq!(sel.counts.rejected, 1);
+        assert_eq!(sel.counts.images, 4);
+        assert!(
+            sel.counts.rejections.contains_key("intercept_range")
+                || sel.counts.rejections.contains_key("base_width")
+        );
+        // Labels are exactly the geometry crate's.
+        for s in &sel.samples {
+            let pair = &pairs[s.pair];
+            let g = labeler.select(
+                &StereoKeypoints {
+                    left: predicted[pair.left].keypoints,
+                    right: pair.right.map(|r| predicted[r].keypoints),
+                },
+                pair.roll,
+            );
+            let want = if s.row == pair.left {
+                g.left_label
+            } else {
+                g.right_label
+            };
+            assert_eq!(Some(s.label), want.map(|l| l.keypoints));
+        }
+        // The transferred right label of pair 1 restores the spoilt intercept.
+        let sk = stereo_keypoints(&rig, &poses[1]).map_err(|e| e.to_string())?;
+        let truth = sk.right.ok_or("stereo rig")?;
+        let t = sel
+            .samples
+            .iter()
+            .find(|s| s.row == 3)
+            .ok_or("transferred label")?;
+        assert!((t.label.left_intercept[0] - truth.left_intercept[0]).abs() < 1.0);
+        Ok(())
+    }
+
+    #[test]
+    fn confidence_selection_thresholds_each_image() {
+        let k = KeypointTriple {
+            vanishing_point: [160.0, 80.0],
+            left_intercept: [20.0, 223.0],
+            right_intercept: [300.0, 223.0],
+        };
+        let predicted = vec![
+            decoded(k, 0.9),
+            decoded(k, 0.3),
+            decoded(k, 0.2),
+            decoded(k, 0.1),
+        ];
+        let pairs = [
+            TargetPair {
+                frame: 0,
+                left: 0,
+                right: Some(1),
+                roll: 0.0,
+            },
+            TargetPair {
+                frame: 1,
+                left: 2,
+                right: Some(3),
+                roll: 0.0,
+            },
+        ];
+        let sel = select_confident(&pairs, &predicted, 0.5);
+        assert_eq!(sel.counts.left_only, 1);
+        assert_eq!(sel.counts.rejected, 1);
+        assert_eq!(sel.counts.rejections.get("low_confidence"), Some(&1));
+        assert_eq!(sel.samples.len(), 1);
+        assert_eq!(sel.samples[0].row, 0);
+        let sel = select_confident(&pairs, &predicted, 0.15);
+        assert_eq!(sel.counts.both, 1);
+        assert_eq!(sel.counts.left_only, 1);
+        assert_eq!(sel.samples.len(), 3);
+    }
+}
