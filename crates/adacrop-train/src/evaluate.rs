@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::ImageSelection;
 use crate::error::TrainError;
-use crate::features::{FeatureTable, ImageRef, load_images, split_images};
+use crate::features::{FeatureTable, ImageRef, split_images};
 use crate::metrics::{ErrorAccumulator, Metrics, l1_px};
 use crate::model::TrainedModel;
 use crate::source::INFERENCE_BATCH;
@@ -73,10 +73,18 @@ fn predict_images(
     images: &[&RgbImage],
     progress: &dyn Progress,
 ) -> Result<Vec<(KeypointTriple, [f64; 3])>, TrainError> {
+    let table = FeatureTable::encode(encoder, images, false, INFERENCE_BATCH, &default_device(), progress)?;
+    predict_table(model, &table, images.len())
+}
+
+fn predict_table(
+    model: &TrainedModel,
+    table: &FeatureTable,
+    count: usize,
+) -> Result<Vec<(KeypointTriple, [f64; 3])>, TrainError> {
     let device = default_device();
-    let table = FeatureTable::encode(encoder, images, false, INFERENCE_BATCH, &device, progress)?;
-    let items: Vec<(usize, bool)> = (0..images.len()).map(|i| (i, false)).collect();
-    let mut out = Vec::with_capacity(images.len());
+    let items: Vec<(usize, bool)> = (0..count).map(|i| (i, false)).collect();
+    let mut out = Vec::with_capacity(count);
     for chunk in items.chunks(INFERENCE_BATCH) {
         for d in model.predict(table.batch(chunk, &device)?)? {
             out.push((d.keypoints, d.confidence.map(f64::from)));
@@ -128,9 +136,8 @@ pub fn predict_split(
             split.as_str()
         )));
     }
-    let images = load_images(&dataset, data_dir, &refs, progress)?;
-    let image_refs: Vec<&RgbImage> = images.iter().collect();
-    let predicted = predict_images(model, encoder.as_ref(), &image_refs, progress)?;
+    let table = FeatureTable::from_cache(data_dir, &dataset, &refs, encoder.as_ref(), false, progress)?;
+    let predicted = predict_table(model, &table, refs.len())?;
     Ok(refs
         .iter()
         .zip(predicted)

@@ -5,8 +5,9 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use adacrop_data::{Dataset, Progress, Side, Split};
+use adacrop_data::{Dataset, Frame, Progress, Side, Split};
 use adacrop_geometry::KeypointTriple;
+use adacrop_model::cache::{FeatureCache, FeatureKey, ensure_dataset_features};
 use adacrop_model::encoder::{Encoder, PATCH};
 use adacrop_model::preprocess::preprocess_items;
 use burn::tensor::{Device, Tensor, TensorData};
@@ -64,11 +65,22 @@ pub fn split_images(
     out
 }
 
-/// Token grids of a list of images, plain and (optionally) flipped, kept in memory.
+/// Token grids of a list of images, plain and (optionally) flipped: kept in memory
+/// ([`FeatureTable::encode`], for loose images) or streamed from the dataset's feature cache
+/// ([`FeatureTable::from_cache`]), filling missing entries first.
 pub struct FeatureTable {
     dim: usize,
     grid: (usize, usize),
-    rows: HashMap<(usize, bool), Vec<f32>>,
+    store: Store,
+}
+
+enum Store {
+    Memory(HashMap<(usize, bool), Vec<f32>>),
+    Cache {
+        cache: FeatureCache,
+        /// Per image: its content hash.
+        hashes: Vec<String>,
+    },
 }
 
 impl FeatureTable {
@@ -125,7 +137,60 @@ impl FeatureTable {
             progress.inc(chunk.len() as u64);
         }
         progress.finish();
-        Ok(Self { dim, grid, rows })
+        Ok(Self {
+            dim,
+            grid,
+            store: Store::Memory(rows),
+        })
+    }
+
+    /// Features of the dataset images `refs` from the dataset's feature cache
+    /// (`<data>/.adacrop-cache`), computing the missing ones (and their mirror images when
+    /// `with_flips`) first. Image `i` of `refs` is addressed as `i` in [`FeatureTable::batch`].
+    pub fn from_cache(
+        data_dir: &Path,
+        dataset: &Dataset,
+        refs: &[ImageRef],
+        encoder: &dyn Encoder,
+        with_flips: bool,
+        progress: &dyn Progress,
+    ) -> Result<Self, TrainError> {
+        let (ih, iw) = encoder.input_size();
+        let grid = (ih / PATCH, iw / PATCH);
+        // Only the images `refs` names: a frame whose right image is not used is passed without it.
+        let mut frames: Vec<Frame> = Vec::new();
+        let mut position: HashMap<usize, usize> = HashMap::new();
+        for r in refs {
+            let slot = *position.entry(r.frame).or_insert_with(|| {
+                let mut f = dataset.frames[r.frame].clone();
+                f.right = None;
+                frames.push(f);
+                frames.len() - 1
+            });
+            if r.side == Side::Right {
+                frames[slot].right = dataset.frames[r.frame].right.clone();
+            }
+        }
+        let features = ensure_dataset_features(data_dir, &frames, encoder, with_flips, progress)
+            .map_err(|e| TrainError::Model(format!("feature cache: {e}")))?;
+        let hashes = refs
+            .iter()
+            .map(|r| {
+                let id = &dataset.frames[r.frame].id;
+                features
+                    .key(id, r.side == Side::Right, false)
+                    .map(|k| k.content_hash)
+                    .ok_or_else(|| TrainError::Model(format!("feature cache has no hash for frame {id} ({})", r.side)))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Self {
+            dim: encoder.dim(),
+            grid,
+            store: Store::Cache {
+                cache: features.cache,
+                hashes,
+            },
+        })
     }
 
     /// Features of `items` (`(image index, flipped)`) as a batch.
@@ -133,21 +198,44 @@ impl FeatureTable {
     /// # Shapes
     /// - returns: `[items.len(), D, h, w]`
     pub fn batch(&self, items: &[(usize, bool)], device: &Device) -> Result<Tensor<4>, TrainError> {
-        let per = self.dim * self.grid.0 * self.grid.1;
-        let mut data = Vec::with_capacity(per * items.len());
-        for item in items {
-            let row = self.rows.get(item).ok_or_else(|| {
-                TrainError::Model(format!(
-                    "no features for image {} (flipped {})",
-                    item.0, item.1
-                ))
-            })?;
-            data.extend_from_slice(row);
+        let shape = [items.len(), self.dim, self.grid.0, self.grid.1];
+        match &self.store {
+            Store::Memory(rows) => {
+                let per = self.dim * self.grid.0 * self.grid.1;
+                let mut data = Vec::with_capacity(per * items.len());
+                for item in items {
+                    let row = rows.get(item).ok_or_else(|| {
+                        TrainError::Model(format!("no features for image {} (flipped {})", item.0, item.1))
+                    })?;
+                    data.extend_from_slice(row);
+                }
+                Ok(Tensor::from_data(TensorData::new(data, shape), device))
+            }
+            Store::Cache { cache, hashes } => {
+                let keys = items
+                    .iter()
+                    .map(|&(i, flipped)| {
+                        hashes
+                            .get(i)
+                            .map(|h| FeatureKey {
+                                content_hash: h.clone(),
+                                flipped,
+                            })
+                            .ok_or_else(|| TrainError::Model(format!("no image {i} in the feature table")))
+                    })
+                    .collect::<Result<Vec<_>, _>>()?;
+                let batch = cache
+                    .read_batch(&keys, device)
+                    .map_err(|e| TrainError::Model(format!("feature cache: {e}")))?;
+                if batch.dims() != shape {
+                    return Err(TrainError::Model(format!(
+                        "feature cache returned {:?}, expected {shape:?}",
+                        batch.dims()
+                    )));
+                }
+                Ok(batch)
+            }
         }
-        Ok(Tensor::from_data(
-            TensorData::new(data, [items.len(), self.dim, self.grid.0, self.grid.1]),
-            device,
-        ))
     }
 }
 

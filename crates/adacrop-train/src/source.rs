@@ -22,7 +22,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::config::{ImageSelection, SourceTrainConfig};
 use crate::error::TrainError;
-use crate::features::{FeatureTable, ImageRef, load_images, split_images};
+use crate::features::{FeatureTable, ImageRef, split_images};
 use crate::loss::weighted_heatmap_mse;
 use crate::metrics::ErrorAccumulator;
 use crate::model::TrainedModel;
@@ -139,28 +139,15 @@ pub fn train_source(
     write_json(&run.encoder(), &encoder.id())?;
 
     let t_cache = Instant::now();
-    let train_images = load_images(&dataset, opts.data_dir, &train_refs, opts.progress)?;
-    let train_refs_img: Vec<&image::RgbImage> = train_images.iter().collect();
-    let train_table = FeatureTable::encode(
+    let train_table = FeatureTable::from_cache(
+        opts.data_dir,
+        &dataset,
+        &train_refs,
         encoder.as_ref(),
-        &train_refs_img,
         config.flip,
-        INFERENCE_BATCH,
-        &infer,
         opts.progress,
     )?;
-    drop(train_images);
-    let val_images = load_images(&dataset, opts.data_dir, &val_refs, opts.progress)?;
-    let val_refs_img: Vec<&image::RgbImage> = val_images.iter().collect();
-    let val_table = FeatureTable::encode(
-        encoder.as_ref(),
-        &val_refs_img,
-        false,
-        INFERENCE_BATCH,
-        &infer,
-        opts.progress,
-    )?;
-    drop(val_images);
+    let val_table = FeatureTable::from_cache(opts.data_dir, &dataset, &val_refs, encoder.as_ref(), false, opts.progress)?;
     let cache_seconds = t_cache.elapsed().as_secs_f64();
 
     let decoder_config = KeypointDecoderConfig::new().with_in_channels(encoder.dim());

@@ -1,1 +1,347 @@
-//! Tests of the adaptation loop on tiny synthetic targets (gate, stage 1, resume, safety).
+//! Tests of the adaptation loop on tiny synthetic targets: stage 1 reduces the VP disparity,
+//! trainable parameters are exactly the configured ones, the source checkpoint is never
+//! modified, a killed run resumes to the same weights, safety stops.
+
+use std::path::{Path, PathBuf};
+
+use adacrop_data::NoProgress;
+use adacrop_geometry::Rig;
+use adacrop_model::backend::default_autodiff_device;
+use adacrop_model::decoder::{KeypointDecoder, KeypointDecoderConfig, TrainableParts};
+use adacrop_synth::{
+    Domain, GenerateSpec, PoseRanges, RenderOptions, SplitPlan, Synthesizer, generate,
+};
+use burn::module::{ModuleVisitor, Param};
+use burn::tensor::{Distribution, Tensor};
+
+use super::config::{AdaptConfig, Method};
+use super::report::AdaptReport;
+use super::{AdaptOptions, AdaptRun, adapt, stage1};
+use crate::config::{EncoderSection, ImageSelection, SourceTrainConfig};
+use crate::loss::weighted_heatmap_mse;
+use crate::runlog::read_json;
+use crate::source::{SourceOptions, train_source};
+use crate::trainer::{Trainer, seeded};
+
+type R = Result<(), Box<dyn std::error::Error>>;
+
+fn synth(dir: &Path, domain: &str, frames: usize, seed: u64, splits: &str) -> R {
+    let synth = Synthesizer::new(
+        Domain::resolve(domain)?,
+        &Rig::default_rig(),
+        RenderOptions { supersample: 1 },
+    )?;
+    let spec = GenerateSpec {
+        frames,
+        seed,
+        splits: SplitPlan::parse(splits)?,
+        poses: PoseRanges::default(),
+    };
+    generate(&synth, &spec, dir, &NoProgress)?;
+    Ok(())
+}
+
+/// A tiny source checkpoint (2 epochs on 8 early-corn frames, 56x84 encoder input) and a tiny
+/// late-brown-corn target (6 adapt + 3 val frames), in `root`.
+struct Fixture {
+    _dir: tempfile::TempDir,
+    root: PathBuf,
+}
+
+impl Fixture {
+    fn new() -> Result<Self, Box<dyn std::error::Error>> {
+        let dir = tempfile::tempdir()?;
+        let root = dir.path().to_path_buf();
+        synth(&root.join("src"), "early-corn", 8, 3, "val=2")?;
+        synth(&root.join("tgt"), "late-brown-corn", 9, 4, "adapt=6,val=3")?;
+        let config = SourceTrainConfig {
+            encoder: EncoderSection {
+                name: "builtin".into(),
+                weights: None,
+                input_size: Some([56, 84]),
+            },
+            epochs: 2,
+            batch_size: 4,
+            images: ImageSelection::LeftAndRight,
+            ..SourceTrainConfig::default()
+        };
+        train_source(
+            &config,
+            &SourceOptions {
+                data_dir: &root.join("src"),
+                out: &root.join("source"),
+                resume: false,
+                progress: &NoProgress,
+                stop_after_epochs: None,
+            },
+            &mut |_, _| {},
+        )?;
+        Ok(Self { _dir: dir, root })
+    }
+
+    fn source(&self) -> PathBuf {
+        self.root.join("source")
+    }
+
+    fn target(&self) -> PathBuf {
+        self.root.join("tgt")
+    }
+
+    fn run(
+        &self,
+        config: &AdaptConfig,
+        out: &str,
+        resume: bool,
+        stop: Option<usize>,
+    ) -> Result<AdaptReport, crate::TrainError> {
+        let ckpt = self.source();
+        let target = self.target();
+        let out = self.root.join(out);
+        adapt(
+            config,
+            &AdaptOptions {
+                checkpoint: &ckpt,
+                target: &target,
+                out: &out,
+                eval: Some(&target),
+                resume,
+                diagnose_labels: false,
+                progress: &NoProgress,
+                stop_after_steps: stop,
+            },
+            &mut |_, _| {},
+        )
+    }
+}
+
+/// Small, forced-on configuration: the gate always opens (threshold 0), few steps.
+fn tiny_config(method: Method) -> AdaptConfig {
+    let mut c = AdaptConfig {
+        method,
+        ..AdaptConfig::default()
+    };
+    c.gate.vp_disparity_px = 0.0;
+    c.gate.min_fraction = 0.0;
+    c.stage1.steps = 8;
+    c.stage1.batch_pairs = 4;
+    c.stage1.optimizer.lr = 1e-3;
+    c.stage2.iterations = 2;
+    c.stage2.epochs_per_iteration = 1;
+    c.stage2.batch_size = 4;
+    c
+}
+
+fn dir_bytes(dir: &Path) -> Result<Vec<(String, Vec<u8>)>, std::io::Error> {
+    let mut out = Vec::new();
+    let mut entries: Vec<_> = std::fs::read_dir(dir)?.collect::<Result<_, _>>()?;
+    entries.sort_by_key(|e| e.file_name());
+    for e in entries {
+        if e.file_type()?.is_file() {
+            out.push((
+                e.file_name().to_string_lossy().into_owned(),
+                std::fs::read(e.path())?,
+            ));
+        }
+    }
+    Ok(out)
+}
+
+/// One fixture for the end-to-end tests (training the source takes a few seconds).
+#[test]
+fn adapt_end_to_end_on_a_tiny_target() -> R {
+    let fx = Fixture::new()?;
+    let source_ckpt = fx.source().join("checkpoint");
+    let before = dir_bytes(&source_ckpt)?;
+    assert!(!before.is_empty());
+
+    // Stage 1 reduces the VP disparity (decoded VPs over all pairs).
+    let mut c = tiny_config(Method::Geometric);
+    c.stage2.iterations = 0;
+    let r = fx.run(&c, "s1", false, None)?;
+    let gate = r.gate.clone().ok_or("gate measured")?;
+    let s1 = r.stage1.clone().ok_or("stage 1 report")?;
+    assert_eq!(s1.status, "ran");
+    assert_eq!(s1.steps.len(), 8);
+    let after = s1.after.clone().ok_or("after")?;
+    assert!(
+        after.mean_disparity_px < gate.mean_disparity_px,
+        "VP disparity {} -> {}",
+        gate.mean_disparity_px,
+        after.mean_disparity_px
+    );
+    let first = s1.steps[0].disparity_px;
+    let last = s1.steps[s1.steps.len() - 1].disparity_px;
+    assert!(last < first, "batch disparity {first} -> {last}");
+    // Evaluated before and after stage 1, table written.
+    assert_eq!(r.eval.len(), 2);
+    assert!(AdaptRun::new(fx.root.join("s1")).table().is_file());
+
+    // The gate closed (threshold above every disparity): stage 1 is skipped and says why.
+    let mut c = tiny_config(Method::Geometric);
+    c.gate.vp_disparity_px = 1e6;
+    c.stage2.iterations = 0;
+    let r = fx.run(&c, "gated", false, None)?;
+    let s1 = r.stage1.ok_or("stage 1 report")?;
+    assert!(
+        s1.status.contains("skipped") && s1.status.contains("0.0 %"),
+        "{}",
+        s1.status
+    );
+    assert!(s1.steps.is_empty());
+
+    // Resume after a simulated kill (after stage 1 and after iteration 1) gives the same weights
+    // as an uninterrupted run. Oracle labels keep every iteration supplied with labels.
+    let c = tiny_config(Method::Oracle);
+    let full = fx.run(&c, "full", false, None)?;
+    assert_eq!(full.iterations.len(), 2);
+    let killed = fx.run(&c, "killed", false, Some(2))?;
+    assert_eq!(killed.iterations.len(), 1);
+    let state: super::ProgressState = read_json(&AdaptRun::new(fx.root.join("killed")).progress())?;
+    assert_eq!(state.iterations_done, 1);
+    // A fresh start on the same folder is refused.
+    assert!(fx.run(&c, "killed", false, None).is_err());
+    let resumed = fx.run(&c, "killed", true, None)?;
+    assert_eq!(resumed.iterations.len(), 2);
+    let a = std::fs::read(fx.root.join("full/checkpoint/decoder.safetensors"))?;
+    let b = std::fs::read(fx.root.join("killed/checkpoint/decoder.safetensors"))?;
+    assert_eq!(a, b, "resumed weights differ from the uninterrupted run");
+    // Resume with another config is refused.
+    let mut other = c;
+    other.seed = 99;
+    assert!(fx.run(&other, "killed", true, None).is_err());
+
+    // A geometric run on a random-quality tiny source either labels or stops cleanly; either
+    // way every iteration that ran has labels and the checkpoint exists.
+    let r = fx.run(&tiny_config(Method::Geometric), "geo", false, None)?;
+    for it in &r.iterations {
+        assert!(it.counts.images > 0);
+        assert_eq!(
+            it.counts.both + it.counts.left_only + it.counts.right_only + it.counts.rejected,
+            it.counts.pairs
+        );
+    }
+    if r.iterations.len() < 2 {
+        assert!(
+            r.stopped
+                .as_deref()
+                .is_some_and(|s| s.contains("no pseudo-label"))
+        );
+    }
+    assert!(fx.root.join("geo/checkpoint/decoder.safetensors").is_file());
+
+    // The entropy baseline with an impossible threshold stops at iteration 1 with a message.
+    let mut c = tiny_config(Method::Entropy);
+    c.entropy.min_confidence = 1e9;
+    let r = fx.run(&c, "ent", false, None)?;
+    assert!(r.iterations.is_empty());
+    assert!(
+        r.stopped
+            .as_deref()
+            .is_some_and(|s| s.contains("iteration 1"))
+    );
+
+    // The source checkpoint's bytes never changed.
+    assert_eq!(dir_bytes(&source_ckpt)?, before);
+    Ok(())
+}
+
+fn values(decoder: &KeypointDecoder) -> Vec<(String, Vec<f32>)> {
+    struct V(Vec<String>, Vec<(String, Vec<f32>)>);
+    impl ModuleVisitor for V {
+        fn enter_module(&mut self, name: &str, _: &str) {
+            self.0.push(name.to_string());
+        }
+        fn exit_module(&mut self, _: &str, _: &str) {
+            self.0.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let path = self.0.join(".");
+            if !path.contains("running_") {
+                let data = param
+                    .val()
+                    .into_data()
+                    .try_to_vec::<f32>()
+                    .unwrap_or_default();
+                self.1.push((path, data));
+            }
+        }
+    }
+    let mut v = V(Vec::new(), Vec::new());
+    decoder.visit(&mut v);
+    v.1
+}
+
+/// One optimiser step of each stage, with the stage's configured parts, changes exactly the
+/// parameters those parts name.
+#[test]
+fn adapt_stages_train_exactly_the_configured_parameters() -> R {
+    let device = default_autodiff_device();
+    let dconf = KeypointDecoderConfig::new()
+        .with_in_channels(6)
+        .with_block1_channels(8)
+        .with_block2_channels(4);
+    let codec = adacrop_model::codec::HeatmapCodec::new(
+        adacrop_model::codec::HeatmapCodecConfig::new((48, 32), (8, 12)),
+    )?;
+    let defaults = AdaptConfig::default();
+    let custom = TrainableParts {
+        block1_convs: false,
+        block1_norms: false,
+        block2: false,
+        head: true,
+    };
+    let cases = [
+        (
+            "stage 1 default",
+            TrainableParts::from(defaults.stage1.parts),
+            true,
+        ),
+        (
+            "stage 2 default",
+            TrainableParts::from(defaults.stage2.parts),
+            false,
+        ),
+        ("head only, stage 1 loss", custom, true),
+    ];
+    for (name, parts, stage1_loss) in cases {
+        let decoder = seeded(&device, 5, || dconf.init(&device)).with_trainable(parts);
+        let before = values(&decoder);
+        let mut trainer = Trainer::new(
+            decoder,
+            &defaults.stage1.optimizer,
+            defaults.stage1.schedule,
+            1,
+        );
+        let f = Tensor::<4>::random([4, 6, 2, 3], Distribution::Normal(0.0, 1.0), &device);
+        if stage1_loss {
+            let l = f.clone().narrow(0, 0, 2);
+            let r = f.narrow(0, 2, 2);
+            let src = Tensor::<2>::zeros([2, 2], &device);
+            trainer.step(|m| stage1::stage1_loss(m, &codec, l, r, src.clone(), src, 0.5).total)?;
+        } else {
+            let t = Tensor::<4>::random([4, 3, 8, 12], Distribution::Normal(0.0, 1.0), &device);
+            let w = Tensor::<2>::ones([4, 3], &device);
+            trainer.step(|m| weighted_heatmap_mse(m.forward(f), t, w))?;
+        }
+        let after = values(&trainer.into_model());
+        for ((path, b), (_, a)) in before.iter().zip(&after) {
+            let changed = b.iter().zip(a).any(|(x, y)| x != y);
+            assert_eq!(changed, parts.contains(path), "{name}: {path}");
+        }
+    }
+    // The documented defaults: whole decoder in stage 1; head + block 2 + block-1 norms in 2.
+    assert_eq!(
+        TrainableParts::from(defaults.stage1.parts),
+        TrainableParts::ALL
+    );
+    assert_eq!(
+        TrainableParts::from(defaults.stage2.parts),
+        TrainableParts {
+            block1_convs: false,
+            block1_norms: true,
+            block2: true,
+            head: true
+        }
+    );
+    Ok(())
+}
