@@ -26,7 +26,8 @@ struct Target {
     w: usize,
     h: usize,
     color: Vec<Lin>,
-    depth: Vec<f32>,
+    /// Inverse camera depth `1/z` of each sample (0 = sky, at infinity).
+    inv_depth: Vec<f32>,
 }
 
 /// A camera view prepared for rendering, in f32.
@@ -102,7 +103,7 @@ pub(crate) fn render_view(
         w,
         h,
         color: vec![[0.0; 3]; w * h],
-        depth: vec![f32::INFINITY; w * h],
+        inv_depth: vec![0.0; w * h],
     };
     background(&mut t, scene, look, tex, &vf);
     triangles(&mut t, scene, &vf);
@@ -128,70 +129,131 @@ pub(crate) fn render_view(
     (iw, ih, out)
 }
 
-/// Sky and ground, analytically per sample.
+/// `exp(x)` for `x <= 0`, to ~1e-4 relative (haze and occlusion falloffs only).
+#[inline]
+fn fast_exp_neg(x: f32) -> f32 {
+    if x < -80.0 {
+        return 0.0;
+    }
+    let t = x * std::f32::consts::LOG2_E;
+    let i = crate::texture::ifloor(t);
+    let f = t - i as f32;
+    // 2^f on [0, 1): cubic fit.
+    let p = 1.0 + f * (0.695_556_9 + f * (0.226_173_6 + f * 0.078_024_5));
+    f32::from_bits(((i + 127).max(0) as u32) << 23) * p
+}
+
+/// Sky radiance in (unnormalised) world direction `d`.
+fn sky(look: &Look, d: V3) -> Lin {
+    let len = dot(d, d).sqrt();
+    let dn = [d[0] / len, d[1] / len, d[2] / len];
+    let e = dn[2].max(0.0);
+    let mut c = mix3(look.sky_horizon, look.sky_zenith, e.sqrt());
+    let cover = look.cloud_cover;
+    if cover > 0.0 && dn[2] > 0.02 {
+        let u = dn[0] / dn[2] * 1.5 + look.cloud_offset[0];
+        let w = dn[1] / dn[2] * 1.5 + look.cloud_offset[1];
+        let n = fbm(u, w, 3, 0, 77);
+        let m = ((n - (1.0 - cover)) / 0.25).clamp(0.0, 1.0);
+        let cloud = [
+            look.sky_horizon[0] * 1.2,
+            look.sky_horizon[1] * 1.2,
+            look.sky_horizon[2] * 1.2,
+        ];
+        c = mix3(c, cloud, m * (1.0 - fast_exp_neg(-dn[2] * 8.0)));
+    }
+    let cs = dot(dn, look.sun).max(0.0);
+    let glow = 0.15 * cs.powi(8) + 3.0 * cs.powi(512);
+    for ch in 0..3 {
+        c[ch] += look.sun_rad[ch] * glow;
+    }
+    c
+}
+
+/// Sky and ground: depth analytically per sample (so ground decals and plant bases meet the
+/// ground exactly), shading once per pixel and shared by its ground samples (like MSAA), the
+/// smooth sky once per pixel too.
 fn background(t: &mut Target, scene: &Scene, look: &Look, tex: &GroundTexture, v: &ViewF) {
     let s = scene.row_spacing;
     let rows_extent = scene.rows_per_side as f32 * s;
-    let fk = v.fx * v.k;
     let sun_z = look.sun[2].max(0.0);
-    let cover = look.cloud_cover;
-    for j in 0..t.h {
-        let yc = ((j as f32 + 0.5) / v.k - 0.5 - v.cy) / v.fy;
-        for i in 0..t.w {
-            let xc = ((i as f32 + 0.5) / v.k - 0.5 - v.cx) / v.fx;
-            let d = v.world_dir(xc, yc);
-            let idx = j * t.w + i;
-            let len = dot(d, d).sqrt();
-            if d[2] < -1e-6 {
-                let tt = -v.centre[2] / d[2];
-                let px = v.centre[0] + tt * d[0];
-                let py = v.centre[1] + tt * d[1];
-                t.depth[idx] = tt;
-                let dist = tt * len;
-                if dist > 12.0 * look.haze_distance {
-                    t.color[idx] = look.haze;
-                    continue;
+    let k = v.k as usize;
+    let ao_w = 0.2 * s.min(1.5);
+    let iw = t.w / k;
+    let ih = t.h / k;
+    let max_dist = 10.0 * look.haze_distance;
+    let ground_at = |d: V3, len: f32| -> (f32, Lin) {
+        let tt = -v.centre[2] / d[2];
+        let dist = tt * len;
+        if dist > max_dist {
+            return (tt, look.haze);
+        }
+        let px = v.centre[0] + tt * d[0];
+        let py = v.centre[1] + tt * d[1];
+        let grazing = (-d[2] / len).max(0.02);
+        let footprint = dist / v.fx / grazing.sqrt();
+        let albedo = tex.sample(
+            px + look.tex_offset[0],
+            py + look.tex_offset[1],
+            footprint,
+            0.5,
+        );
+        let mut ao = 1.0;
+        if look.row_occlusion > 0.0 && px.abs() < rows_extent + 0.5 * s {
+            let r = px / s - 0.5;
+            let dr = (r - r.round()).abs() * s / (2.0 * ao_w);
+            if dr < 1.0 {
+                let q = 1.0 - dr * dr;
+                ao = 1.0 - look.row_occlusion * q * q;
+            }
+        }
+        let lit = 1.0 - scene.shadow.at(px, py);
+        let mut c = [0.0; 3];
+        for ch in 0..3 {
+            c[ch] = albedo[ch] * ao * (look.ambient[ch] + look.sun_rad[ch] * sun_z * lit);
+        }
+        (tt, c)
+    };
+    for pj in 0..ih {
+        let vc = (pj as f32 - v.cy) / v.fy;
+        for pi in 0..iw {
+            let uc = (pi as f32 - v.cx) / v.fx;
+            let dc = v.world_dir(uc, vc);
+            let mut ground: Option<Lin> = None;
+            let mut sky_c: Option<Lin> = None;
+            for sj in 0..k {
+                let j = pj * k + sj;
+                let yc = ((j as f32 + 0.5) / v.k - 0.5 - v.cy) / v.fy;
+                for si in 0..k {
+                    let i = pi * k + si;
+                    let xc = ((i as f32 + 0.5) / v.k - 0.5 - v.cx) / v.fx;
+                    let d = v.world_dir(xc, yc);
+                    let idx = j * t.w + i;
+                    if d[2] < -1e-6 {
+                        t.inv_depth[idx] = -d[2] / v.centre[2];
+                        let c = match ground {
+                            Some(c) => c,
+                            None => {
+                                // Shade at the pixel centre when it sees the ground, else here.
+                                let dd = if dc[2] < -1e-6 { dc } else { d };
+                                let c = ground_at(dd, dot(dd, dd).sqrt()).1;
+                                ground = Some(c);
+                                c
+                            }
+                        };
+                        t.color[idx] = c;
+                    } else {
+                        let c = match sky_c {
+                            Some(c) => c,
+                            None => {
+                                let c = sky(look, if dc[2] >= -1e-6 { dc } else { d });
+                                sky_c = Some(c);
+                                c
+                            }
+                        };
+                        t.color[idx] = c;
+                    }
                 }
-                let grazing = (-d[2] / len).max(0.02);
-                let footprint = tt * len / fk / grazing.sqrt();
-                let albedo =
-                    tex.sample(px + look.tex_offset[0], py + look.tex_offset[1], footprint);
-                // Ambient occlusion near the rows.
-                let mut ao = 1.0;
-                if px.abs() < rows_extent + 0.5 * s {
-                    let r = px / s - 0.5;
-                    let dr = (r - r.round()).abs() * s;
-                    let w = 0.2 * s.min(1.5);
-                    ao = 1.0 - look.row_occlusion * (-(dr / w) * (dr / w)).exp();
-                }
-                let lit = 1.0 - scene.shadow.at(px, py);
-                let mut c = [0.0; 3];
-                for ch in 0..3 {
-                    c[ch] = albedo[ch] * ao * (look.ambient[ch] + look.sun_rad[ch] * sun_z * lit);
-                }
-                t.color[idx] = c;
-            } else {
-                let dn = [d[0] / len, d[1] / len, d[2] / len];
-                let e = dn[2].max(0.0);
-                let mut c = mix3(look.sky_horizon, look.sky_zenith, e.sqrt());
-                if cover > 0.0 && dn[2] > 0.02 {
-                    let u = dn[0] / dn[2] * 1.5 + look.cloud_offset[0];
-                    let w = dn[1] / dn[2] * 1.5 + look.cloud_offset[1];
-                    let n = fbm(u, w, 3, 0, 77);
-                    let m = ((n - (1.0 - cover)) / 0.25).clamp(0.0, 1.0);
-                    let cloud = [
-                        look.sky_horizon[0] * 1.2,
-                        look.sky_horizon[1] * 1.2,
-                        look.sky_horizon[2] * 1.2,
-                    ];
-                    c = mix3(c, cloud, m * (1.0 - (-dn[2] * 8.0).exp()));
-                }
-                let cs = dot(dn, look.sun).max(0.0);
-                let glow = 0.15 * cs.powi(8) + 3.0 * cs.powi(512);
-                for ch in 0..3 {
-                    c[ch] += look.sun_rad[ch] * glow;
-                }
-                t.color[idx] = c;
             }
         }
     }
@@ -297,7 +359,39 @@ fn draw_tri(t: &mut Target, tri: &Tri, v: &ViewF, fully_in_front: bool) {
     }
 }
 
-/// Rasterise a triangle whose vertices are all in front of the near plane.
+/// `ceil` for non-negative values well inside the i32 range.
+#[inline]
+pub(crate) fn fast_ceil(x: f32) -> f32 {
+    let i = x as i32 as f32;
+    if i < x { i + 1.0 } else { i }
+}
+
+/// The sample columns `[lo, hi]` (inclusive, clamped to `0..w`) where the three edge functions
+/// `a x + b` (with `b` already including the row term) are all non-negative.
+#[inline]
+fn span(edges: &[(f32, f32); 3], w: usize) -> Option<(usize, usize)> {
+    let mut lo = 0.0_f32;
+    let mut hi = w as f32 - 1.0;
+    for &(a, b) in edges {
+        if a > 0.0 {
+            lo = lo.max(-b / a);
+        } else if a < 0.0 {
+            hi = hi.min(-b / a);
+        } else if b < 0.0 {
+            return None;
+        }
+    }
+    if lo > hi {
+        return None;
+    }
+    // lo >= 0 and hi >= lo here, so truncation is floor.
+    let lo = fast_ceil(lo);
+    (lo <= hi).then_some((lo as usize, hi as usize))
+}
+
+/// Rasterise a triangle whose vertices are all in front of the near plane: per sample row, the
+/// covered span is computed from the edge functions, then 1/z and colour/z are stepped linearly
+/// (perspective-correct) and depth-tested against the inverse-depth buffer.
 fn raster(t: &mut Target, v: &ViewF, verts: [CVert; 3]) {
     let fxs = v.fx * v.k;
     let fys = v.fy * v.k;
@@ -316,67 +410,81 @@ fn raster(t: &mut Target, v: &ViewF, verts: [CVert; 3]) {
     if !(area.abs() > 1e-9) {
         return;
     }
-    let minx = sx[0].min(sx[1]).min(sx[2]).ceil().max(0.0);
-    let maxx = sx[0].max(sx[1]).max(sx[2]).floor().min(t.w as f32 - 1.0);
     let miny = sy[0].min(sy[1]).min(sy[2]).ceil().max(0.0);
     let maxy = sy[0].max(sy[1]).max(sy[2]).floor().min(t.h as f32 - 1.0);
-    if minx > maxx || miny > maxy {
+    let minx = sx[0].min(sx[1]).min(sx[2]).ceil().max(0.0);
+    let maxx = sx[0].max(sx[1]).max(sx[2]).floor().min(t.w as f32 - 1.0);
+    if miny > maxy || minx > maxx {
         return;
     }
     let inv = 1.0 / area;
-    // Edge functions e_k(x, y) = A_k x + B_k y + C_k, weight of vertex k.
+    // Barycentric weight of vertex k: e_k(x, y) = A_k x + B_k y + C_k.
     let edge = |i: usize, j: usize| {
         let a = (sy[i] - sy[j]) * inv;
         let b = (sx[j] - sx[i]) * inv;
         let c = (sx[i] * sy[j] - sx[j] * sy[i]) * inv;
         (a, b, c)
     };
-    let e0 = edge(1, 2);
-    let e1 = edge(2, 0);
-    let e2 = edge(0, 1);
-    // Perspective-correct attributes: interpolate 1/z and c/z linearly in screen space.
-    let cz: [[f32; 3]; 3] = [
-        [
+    let e = [edge(1, 2), edge(2, 0), edge(0, 1)];
+    // Attributes as planes in screen space: q(x, y) = qa x + qb y + qc.
+    let plane = |q: [f32; 3]| {
+        (
+            e[0].0 * q[0] + e[1].0 * q[1] + e[2].0 * q[2],
+            e[0].1 * q[0] + e[1].1 * q[1] + e[2].1 * q[2],
+            e[0].2 * q[0] + e[1].2 * q[1] + e[2].2 * q[2],
+        )
+    };
+    let pz = plane(iz);
+    let pc = [
+        plane([
             verts[0].c[0] * iz[0],
-            verts[0].c[1] * iz[0],
-            verts[0].c[2] * iz[0],
-        ],
-        [
             verts[1].c[0] * iz[1],
-            verts[1].c[1] * iz[1],
-            verts[1].c[2] * iz[1],
-        ],
-        [
             verts[2].c[0] * iz[2],
+        ]),
+        plane([
+            verts[0].c[1] * iz[0],
+            verts[1].c[1] * iz[1],
             verts[2].c[1] * iz[2],
+        ]),
+        plane([
+            verts[0].c[2] * iz[0],
+            verts[1].c[2] * iz[1],
             verts[2].c[2] * iz[2],
-        ],
+        ]),
     ];
-    let (x0, x1, y0, y1) = (minx as usize, maxx as usize, miny as usize, maxy as usize);
-    for y in y0..=y1 {
+    let tol = 1.0 / (1.0 + DEPTH_EPS);
+    for y in miny as usize..=maxy as usize {
         let fy = y as f32;
-        let fx0 = x0 as f32;
-        let mut w0 = e0.0 * fx0 + e0.1 * fy + e0.2;
-        let mut w1 = e1.0 * fx0 + e1.1 * fy + e1.2;
-        let mut w2 = e2.0 * fx0 + e2.1 * fy + e2.2;
+        let edges = [
+            (e[0].0, e[0].1 * fy + e[0].2),
+            (e[1].0, e[1].1 * fy + e[1].2),
+            (e[2].0, e[2].1 * fy + e[2].2),
+        ];
+        let Some((x0, x1)) = span(&edges, t.w) else {
+            continue;
+        };
+        let (x0, x1) = (x0.max(minx as usize), x1.min(maxx as usize));
+        if x0 > x1 {
+            continue;
+        }
         let row = y * t.w;
-        for x in x0..=x1 {
-            if w0 >= 0.0 && w1 >= 0.0 && w2 >= 0.0 {
-                let izp = w0 * iz[0] + w1 * iz[1] + w2 * iz[2];
+        let fx0 = x0 as f32;
+        let mut izp = pz.0 * fx0 + pz.1 * fy + pz.2;
+        let mut cr = pc[0].0 * fx0 + pc[0].1 * fy + pc[0].2;
+        let mut cg = pc[1].0 * fx0 + pc[1].1 * fy + pc[1].2;
+        let mut cb = pc[2].0 * fx0 + pc[2].1 * fy + pc[2].2;
+        let depth = &mut t.inv_depth[row + x0..=row + x1];
+        let color = &mut t.color[row + x0..=row + x1];
+        for (d, c) in depth.iter_mut().zip(color.iter_mut()) {
+            if izp > *d * tol && izp > 0.0 {
+                *d = izp;
                 let z = 1.0 / izp;
-                let idx = row + x;
-                if z < t.depth[idx] * (1.0 + DEPTH_EPS) {
-                    t.depth[idx] = z;
-                    let mut col = [0.0; 3];
-                    for ch in 0..3 {
-                        col[ch] = (w0 * cz[0][ch] + w1 * cz[1][ch] + w2 * cz[2][ch]) * z;
-                    }
-                    t.color[idx] = col;
-                }
+                *c = [cr * z, cg * z, cb * z];
             }
-            w0 += e0.0;
-            w1 += e1.0;
-            w2 += e2.0;
+            izp += pz.0;
+            cr += pc[0].0;
+            cg += pc[1].0;
+            cb += pc[2].0;
         }
     }
 }
@@ -388,13 +496,14 @@ fn haze(t: &mut Target, look: &Look, v: &ViewF) {
         let yc = ((j as f32 + 0.5) / v.k - 0.5 - v.cy) / v.fy;
         for i in 0..t.w {
             let idx = j * t.w + i;
-            let z = t.depth[idx];
-            if !z.is_finite() {
+            let iz = t.inv_depth[idx];
+            if iz <= 0.0 {
                 continue;
             }
+            let z = 1.0 / iz;
             let xc = ((i as f32 + 0.5) / v.k - 0.5 - v.cx) / v.fx;
             let dist = z * (1.0 + xc * xc + yc * yc).sqrt();
-            let f = 1.0 - (-dist * inv).exp();
+            let f = 1.0 - fast_exp_neg(-dist * inv);
             t.color[idx] = mix3(t.color[idx], look.haze, f);
         }
     }
@@ -446,7 +555,7 @@ pub(crate) fn finish(
                     let level = 0.6 + 0.8 * (s / 255.0).sqrt();
                     s += sigma * level * (0.75 * g + 0.45 * shared);
                 }
-                buf[(y * w + x) * 3 + ch] = s.round().clamp(0.0, 255.0) as u8;
+                buf[(y * w + x) * 3 + ch] = (s + 0.5).clamp(0.0, 255.0) as u8;
             }
         }
     }

@@ -261,50 +261,44 @@ impl ShadowMap {
         if area.abs() < 1e-6 {
             return;
         }
-        let minx = q
-            .iter()
-            .map(|p| p[0])
-            .fold(f32::INFINITY, f32::min)
-            .floor()
-            .max(0.0) as usize;
-        let maxx = q
-            .iter()
-            .map(|p| p[0])
-            .fold(f32::NEG_INFINITY, f32::max)
-            .ceil();
-        let miny = q
-            .iter()
-            .map(|p| p[1])
-            .fold(f32::INFINITY, f32::min)
-            .floor()
-            .max(0.0) as usize;
-        let maxy = q
-            .iter()
-            .map(|p| p[1])
-            .fold(f32::NEG_INFINITY, f32::max)
-            .ceil();
-        if maxx < 0.0 || maxy < 0.0 {
+        let inv = 1.0 / area;
+        // Edge functions of cell centres (x + 0.5, y + 0.5), as a x + b y + c.
+        let edge = |i: usize, j: usize| {
+            let a = (q[i][1] - q[j][1]) * inv;
+            let b = (q[j][0] - q[i][0]) * inv;
+            let c = (q[i][0] * q[j][1] - q[j][0] * q[i][1]) * inv + 0.5 * (a + b);
+            (a, b, c)
+        };
+        let e = [edge(1, 2), edge(2, 0), edge(0, 1)];
+        let ymin = q[0][1].min(q[1][1]).min(q[2][1]);
+        let ymax = q[0][1].max(q[1][1]).max(q[2][1]);
+        if ymax < 0.0 || ymin > self.ny as f32 {
             return;
         }
-        let maxx = (maxx as usize).min(self.nx - 1);
-        let maxy = (maxy as usize).min(self.ny - 1);
-        let sgn = area.signum();
-        for y in miny..=maxy {
-            let py = y as f32 + 0.5;
-            for x in minx..=maxx {
-                let px = x as f32 + 0.5;
-                let e0 = ((q[2][0] - q[1][0]) * (py - q[1][1])
-                    - (q[2][1] - q[1][1]) * (px - q[1][0]))
-                    * sgn;
-                let e1 = ((q[0][0] - q[2][0]) * (py - q[2][1])
-                    - (q[0][1] - q[2][1]) * (px - q[2][0]))
-                    * sgn;
-                let e2 = ((q[1][0] - q[0][0]) * (py - q[0][1])
-                    - (q[1][1] - q[0][1]) * (px - q[0][0]))
-                    * sgn;
-                if e0 >= 0.0 && e1 >= 0.0 && e2 >= 0.0 {
-                    self.data[y * self.nx + x] = 1.0;
+        let y0 = ymin.max(0.0) as usize;
+        let y1 = (ymax.max(0.0) as usize).min(self.ny - 1);
+        for y in y0..=y1 {
+            let fy = y as f32;
+            let mut lo = 0.0_f32;
+            let mut hi = self.nx as f32 - 1.0;
+            let mut empty = false;
+            for &(a, b, c) in &e {
+                let r = b * fy + c;
+                if a > 0.0 {
+                    lo = lo.max(-r / a);
+                } else if a < 0.0 {
+                    hi = hi.min(-r / a);
+                } else if r < 0.0 {
+                    empty = true;
                 }
+            }
+            if empty || lo > hi {
+                continue;
+            }
+            let x0 = crate::render::fast_ceil(lo) as usize;
+            let x1 = hi as usize;
+            if x0 <= x1 {
+                self.data[y * self.nx + x0..=y * self.nx + x1].fill(1.0);
             }
         }
     }
@@ -486,12 +480,14 @@ fn jitter_color(c: Lin, rng: &mut ChaCha8Rng, amount: f32) -> Lin {
 
 /// Segments per leaf at a given distance from the camera (level of detail).
 fn leaf_segments(distance: f32) -> usize {
-    if distance < 5.0 {
+    if distance < 4.0 {
         6
-    } else if distance < 14.0 {
+    } else if distance < 10.0 {
         3
-    } else {
+    } else if distance < 20.0 {
         2
+    } else {
+        1
     }
 }
 
@@ -738,7 +734,9 @@ pub(crate) fn build(domain: &Domain, row_spacing: f64, look: &Look, rng: &mut Ch
                 (_, Some(n)) => n.sample(rng) as f32,
             };
             let x = row_x + dx;
-            let dist = (here * here + x * x).sqrt();
+            // Rows beyond the corridor's neighbours are mostly occluded: coarser detail.
+            let outer = if i < -2 || i > 1 { 2.0 } else { 1.0 };
+            let dist = outer * (here * here + x * x).sqrt();
             b.begin();
             match &domain.plant {
                 Plant::Corn(c) => corn(&mut b, rng, c, [x, here, 0.0], dist),
@@ -901,7 +899,7 @@ pub(crate) fn build(domain: &Domain, row_spacing: f64, look: &Look, rng: &mut Ch
         }
     }
     // Sun shadows on the ground.
-    let cell = (s / 24.0).clamp(0.02, 0.25);
+    let cell = (s / 16.0).clamp(0.03, 0.3);
     let shadow_far = view.min(30.0);
     let mut shadow = ShadowMap::new(
         -(rows as f32 + 1.0) * s,
@@ -920,6 +918,13 @@ pub(crate) fn build(domain: &Domain, row_spacing: f64, look: &Look, rng: &mut Ch
             }
         }
         shadow.blur();
+    }
+    if std::env::var_os("SYNTH_DEBUG_COUNTS").is_some() {
+        eprintln!(
+            "scene: {} triangles in {} groups",
+            b.tris.len(),
+            b.groups.len()
+        );
     }
     Scene {
         tris: b.tris,

@@ -19,6 +19,13 @@ pub(crate) fn hash3(x: i32, y: i32, seed: u32) -> u32 {
     h
 }
 
+/// `floor` for values well inside the i32 range, without the libm call.
+#[inline]
+pub(crate) fn ifloor(x: f32) -> i32 {
+    let i = x as i32;
+    if (i as f32) > x { i - 1 } else { i }
+}
+
 fn lattice(x: i32, y: i32, period: i32, seed: u32) -> f32 {
     let (x, y) = if period > 0 {
         (x.rem_euclid(period), y.rem_euclid(period))
@@ -30,13 +37,12 @@ fn lattice(x: i32, y: i32, period: i32, seed: u32) -> f32 {
 
 /// Smooth value noise in [0, 1]; with `period > 0` it tiles every `period` lattice cells.
 pub(crate) fn value_noise(x: f32, y: f32, period: i32, seed: u32) -> f32 {
-    let x0 = x.floor();
-    let y0 = y.floor();
-    let fx = x - x0;
-    let fy = y - y0;
+    let ix = ifloor(x);
+    let iy = ifloor(y);
+    let fx = x - ix as f32;
+    let fy = y - iy as f32;
     let sx = fx * fx * (3.0 - 2.0 * fx);
     let sy = fy * fy * (3.0 - 2.0 * fy);
-    let (ix, iy) = (x0 as i32, y0 as i32);
     let a = lattice(ix, iy, period, seed);
     let b = lattice(ix + 1, iy, period, seed);
     let c = lattice(ix, iy + 1, period, seed);
@@ -89,11 +95,10 @@ impl Level {
     fn bilinear(&self, u: f32, v: f32) -> Lin {
         let x = u - 0.5;
         let y = v - 0.5;
-        let x0 = x.floor();
-        let y0 = y.floor();
-        let fx = x - x0;
-        let fy = y - y0;
-        let (ix, iy) = (x0 as i32, y0 as i32);
+        let ix = ifloor(x);
+        let iy = ifloor(y);
+        let fx = x - ix as f32;
+        let fy = y - iy as f32;
         let a = self.fetch(ix, iy);
         let b = self.fetch(ix + 1, iy);
         let c = self.fetch(ix, iy + 1);
@@ -236,23 +241,26 @@ impl GroundTexture {
         }
     }
 
-    /// Trilinear lookup at ground point `(x, y)` metres with a footprint of `footprint_m`.
-    pub fn sample(&self, x: f32, y: f32, footprint_m: f32) -> Lin {
-        let lod = (footprint_m / self.texel_m).max(1.0).log2();
+    /// Lookup at ground point `(x, y)` metres with a footprint of `footprint_m`. Between two mip
+    /// levels one is chosen by comparing the fractional level with `dither` in [0, 1) (an ordered
+    /// dither over the supersamples of a pixel, which the box filter turns into a trilinear blend).
+    pub fn sample(&self, x: f32, y: f32, footprint_m: f32, dither: f32) -> Lin {
+        let ratio = (footprint_m / self.texel_m).max(1.0);
+        // Fast log2 from the float's exponent and a linear mantissa (enough for level choice).
+        let bits = ratio.to_bits();
+        let lod = ((bits >> 23) as i32 - 127) as f32
+            + (f32::from_bits((bits & 0x007f_ffff) | 0x3f80_0000) - 1.0);
         let max = (self.levels.len() - 1) as f32;
         let lod = lod.min(max);
-        let l0 = lod.floor() as usize;
-        let l1 = (l0 + 1).min(self.levels.len() - 1);
+        let l0 = lod as usize;
         let f = lod - l0 as f32;
-        let s0 = 1.0 / (self.texel_m * (1u32 << l0) as f32);
-        let a = self.levels[l0].bilinear(x * s0, y * s0);
-        let c = if f > 0.01 && l1 != l0 {
-            let s1 = 0.5 * s0;
-            let b = self.levels[l1].bilinear(x * s1, y * s1);
-            mix3(a, b, f)
+        let level = if f > dither {
+            (l0 + 1).min(self.levels.len() - 1)
         } else {
-            a
+            l0
         };
+        let s = 1.0 / (self.texel_m * (1u32 << level) as f32);
+        let c = self.levels[level].bilinear(x * s, y * s);
         let m = self
             .macro_tex
             .bilinear(x / self.macro_texel_m + 0.37, y / self.macro_texel_m + 0.71);
