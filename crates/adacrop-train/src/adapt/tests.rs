@@ -11,7 +11,7 @@ use adacrop_model::decoder::{KeypointDecoder, KeypointDecoderConfig, TrainablePa
 use adacrop_synth::{
     Domain, GenerateSpec, PoseRanges, RenderOptions, SplitPlan, Synthesizer, generate,
 };
-use burn::module::{ModuleVisitor, Param};
+use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::{Distribution, Tensor};
 
 use super::config::{AdaptConfig, Method};
