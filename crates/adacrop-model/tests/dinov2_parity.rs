@@ -493,3 +493,106 @@ fn fixtures_catch_a_height_width_swap() -> TestResult {
     assert!(diff > 0.1, "{diff}");
     Ok(())
 }
+
+#[test]
+fn foreign_naming_schemes_are_refused_with_names() -> TestResult {
+    let src = fixtures().join(PLAIN);
+    let bytes = std::fs::read(&src)?;
+    let st = SafeTensors::deserialize(&bytes)?;
+    let dir = tempfile::tempdir()?;
+    let config = fixtures().join("dinov2_tiny_d32_l2_h2.config.json");
+    // A classification checkpoint's `dinov2.` prefix: not a DINOv2 backbone file.
+    let prefixed: Vec<(String, TensorView)> = st
+        .tensors()
+        .into_iter()
+        .map(|(k, v)| (format!("dinov2.{k}"), v))
+        .collect();
+    let path = dir.path().join("prefixed.safetensors");
+    std::fs::write(&path, safetensors::serialize(prefixed, None)?)?;
+    match Dinov2Encoder::load_any(&path, Some(&config), None, &default_device()) {
+        Err(Dinov2Error::UnknownKeyFormat { sample }) => {
+            assert!(
+                sample.iter().all(|k| k.starts_with("dinov2.")),
+                "{sample:?}"
+            )
+        }
+        other => panic!("expected UnknownKeyFormat, got {other:?}"),
+    }
+    // transformers 5 module names (q_proj, ...): every renamed key is reported both ways.
+    let renamed: Vec<(String, TensorView)> = st
+        .tensors()
+        .into_iter()
+        .map(|(k, v)| {
+            (
+                k.replace("attention.attention.query", "attention.q_proj"),
+                v,
+            )
+        })
+        .collect();
+    let path = dir.path().join("renamed.safetensors");
+    std::fs::write(&path, safetensors::serialize(renamed, None)?)?;
+    match Dinov2Encoder::load_any(&path, Some(&config), None, &default_device()) {
+        Err(Dinov2Error::Keys {
+            missing,
+            unexpected,
+        }) => {
+            assert_eq!(missing.len(), 4, "{missing:?}"); // weight + bias, 2 blocks
+            assert!(
+                missing.contains(&"encoder.layer.1.attention.attention.query.bias".to_string())
+            );
+            assert!(unexpected.contains(&"encoder.layer.0.attention.q_proj.weight".to_string()));
+            assert_eq!(unexpected.len(), 4, "{unexpected:?}");
+        }
+        other => panic!("expected a key error, got {other:?}"),
+    }
+    Ok(())
+}
+
+#[test]
+fn config_structure_wins_and_the_tensor_is_named() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let two = edited_config(
+        &dir,
+        Some("dinov2_tiny_d32_l2_h2_reg4.config.json"),
+        &[("num_register_tokens", serde_json::json!(2))],
+    )?;
+    let weights = fixtures().join("dinov2_tiny_d32_l2_h2_reg4.safetensors");
+    match Dinov2Encoder::load_any(&weights, Some(&two), None, &default_device()) {
+        Err(Dinov2Error::ShapeMismatch {
+            key,
+            expected,
+            found,
+        }) => {
+            assert_eq!(key, "embeddings.register_tokens");
+            assert_eq!((expected, found), (vec![1, 2, 32], vec![1, 4, 32]));
+        }
+        other => panic!("expected ShapeMismatch, got {other:?}"),
+    }
+    let swiglu = edited_config(
+        &dir,
+        Some("dinov2_tiny_d32_l2_h2.config.json"),
+        &[("use_swiglu_ffn", serde_json::json!(true))],
+    )?;
+    match Dinov2Encoder::load_any(
+        &fixtures().join(PLAIN),
+        Some(&swiglu),
+        None,
+        &default_device(),
+    ) {
+        Err(Dinov2Error::Keys {
+            missing,
+            unexpected,
+        }) => {
+            assert!(
+                missing.contains(&"encoder.layer.0.mlp.weights_in.weight".to_string()),
+                "{missing:?}"
+            );
+            assert!(
+                unexpected.contains(&"encoder.layer.1.mlp.fc2.bias".to_string()),
+                "{unexpected:?}"
+            );
+        }
+        other => panic!("expected a key error, got {other:?}"),
+    }
+    Ok(())
+}

@@ -213,27 +213,28 @@ pub(crate) fn resolve(
             "width {dim} is not divisible into {heads} heads"
         )));
     }
-    let (mlp, mlp_hidden) = facts
-        .mlp
+    // Where the config states a structural fact, it wins over the shapes: the strict key and
+    // shape checks then name the offending tensors (more useful than a field mismatch).
+    let config_mlp = cfg
+        .use_swiglu_ffn
+        .map(|s| if s { MlpKind::SwiGlu } else { MlpKind::Gelu });
+    let mlp = config_mlp
+        .or(facts.mlp.map(|m| m.0))
         .ok_or_else(|| Dinov2Error::Unsupported("block 0 has no MLP weights".into()))?;
-    if let Some(swiglu) = cfg.use_swiglu_ffn {
-        agree("use_swiglu_ffn", Some(swiglu), mlp == MlpKind::SwiGlu)?;
-    }
-    if let Some(ratio) = cfg.mlp_ratio {
+    let config_hidden = cfg.mlp_ratio.map(|ratio| {
         let plain = (dim as f64 * ratio) as usize;
         // HF's SwiGLU keeps two thirds of the width, rounded up to a multiple of 8.
-        let expected = match mlp {
+        match mlp {
             MlpKind::Gelu => plain,
             MlpKind::SwiGlu => (plain * 2 / 3).div_ceil(8) * 8,
-        };
-        agree("mlp_ratio (hidden width)", Some(expected), mlp_hidden)?;
-    }
-    let registers = agree(
-        "num_register_tokens",
-        cfg.num_register_tokens,
-        facts.registers,
-    )?;
-    let qkv_bias = agree("qkv_bias", cfg.qkv_bias, facts.qkv_bias)?;
+        }
+    });
+    let shape_hidden = facts.mlp.filter(|m| m.0 == mlp).map(|m| m.1);
+    let mlp_hidden = config_hidden.or(shape_hidden).ok_or_else(|| {
+        Dinov2Error::Unsupported("cannot tell the MLP width (no mlp_ratio, no MLP weights)".into())
+    })?;
+    let registers = cfg.num_register_tokens.unwrap_or(facts.registers);
+    let qkv_bias = cfg.qkv_bias.unwrap_or(facts.qkv_bias);
     // HF's SwiGLU ignores hidden_act (always SiLU); the GELU MLP supports the exact GELU only.
     match cfg.hidden_act.as_deref() {
         Some(other) if other != "gelu" && mlp == MlpKind::Gelu => {
