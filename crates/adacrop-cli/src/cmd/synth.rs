@@ -53,6 +53,7 @@ pub struct Args {
 
 /// Run the subcommand.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    anyhow::ensure!(args.frames >= 1, "--frames must be at least 1");
     let rig = match &args.rig {
         Some(path) => Rig::from_json_file(path)?,
         None => Rig::default_rig(),
