@@ -106,7 +106,7 @@ pub struct OptimizerConfig {
 }
 
 fn default_lr() -> f64 {
-    2e-3
+    3e-3
 }
 fn default_weight_decay() -> f64 {
     1e-4
@@ -299,7 +299,7 @@ pub struct SourceTrainConfig {
 }
 
 fn default_epochs() -> usize {
-    30
+    12
 }
 fn default_batch_size() -> usize {
     16
