@@ -13,6 +13,7 @@ const BENCHES: &[(&str, &str, &str)] = &[
     ("synth", "adacrop-synth", "synth"),
     ("encoders", "adacrop-model", "encoders"),
     ("decoder", "adacrop-model", "decoder"),
+    ("dinov2", "adacrop-model", "dinov2"),
     ("adapt", "adacrop-train", "adapt"),
 ];
 
@@ -32,7 +33,7 @@ fn main() -> anyhow::Result<()> {
                 "usage: cargo xtask <task>\n\n\
                  tasks:\n  ci         fmt check, tidy, then the README's test command ({})\n  \
                  tidy       check that every source file opens with a `//!` line\n  \
-                 bench [synth|encoders|decoder|adapt|all]  run the benchmarks (release)\n  \
+                 bench [synth|encoders|decoder|dinov2|adapt|all]  run the benchmarks (release)\n  \
                  fixtures   regenerate the DINOv2 reference fixtures (needs python3 with torch, transformers)",
                 TEST_COMMAND.join(" ")
             );
@@ -70,7 +71,7 @@ fn ci() -> anyhow::Result<()> {
 fn bench(which: &str) -> anyhow::Result<()> {
     let selected: Vec<_> = BENCHES.iter().filter(|(n, ..)| which == "all" || *n == which).collect();
     if selected.is_empty() {
-        bail!("unknown benchmark `{which}` (synth, encoders, decoder, adapt, all)");
+        bail!("unknown benchmark `{which}` (synth, encoders, decoder, dinov2, adapt, all)");
     }
     for (_, package, target) in selected {
         cargo(&["bench", "-p", package, "--bench", target])?;
