@@ -155,6 +155,34 @@ fn profile_layers(reps: usize) {
         });
         report(&format!("conv3x3 {cin}->{cout} at {hw}x{hw}"), fwd, both);
     }
+    // Weight gradient only (input untracked, as for block 1's first conv), and the same conv
+    // written as nine shifted matmuls (a candidate replacement with a gemm-shaped backward).
+    for (cin, cout, hw) in [(384, 128, 32), (128, 64, 64)] {
+        let conv = Conv2dConfig::new([cin, cout], [3, 3])
+            .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+            .with_bias(false)
+            .init(&device);
+        let x = Tensor::<4>::random([n, cin, hw, hw], Distribution::Normal(0.0, 1.0), &device);
+        let both = time(reps, || {
+            let _ = conv.forward(x.clone()).sum().backward();
+        });
+        report(
+            &format!("conv3x3 {cin}->{cout} {hw}x{hw} w-grad only"),
+            f64::NAN,
+            both,
+        );
+        let w = conv.weight.val();
+        let fwd = time(reps, || sync(&conv3x3_matmul(x.clone(), w.clone())));
+        let both = time(reps, || {
+            let _ = conv3x3_matmul(x.clone(), w.clone()).sum().backward();
+        });
+        report(&format!("  as 9 matmuls, w-grad only"), fwd, both);
+        let xt = x.clone().require_grad();
+        let both = time(reps, || {
+            let _ = conv3x3_matmul(xt.clone(), w.clone()).sum().backward();
+        });
+        report(&format!("  as 9 matmuls, w+x grad"), f64::NAN, both);
+    }
     for (c, hw) in [(128, 32), (64, 64)] {
         let bn = BatchNormConfig::new(c).init(&device);
         let x = rand([n, c, hw, hw]);
@@ -169,6 +197,34 @@ fn profile_layers(reps: usize) {
         });
         report(&format!("relu {c}ch {hw}x{hw}"), fwd, both);
     }
+}
+
+/// A 3x3 convolution (padding 1, no bias) as nine shifted matmuls.
+fn conv3x3_matmul(x: Tensor<4>, weight: Tensor<4>) -> Tensor<4> {
+    use burn::tensor::ops::PadMode;
+    let [n, cin, h, w] = x.dims();
+    let cout = weight.dims()[0];
+    let xp = x.pad((1, 1, 1, 1), PadMode::Constant(0.0));
+    let mut out: Option<Tensor<3>> = None;
+    for ky in 0..3 {
+        for kx in 0..3 {
+            let xk = xp
+                .clone()
+                .slice([0..n, 0..cin, ky..ky + h, kx..kx + w])
+                .reshape([n, cin, h * w]);
+            let wk = weight
+                .clone()
+                .slice([0..cout, 0..cin, ky..ky + 1, kx..kx + 1])
+                .reshape([1, cout, cin]);
+            let y = wk.matmul(xk);
+            out = Some(match out {
+                None => y,
+                Some(o) => o + y,
+            });
+        }
+    }
+    out.map(|o| o.reshape([n, cout, h, w]))
+        .unwrap_or_else(|| Tensor::zeros([n, cout, h, w], &weight.device()))
 }
 
 /// Run the PyTorch twin and parse its `key value` lines (ms/image).
