@@ -150,8 +150,8 @@ fn convergence_votes_peak_at_the_vanishing_point() {
     ] {
         let img = rows_image(308, 224, vp, &bottoms);
         let f = encode(&img, size, false);
-        // ExG vanishing-point vote, 3x3 smoothed: channel OFF_VOTES + 6 + 5.
-        let c = OFF_VOTES + 6 + 5;
+        // ExG line-intersection density, 3x3 smoothed: channel OFF_VOTES + 5.
+        let c = OFF_VOTES + 5;
         let plane = &f[c * h * w..(c + 1) * h * w];
         let (best, _) =
             plane.iter().enumerate().fold(

@@ -214,12 +214,16 @@ fn another_encoder_id_never_sees_stale_features() -> Result<(), Box<dyn std::err
         Err(CacheError::WrongEncoder { .. })
     ));
 
-    // Another recipe/weights hash that shares the slug prefix: refused, not served.
-    let mut id = enc.id();
-    id.weights_hash.push_str("-and-a-longer-suffix");
-    assert_eq!(id.slug(), enc.id().slug());
+    // Two weights hashes that share the slug's 16-character prefix: the second is refused,
+    // not served the first one's features.
+    let mut one = enc.id();
+    one.weights_hash = "0123456789abcdef-one".into();
+    let mut two = one.clone();
+    two.weights_hash = "0123456789abcdef-two".into();
+    assert_eq!(one.slug(), two.slug());
+    FeatureCache::open(dir.path(), &one, CacheDtype::F16)?;
     assert!(matches!(
-        FeatureCache::open(dir.path(), &id, CacheDtype::F16),
+        FeatureCache::open(dir.path(), &two, CacheDtype::F16),
         Err(CacheError::IdMismatch { .. })
     ));
     // Another name: another folder.

@@ -34,21 +34,29 @@
 //! | 128 | 16 | `hog_signed` | signed ExG gradient histograms (plant↔soil polarity): index `scale·8 + bin`, scales 1, 2 |
 //! | 144 | 12 | `structure` | structure tensor: index `(source·2 + scale)·3 + {coherence, c·cos 2θ, c·sin 2θ}`, scales 2, 4 |
 //! | 156 | 192 | `context` | a 48-channel core (below) pooled over 4 neighbourhoods: index `pool·48 + core`; pools: 3x3 tokens, 7x7 tokens, whole token row, whole token column (in-bounds means) |
-//! | 348 | 18 | `votes` | line-convergence votes: index `smooth·6 + {I+, I−, ExG+, ExG−, I vp, ExG vp}`; smooth = none, 3x3, 7x7 |
+//! | 348 | 18 | `votes` | `0, 1` ExG line support `+, −`; `2, 3` the same 3x3-smoothed; `4, 5, 6` ExG intersection density raw, 3x3, 7x7; `7` I intersection density 3x3; `8..18` corridor: for score ∈ {soil, plant}: `8 + score·5 + {row offset, row spread, row mass, band offset, band spread}` |
 //! | 366 | 4 | `bottom` | where the token lines cross the image bottom, per column: `{I+, I−, ExG+, ExG−}` |
 //! | 370 | 14 | `position` | `u, v` in `(−1, 1)` at the token centre, then for `k = 1, 2, 4`: `sin πku, cos πku, sin πkv, cos πkv` |
 //!
 //! The context core is: the 8 colour means, the std of I and ExG, the unsigned histograms of I
 //! and ExG at scales 1 and 2 (32), and the structure tensors of I and ExG at scale 2 (6).
 //!
-//! **Votes**: every token whose patch has a coherent, oblique structure (structure tensor of the
-//! source at scale 4) defines a line through its centre along the edge direction. It votes, with
-//! weight `coherence · √energy · |direction_v|`, into tokens on the half-line *upwards* of
-//! itself (more than about one token away, Gaussian in the perpendicular distance with a width
-//! that grows with distance). `+` collects lines rising to the right (typically the left crop
-//! row), `−` lines rising to the left; `vp = √(+ · −)` peaks where both families meet, i.e. at
-//! the vanishing point. Votes are normalised by the image's total vote weight (so they are a
-//! fraction, comparable across images and domains) and square-rooted.
+//! **Votes**: every token whose neighbourhood has a coherent structure (structure tensor of
+//! the source at a coarse scale: box blur radius 6 px, gradient step 6 px, integrated over 3x3
+//! tokens) defines a line through its centre along the edge direction, with weight
+//! `coherence · √energy · |direction_v|`. *Line support* `+` / `−`: each line votes into the
+//! tokens on its half-line *upwards* of itself (beyond about one token, Gaussian in the
+//! perpendicular distance); `+` collects lines rising to the right (typically the left crop
+//! row), `−` lines rising to the left. *Intersection density*: every pair of lines whose
+//! intersection lies above both tokens splats `w1 · w2 · |sin angle|` bilinearly at the
+//! intersection — it peaks where many structures converge, i.e. at the vanishing point. Both are
+//! normalised by the image's total weight (so comparable across images) and square-rooted.
+//! *Corridor*: per-pixel soil score `clamp((r − b)/0.15) · clamp((0.05 − ExG)/0.1)` and plant
+//! score `clamp((ExG − 0.02)/0.1)` are averaged per token; for each token row (and the 3-row band
+//! around it) the score-weighted centroid and spread of the column position `u` give each token
+//! its offset from the row's soil corridor / plant mass in units of the spread (±4 clamped), the
+//! spread (×2) and the row's mean score (`2m − 1`). The soil corridor narrows to the vanishing
+//! point and its edges are the row lines.
 //! **Bottom**: the same lines extended downwards to the bottom image edge deposit their weight
 //! (Gaussian, one token wide) into the column where they cross; the value is broadcast to every
 //! token of that column.
@@ -57,8 +65,8 @@
 //! Features of the mirrored image are the mirrored features up to a fixed channel permutation and
 //! sign ([`flip_rules`]): colour statistics and the vertical position channels are invariant;
 //! sub-patch quadrants swap left↔right; unsigned histogram bins map `k → −k mod 8`, signed ones
-//! `k → 4 − k mod 8`; `c·sin 2θ` changes sign; `+`/`−` vote families swap; `u` and `sin πku`
-//! change sign. Applying [`mirror_features`] to the features of an image gives (to float
+//! `k → 4 − k mod 8`; `c·sin 2θ` changes sign; `+`/`−` vote families swap; corridor offsets,
+//! `u` and `sin πku` change sign. Applying [`mirror_features`] to the features of an image gives (to float
 //! rounding) the features of the mirrored image.
 //!
 //! The recipe version is [`BUILTIN_VERSION`]; it is the encoder id's `weights_hash` and must be
@@ -70,7 +78,7 @@ use rayon::prelude::*;
 use super::{Encoder, EncoderId, IMAGENET_MEAN, IMAGENET_STD, PATCH};
 
 /// Version of the feature recipe (the id's `weights_hash`); bump on any change.
-pub const BUILTIN_VERSION: &str = "builtin-recipe-v1";
+pub const BUILTIN_VERSION: &str = "recipe-v2";
 
 /// Feature width D.
 pub const BUILTIN_DIM: usize = 384;
@@ -110,6 +118,7 @@ pub const OFF_BOTTOM: usize = 366;
 pub const OFF_POSITION: usize = 370;
 const N_BASE: usize = OFF_CONTEXT;
 const N_CORE: usize = 48;
+const N_VOTES: usize = 18;
 
 /// A named group of channels (see the module docs for what each holds).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -271,13 +280,19 @@ pub fn flip_rules() -> Vec<FlipRule> {
             });
         }
     }
-    for smooth in 0..3 {
-        for partner in [1, 0, 3, 2, 4, 5] {
-            rules.push(FlipRule {
-                source: OFF_VOTES + smooth * 6 + partner,
-                sign: 1.0,
-            });
-        }
+    // votes: ExG± raw, ExG± 3x3 (swap), vp raw/3x3/7x7 and I vp (invariant), corridor.
+    for partner in [1usize, 0, 3, 2, 4, 5, 6, 7] {
+        rules.push(FlipRule {
+            source: OFF_VOTES + partner,
+            sign: 1.0,
+        });
+    }
+    for k in 0..10 {
+        let offset = k % 5 == 0 || k % 5 == 3;
+        rules.push(FlipRule {
+            source: OFF_VOTES + 8 + k,
+            sign: if offset { -1.0 } else { 1.0 },
+        });
     }
     for partner in [1, 0, 3, 2] {
         rules.push(FlipRule {
@@ -642,6 +657,139 @@ fn votes(lines: &[(f32, f32, f32)], gw: usize, gh: usize) -> (Vec<[f32; 2]>, Vec
     (acc, bottom)
 }
 
+/// Blur radius and gradient step (pixels) of the coarse structure that casts the votes.
+const VOTE_BLUR: usize = 6;
+/// Gradient step of the vote structure.
+const VOTE_STEP: usize = 6;
+/// Token radius over which the vote structure tensor is integrated.
+const VOTE_POOL: usize = 1;
+
+/// The line each token casts for the votes: `(weight, dx, dy)` with `(dx, dy)` the unit edge
+/// direction pointing up (`dy <= 0`), from the coarse-scale structure tensor integrated over the
+/// token's in-bounds `(2·VOTE_POOL+1)²` neighbourhood.
+fn coarse_lines(map: &Map, gw: usize, gh: usize, gscale: f32) -> Vec<(f32, f32, f32)> {
+    let (gx, gy) = map.box_blur(VOTE_BLUR).gradient(VOTE_STEP);
+    let width = map.w;
+    let mut tensor = vec![0.0f32; gw * gh * 3];
+    for (p, (a, b)) in gx.iter().zip(&gy).enumerate() {
+        let t = ((p / width) / PATCH) * gw + (p % width) / PATCH;
+        tensor[t * 3] += a * a;
+        tensor[t * 3 + 1] += a * b;
+        tensor[t * 3 + 2] += b * b;
+    }
+    let pooled = pool_square(&tensor, 3, gw, gh, VOTE_POOL);
+    (0..gw * gh)
+        .map(|t| {
+            let (coh, c2, s2, energy) = structure(
+                [pooled[t * 3], pooled[t * 3 + 1], pooled[t * 3 + 2]],
+                (PATCH * PATCH) as f32,
+                gscale,
+            );
+            // Edge (line) direction is perpendicular to the dominant gradient angle θ.
+            let theta = 0.5 * s2.atan2(c2);
+            let (mut dx, mut dy) = (-theta.sin(), theta.cos());
+            if dy > 0.0 {
+                dx = -dx;
+                dy = -dy;
+            }
+            let weight = coh.min(1.0) * (energy.sqrt() / gscale).min(4.0) * dy.abs();
+            (weight, dx, dy)
+        })
+        .collect()
+}
+
+/// Density of pairwise line intersections (see the module docs): every pair of token lines
+/// whose intersection lies above both tokens splats `w1 · w2 · |sin angle|` bilinearly onto the
+/// token grid; normalised by the total pair weight (× token count) and square-rooted.
+fn intersections(lines: &[(f32, f32, f32)], gw: usize, gh: usize) -> Vec<f32> {
+    let n = gw * gh;
+    let mut acc = vec![0.0f32; n];
+    let strong: Vec<(f32, f32, f32, f32, f32)> = lines
+        .iter()
+        .enumerate()
+        .filter(|(_, l)| l.0 > 0.0)
+        .map(|(t, &(w, dx, dy))| ((t % gw) as f32 + 0.5, (t / gw) as f32 + 0.5, w, dx, dy))
+        .collect();
+    let mut total = 0.0f32;
+    for (k, &(x1, y1, w1, dx1, dy1)) in strong.iter().enumerate() {
+        for &(x2, y2, w2, dx2, dy2) in &strong[k + 1..] {
+            let cross = dx1 * dy2 - dy1 * dx2;
+            let weight = w1 * w2 * cross.abs();
+            total += weight;
+            if cross.abs() < 1e-3 {
+                continue;
+            }
+            let (rx, ry) = (x2 - x1, y2 - y1);
+            let a = (rx * dy2 - ry * dx2) / cross;
+            let b = (rx * dy1 - ry * dx1) / cross;
+            let weight = weight * smoothstep(0.5, 1.5, a) * smoothstep(0.5, 1.5, b);
+            if weight <= 0.0 {
+                continue;
+            }
+            // Bilinear splat at the intersection (token-centre coordinates).
+            let (fx, fy) = (x1 + a * dx1 - 0.5, y1 + a * dy1 - 0.5);
+            if !(fx > -1.0 && fy > -1.0 && fx < gw as f32 && fy < gh as f32) {
+                continue;
+            }
+            let (j0, i0) = (fx.floor(), fy.floor());
+            let (tx, ty) = (fx - j0, fy - i0);
+            for (di, wy) in [(0, 1.0 - ty), (1, ty)] {
+                for (dj, wx) in [(0, 1.0 - tx), (1, tx)] {
+                    let (i, j) = (i0 as i64 + di, j0 as i64 + dj);
+                    if i >= 0 && j >= 0 && (i as usize) < gh && (j as usize) < gw {
+                        acc[i as usize * gw + j as usize] += weight * wx * wy;
+                    }
+                }
+            }
+        }
+    }
+    let norm = n as f32 / (total + 1e-6);
+    acc.iter().map(|a| (a * norm).sqrt()).collect()
+}
+
+/// Corridor statistics of a per-token score map (soil or plant): per token
+/// `[offset, spread, mass]` of its token row and `[offset, spread]` of the 3-row band around
+/// it. `offset = (u − centroid) / max(spread, 0.1)` (clamped to ±4), with `u ∈ (−1, 1)` the
+/// token column and centroid/spread the score-weighted mean/std of `u` over the row (band);
+/// `spread` is reported ×2, `mass` is `2 · mean score − 1`.
+fn corridor_stats(score: &[f32], gw: usize, gh: usize) -> Vec<[f32; 5]> {
+    let u = |j: usize| 2.0 * (j as f32 + 0.5) / gw as f32 - 1.0;
+    // Per row: Σs, Σs·u, Σs·u².
+    let mut sums = vec![[0.0f32; 3]; gh];
+    for i in 0..gh {
+        for j in 0..gw {
+            let sv = score[i * gw + j];
+            sums[i][0] += sv;
+            sums[i][1] += sv * u(j);
+            sums[i][2] += sv * u(j) * u(j);
+        }
+    }
+    let stats = |m: f32, mu: f32, m2: f32| {
+        let c = mu / (m + 1e-3);
+        let var = (m2 / (m + 1e-3) - c * c).max(0.0);
+        (c, var.sqrt())
+    };
+    let mut out = vec![[0.0f32; 5]; gw * gh];
+    for i in 0..gh {
+        let (c, sd) = stats(sums[i][0], sums[i][1], sums[i][2]);
+        let (i0, i1) = (i.saturating_sub(1), (i + 1).min(gh - 1));
+        let band = (i0..=i1).fold([0.0f32; 3], |a, k| {
+            [a[0] + sums[k][0], a[1] + sums[k][1], a[2] + sums[k][2]]
+        });
+        let (cb, sdb) = stats(band[0], band[1], band[2]);
+        for j in 0..gw {
+            out[i * gw + j] = [
+                ((u(j) - c) / sd.max(0.1)).clamp(-4.0, 4.0),
+                2.0 * sd,
+                2.0 * sums[i][0] / gw as f32 - 1.0,
+                ((u(j) - cb) / sdb.max(0.1)).clamp(-4.0, 4.0),
+                2.0 * sdb,
+            ];
+        }
+    }
+    out
+}
+
 /// Encode one normalised planar image `[3, H, W]` into `[384, H/14, W/14]`.
 fn encode_one(img: &[f32], height: usize, width: usize) -> Vec<f32> {
     let (gw, gh) = (width / PATCH, height / PATCH);
@@ -652,6 +800,9 @@ fn encode_one(img: &[f32], height: usize, width: usize) -> Vec<f32> {
     let mut maps = vec![vec![0.0f32; plane]; N_MAPS];
     let mut src_i = vec![0.0f32; plane];
     let mut src_g = vec![0.0f32; plane];
+    // Per-token soil and plant scores (corridor features).
+    let mut soil_tok = vec![0.0f32; ntok];
+    let mut plant_tok = vec![0.0f32; ntok];
     let sqrt3_2 = 3f32.sqrt() * 0.5;
     for p in 0..plane {
         let r = img[p] * IMAGENET_STD[0] + IMAGENET_MEAN[0];
@@ -677,6 +828,9 @@ fn encode_one(img: &[f32], height: usize, width: usize) -> Vec<f32> {
         }
         src_i[p] = i;
         src_g[p] = exg;
+        let t = ((p / width) / PATCH) * gw + (p % width) / PATCH;
+        soil_tok[t] += ((r - b) / 0.15).clamp(0.0, 1.0) * ((0.05 - exg) / 0.1).clamp(0.0, 1.0);
+        plant_tok[t] += ((exg - 0.02) / 0.1).clamp(0.0, 1.0);
     }
 
     let mut base = vec![0.0f32; ntok * N_BASE];
@@ -747,25 +901,15 @@ fn encode_one(img: &[f32], height: usize, width: usize) -> Vec<f32> {
                     }
                 }
                 if si >= 1 {
-                    let (coh, c2, s2, energy) = structure(st.tensor[t], npatch, gscale);
+                    let (coh, c2, s2, _) = structure(st.tensor[t], npatch, gscale);
                     let o = OFF_STRUCTURE + (src * 2 + si - 1) * 3;
                     f[o] = 2.0 * coh - 0.6;
                     f[o + 1] = 2.0 * coh * c2;
                     f[o + 2] = 2.0 * coh * s2;
-                    if si == 2 {
-                        // Edge (line) direction is perpendicular to the dominant gradient angle θ.
-                        let theta = 0.5 * s2.atan2(c2);
-                        let (mut dx, mut dy) = (-theta.sin(), theta.cos());
-                        if dy > 0.0 {
-                            dx = -dx;
-                            dy = -dy;
-                        }
-                        let weight = coh.min(1.0) * (energy.sqrt() / gscale).min(4.0) * dy.abs();
-                        lines[src][t] = (weight, dx, dy);
-                    }
                 }
             }
         }
+        lines[src] = coarse_lines(&map, gw, gh, gscale);
     }
 
     // Context pools of the core.
@@ -791,22 +935,45 @@ fn encode_one(img: &[f32], height: usize, width: usize) -> Vec<f32> {
     }
 
     // Votes.
-    let (acc_i, bot_i) = votes(&lines[0], gw, gh);
+    let (_, bot_i) = votes(&lines[0], gw, gh);
     let (acc_g, bot_g) = votes(&lines[1], gw, gh);
-    let mut vote_buf = vec![0.0f32; ntok * 6];
+    let vp_i = intersections(&lines[0], gw, gh);
+    let vp_g = intersections(&lines[1], gw, gh);
+    let mut pair = vec![0.0f32; ntok * 6];
     for t in 0..ntok {
-        let v = [
-            acc_i[t][0],
-            acc_i[t][1],
+        pair[t * 6..(t + 1) * 6].copy_from_slice(&[
             acc_g[t][0],
             acc_g[t][1],
-            (acc_i[t][0] * acc_i[t][1]).sqrt(),
-            (acc_g[t][0] * acc_g[t][1]).sqrt(),
-        ];
-        vote_buf[t * 6..(t + 1) * 6].copy_from_slice(&v);
+            vp_g[t],
+            vp_i[t],
+            0.0,
+            0.0,
+        ]);
     }
-    let v3 = pool_square(&vote_buf, 6, gw, gh, 1);
-    let v7 = pool_square(&vote_buf, 6, gw, gh, 3);
+    let p3v = pool_square(&pair, 6, gw, gh, 1);
+    let p7v = pool_square(&pair, 6, gw, gh, 3);
+    let npatch_f = (PATCH * PATCH) as f32;
+    let soil: Vec<f32> = soil_tok.iter().map(|v| v / npatch_f).collect();
+    let plant: Vec<f32> = plant_tok.iter().map(|v| v / npatch_f).collect();
+    let corridor = [
+        corridor_stats(&soil, gw, gh),
+        corridor_stats(&plant, gw, gh),
+    ];
+    let mut vote_buf = vec![0.0f32; ntok * N_VOTES];
+    for t in 0..ntok {
+        let v = &mut vote_buf[t * N_VOTES..(t + 1) * N_VOTES];
+        v[0] = pair[t * 6];
+        v[1] = pair[t * 6 + 1];
+        v[2] = p3v[t * 6];
+        v[3] = p3v[t * 6 + 1];
+        v[4] = pair[t * 6 + 2];
+        v[5] = p3v[t * 6 + 2];
+        v[6] = p7v[t * 6 + 2];
+        v[7] = p3v[t * 6 + 3];
+        for (m, c) in corridor.iter().enumerate() {
+            v[8 + m * 5..8 + (m + 1) * 5].copy_from_slice(&c[t]);
+        }
+    }
 
     // Assemble channel-major output.
     let mut out = vec![0.0f32; BUILTIN_DIM * ntok];
@@ -822,9 +989,8 @@ fn encode_one(img: &[f32], height: usize, width: usize) -> Vec<f32> {
                 f[OFF_CONTEXT + 2 * N_CORE + k] = row_mean[i * N_CORE + k];
                 f[OFF_CONTEXT + 3 * N_CORE + k] = col_mean[j * N_CORE + k];
             }
-            f[OFF_VOTES..OFF_VOTES + 6].copy_from_slice(&vote_buf[t * 6..(t + 1) * 6]);
-            f[OFF_VOTES + 6..OFF_VOTES + 12].copy_from_slice(&v3[t * 6..(t + 1) * 6]);
-            f[OFF_VOTES + 12..OFF_VOTES + 18].copy_from_slice(&v7[t * 6..(t + 1) * 6]);
+            f[OFF_VOTES..OFF_VOTES + N_VOTES]
+                .copy_from_slice(&vote_buf[t * N_VOTES..(t + 1) * N_VOTES]);
             f[OFF_BOTTOM..OFF_BOTTOM + 4].copy_from_slice(&[
                 bot_i[j][0],
                 bot_i[j][1],
