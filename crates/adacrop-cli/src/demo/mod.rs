@@ -15,14 +15,13 @@ use adacrop_data::{Progress, Split};
 use adacrop_geometry::Rig;
 use adacrop_model::backend::default_device;
 use adacrop_synth::{Domain, GenerateSpec, PoseRanges, RenderOptions, SplitPlan, Synthesizer};
-use adacrop_train::adapt::{AdaptOptions, AdaptReport, AdaptRun, Method, adapt};
+use adacrop_train::adapt::{AdaptOptions, Method, adapt};
 use adacrop_train::evaluate::{Evaluation, evaluate_split};
 use adacrop_train::model::TrainedModel;
 use adacrop_train::runlog::RunFolder;
 use adacrop_train::source::{SourceOptions, train_source};
 use anyhow::Context;
 
-use crate::plot::{Panel, Series, write_panels};
 use plan::{ORCHARD_RIG_JSON, Plan};
 use report::{
     DEMO_REPORT_FORMAT, DemoReport, IterationDigest, MethodResult, SourceSummary, TargetResult,
@@ -153,58 +152,6 @@ fn synthesize(
     };
     Ok(adacrop_synth::generate(&synth, &spec, out, progress)
         .with_context(|| format!("rendering {domain_name} into {}", out.display()))?)
-}
-
-/// Draw an adaptation run's plots: `stage1.png` (loss and batch VP disparity per step) and
-/// `labels.png` (pseudo-labelled images and rejected pairs per iteration).
-pub fn plot_adapt(run: &AdaptRun, report: &AdaptReport) -> anyhow::Result<()> {
-    if let Some(s1) = report.stage1.as_ref().filter(|s| !s.steps.is_empty()) {
-        let series =
-            |label: &str, f: &dyn Fn(&adacrop_train::adapt::report::Stage1Step) -> f64| Series {
-                label: label.into(),
-                points: s1.steps.iter().map(|s| (s.step as f64, f(s))).collect(),
-            };
-        write_panels(
-            &run.stage1_plot(),
-            &[
-                Panel {
-                    series: vec![series("loss", &|s| s.loss)],
-                    log_y: false,
-                },
-                Panel {
-                    series: vec![
-                        series("VP disparity px", &|s| s.disparity_px),
-                        series("tether px", &|s| s.tether_px),
-                    ],
-                    log_y: false,
-                },
-            ],
-        )?;
-    }
-    if !report.iterations.is_empty() {
-        let series =
-            |label: &str, f: &dyn Fn(&adacrop_train::adapt::LabelCounts) -> usize| Series {
-                label: label.into(),
-                points: report
-                    .iterations
-                    .iter()
-                    .map(|i| (i.iteration as f64, f(&i.counts) as f64))
-                    .collect(),
-            };
-        write_panels(
-            &run.labels_plot(),
-            &[Panel {
-                series: vec![
-                    series("images labelled", &|c| c.images),
-                    series("both", &|c| c.both),
-                    series("transferred", &|c| c.transferred),
-                    series("rejected pairs", &|c| c.rejected),
-                ],
-                log_y: false,
-            }],
-        )?;
-    }
-    Ok(())
 }
 
 fn target_rig(plan: &plan::TargetPlan) -> anyhow::Result<Rig> {
@@ -370,7 +317,7 @@ pub fn run_demo(plan: &Plan, root: &Path, progress: &dyn Progress) -> anyhow::Re
                     };
                     let mut plot_error = None;
                     let report = adapt(&config, &options, &mut |run, report| {
-                        if let Err(e) = plot_adapt(run, report) {
+                        if let Err(e) = crate::cmd::adapt::plot_report(run, report) {
                             plot_error = Some(e);
                         }
                     })?;

@@ -62,6 +62,8 @@ pub struct Plan {
     pub epochs: usize,
     /// Stage-1 optimiser steps.
     pub stage1_steps: usize,
+    /// Stereo pairs per stage-1 step (the paper uses 64).
+    pub stage1_batch_pairs: usize,
     /// Stage-2 pseudo-labelling iterations.
     pub stage2_iterations: usize,
     /// Stage-2 epochs per iteration.
@@ -100,15 +102,16 @@ impl Plan {
             preset,
             seed,
             source_domain: "early-corn",
-            source_frames: 200,
-            source_val: 40,
-            target_adapt: 100,
-            target_val: 30,
+            source_frames: 130,
+            source_val: 30,
+            target_adapt: 48,
+            target_val: 24,
             supersample: 2,
-            epochs: 12,
-            stage1_steps: 20,
+            epochs: 16,
+            stage1_steps: 8,
+            stage1_batch_pairs: 32,
             stage2_iterations: 5,
-            stage2_epochs: 2,
+            stage2_epochs: 1,
             methods,
             targets,
             figure_images: 3,
@@ -118,11 +121,12 @@ impl Plan {
             Preset::Quick => Plan {
                 source_frames: 60,
                 source_val: 12,
-                target_adapt: 32,
-                target_val: 12,
+                target_adapt: 16,
+                target_val: 8,
                 supersample: 1,
-                epochs: 5,
-                stage1_steps: 8,
+                epochs: 8,
+                stage1_steps: 4,
+                stage1_batch_pairs: 16,
                 stage2_iterations: 3,
                 stage2_epochs: 1,
                 figure_images: 2,
@@ -135,6 +139,7 @@ impl Plan {
                 target_val: 50,
                 epochs: 30,
                 stage1_steps: 30,
+                stage1_batch_pairs: 64,
                 stage2_iterations: 5,
                 stage2_epochs: 3,
                 ..base
@@ -162,6 +167,7 @@ impl Plan {
             ..AdaptConfig::default()
         };
         c.stage1.steps = self.stage1_steps;
+        c.stage1.batch_pairs = self.stage1_batch_pairs;
         c.stage2.iterations = self.stage2_iterations;
         c.stage2.epochs_per_iteration = self.stage2_epochs;
         c

@@ -190,8 +190,8 @@ pub fn markdown(r: &DemoReport) -> String {
     ));
     s.push_str(&format!(
         "Source: `{}`, {} frames ({} val). Targets: {} `adapt` stereo pairs (labels unused) and {} \
-         labelled `val` frames each. Source training {} epochs; stage 1 {} steps; stage 2 {} \
-         iterations of {} epochs.\n\n",
+         labelled `val` frames each. Source training {} epochs; stage 1 {} steps of {} pairs; \
+         stage 2 {} iterations of {} epochs.\n\n",
         p.source_domain,
         p.source_frames,
         p.source_val,
@@ -199,6 +199,7 @@ pub fn markdown(r: &DemoReport) -> String {
         p.target_val,
         p.epochs,
         p.stage1_steps,
+        p.stage1_batch_pairs,
         p.stage2_iterations,
         p.stage2_epochs
     ));
