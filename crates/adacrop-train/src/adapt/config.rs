@@ -143,7 +143,7 @@ pub struct Stage1Config {
 impl Default for Stage1Config {
     fn default() -> Self {
         Self {
-            steps: 30,
+            steps: 20,
             batch_pairs: 64,
             optimizer: OptimizerConfig {
                 lr: 2e-4,
@@ -186,7 +186,7 @@ impl Default for Stage2Config {
     fn default() -> Self {
         Self {
             iterations: 5,
-            epochs_per_iteration: 3,
+            epochs_per_iteration: 1,
             batch_size: 16,
             optimizer: OptimizerConfig {
                 lr: 1e-3,
