@@ -158,3 +158,101 @@ fn bad_arguments_are_clear_errors() -> TestResult {
     );
     Ok(())
 }
+
+/// Every `(tensor name, f32 values)` of a cache folder, sorted by name.
+fn cache_contents(root: &Path) -> Result<Vec<(String, Vec<f32>)>, Box<dyn std::error::Error>> {
+    use adacrop_model::cache::{CacheDtype, FeatureCache, FeatureKey};
+    use adacrop_model::encoder::{EncoderSpec, build_encoder};
+    let encoder = build_encoder(
+        &EncoderSpec::default(),
+        &adacrop_model::backend::default_device(),
+    )?;
+    let cache = FeatureCache::open(root, &encoder.id(), CacheDtype::F16)?;
+    let mut out = Vec::new();
+    for name in cache.index().entries.keys() {
+        let key = FeatureKey::from_tensor_name(name).ok_or("bad tensor name")?;
+        out.push((name.clone(), cache.read_values(&key)?.0));
+    }
+    Ok(out)
+}
+
+#[test]
+fn a_killed_run_resumes_and_ends_equal_to_a_clean_run() -> TestResult {
+    let tmp = tempfile::tempdir()?;
+    let data = tmp.path().join("data");
+    write_dataset(&data)?;
+    let d = data.to_string_lossy().into_owned();
+    let killed_root = tmp.path().join("killed");
+    let clean_root = tmp.path().join("clean");
+    let (k, c) = (
+        killed_root.to_string_lossy().into_owned(),
+        clean_root.to_string_lossy().into_owned(),
+    );
+
+    // Default input size (224x308), one image per shard: kill as soon as the first shard lands.
+    let mut child = Command::new(env!("CARGO_BIN_EXE_adacrop"))
+        .args(["cache", "--data", &d, "--batch", "1", "--cache-dir", &k])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()?;
+    let start = std::time::Instant::now();
+    let mut killed = false;
+    while start.elapsed() < std::time::Duration::from_secs(60) {
+        if child.try_wait()?.is_some() {
+            break;
+        }
+        let shards = walk_shards(&killed_root);
+        if shards >= 1 {
+            child.kill()?;
+            killed = true;
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    let _ = child.wait()?;
+    let (computed, present) = counts(&adacrop(&[
+        "cache",
+        "--data",
+        &d,
+        "--batch",
+        "1",
+        "--cache-dir",
+        &k,
+    ])?)?;
+    eprintln!("killed mid-run: {killed}; resumed run computed {computed}, reused {present}");
+    assert_eq!(computed + present, 12);
+    if killed {
+        assert!(
+            present >= 1,
+            "the shard written before the kill was not reused"
+        );
+    }
+    assert_eq!(
+        counts(&adacrop(&["cache", "--data", &d, "--cache-dir", &c])?)?,
+        (12, 0)
+    );
+    let (resumed, clean) = (cache_contents(&killed_root)?, cache_contents(&clean_root)?);
+    assert_eq!(resumed.len(), 12);
+    assert_eq!(resumed, clean);
+    Ok(())
+}
+
+/// Number of completed shard files anywhere under `root`.
+fn walk_shards(root: &Path) -> usize {
+    let mut n = 0;
+    let mut stack = vec![root.to_path_buf()];
+    while let Some(dir) = stack.pop() {
+        let Ok(rd) = std::fs::read_dir(&dir) else {
+            continue;
+        };
+        for e in rd.filter_map(|e| e.ok()) {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if e.file_name().to_string_lossy().starts_with("shard-") {
+                n += 1;
+            }
+        }
+    }
+    n
+}
