@@ -245,7 +245,7 @@ fn table(r: &Report) -> String {
     line(String::new());
     line(format!(
         "  {:<14} {:<36} {:>10}",
-        "phase", "updates", "parameters"
+        "phase", "updates (default parts)", "parameters"
     ));
     for phase in &r.phases {
         line(format!(
