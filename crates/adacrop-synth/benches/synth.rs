@@ -2,7 +2,8 @@
 //! rendered in parallel on all cores as `adacrop synth` does; also with PNG encoding.
 //!
 //! Run with `cargo xtask bench synth` (or `cargo bench -p adacrop-synth --bench synth`).
-//! `SYNTH_BENCH_PAIRS` sets the pairs per domain (default 60).
+//! `SYNTH_BENCH_PAIRS` sets the pairs per domain (default 60), `SYNTH_BENCH_DOMAINS` (comma-separated)
+//! restricts the domains.
 
 use std::time::Instant;
 

@@ -107,23 +107,43 @@ pub(crate) fn render_view(
     };
     background(&mut t, scene, look, tex, &vf);
     triangles(&mut t, scene, &vf);
-    haze(&mut t, look, &vf);
-    // Box filter.
+    // Haze per sample (sky samples keep their colour), then the box filter.
+    let inv_haze = 1.0 / look.haze_distance.max(1e-3);
+    let ray_len2_x: Vec<f32> = (0..w)
+        .map(|i| {
+            let xc = ((i as f32 + 0.5) / vf.k - 0.5 - vf.cx) / vf.fx;
+            xc * xc
+        })
+        .collect();
     let mut out = vec![[0.0_f32; 3]; iw * ih];
     let norm = 1.0 / (k * k) as f32;
+    let hz = look.haze;
     for y in 0..ih {
-        for x in 0..iw {
-            let mut s = [0.0; 3];
-            for dy in 0..k {
-                let row = (y * k + dy) * w + x * k;
+        for dy in 0..k {
+            let j = y * k + dy;
+            let yc = ((j as f32 + 0.5) / vf.k - 0.5 - vf.cy) / vf.fy;
+            let base = 1.0 + yc * yc;
+            let row = j * w;
+            for x in 0..iw {
+                let mut s = [0.0; 3];
                 for dx in 0..k {
-                    let c = t.color[row + dx];
+                    let i = x * k + dx;
+                    let mut c = t.color[row + i];
+                    let iz = t.inv_depth[row + i];
+                    if iz > 0.0 {
+                        let dist = (base + ray_len2_x[i]).sqrt() / iz;
+                        let f = 1.0 - fast_exp_neg(-dist * inv_haze);
+                        c = mix3(c, hz, f);
+                    }
                     s[0] += c[0];
                     s[1] += c[1];
                     s[2] += c[2];
                 }
+                let o = &mut out[y * iw + x];
+                o[0] += s[0] * norm;
+                o[1] += s[1] * norm;
+                o[2] += s[2] * norm;
             }
-            out[y * iw + x] = [s[0] * norm, s[1] * norm, s[2] * norm];
         }
     }
     (iw, ih, out)
@@ -489,26 +509,6 @@ fn raster(t: &mut Target, v: &ViewF, verts: [CVert; 3]) {
     }
 }
 
-/// Blend towards the haze colour with distance (sky samples keep their colour).
-fn haze(t: &mut Target, look: &Look, v: &ViewF) {
-    let inv = 1.0 / look.haze_distance.max(1e-3);
-    for j in 0..t.h {
-        let yc = ((j as f32 + 0.5) / v.k - 0.5 - v.cy) / v.fy;
-        for i in 0..t.w {
-            let idx = j * t.w + i;
-            let iz = t.inv_depth[idx];
-            if iz <= 0.0 {
-                continue;
-            }
-            let z = 1.0 / iz;
-            let xc = ((i as f32 + 0.5) / v.k - 0.5 - v.cx) / v.fx;
-            let dist = z * (1.0 + xc * xc + yc * yc).sqrt();
-            let f = 1.0 - fast_exp_neg(-dist * inv);
-            t.color[idx] = mix3(t.color[idx], look.haze, f);
-        }
-    }
-}
-
 /// A fast approximately Gaussian number (Irwin-Hall sum of four uniforms), unit variance.
 #[inline]
 fn gauss(bits: u64) -> f32 {
@@ -527,7 +527,8 @@ pub(crate) fn finish(
     look: &Look,
     rng: &mut ChaCha8Rng,
 ) -> RgbImage {
-    let lut = SrgbLut::new();
+    static LUT: std::sync::OnceLock<SrgbLut> = std::sync::OnceLock::new();
+    let lut = LUT.get_or_init(SrgbLut::new);
     let mut img = RgbImage::new(w as u32, h as u32);
     let cxn = 0.5 * (w as f32 - 1.0);
     let cyn = 0.5 * (h as f32 - 1.0);
@@ -541,21 +542,28 @@ pub(crate) fn finish(
             let vig = 1.0 - look.vignetting * (dx * dx + dy * dy) / rmax2;
             let c = radiance[y * w + x];
             let bits = if sigma > 0.0 { rng.next_u64() } else { 0 };
-            let shared = gauss(bits.rotate_left(7) ^ 0x9e37_79b9_7f4a_7c15);
+            let mut enc = [0.0_f32; 3];
             for ch in 0..3 {
                 let mut e = c[ch] * look.exposure * look.white_balance[ch] * vig;
                 // Soft shoulder instead of hard clipping.
                 if e > 0.8 {
-                    e = 0.8 + 0.2 * (1.0 - (-(e - 0.8) / 0.2).exp());
+                    e = 0.8 + 0.2 * (1.0 - fast_exp_neg(-(e - 0.8) / 0.2));
                 }
-                let mut s = lut.encode(e);
-                if sigma > 0.0 {
-                    let g = gauss(bits.rotate_left(21 * ch as u32));
-                    // Luma-correlated plus per-channel noise, larger in brighter pixels (shot noise).
-                    let level = 0.6 + 0.8 * (s / 255.0).sqrt();
-                    s += sigma * level * (0.75 * g + 0.45 * shared);
+                enc[ch] = lut.encode(e);
+            }
+            if sigma > 0.0 {
+                // Luma-correlated plus per-channel noise, larger in brighter pixels (shot noise).
+                let luma = (0.3 * enc[0] + 0.59 * enc[1] + 0.11 * enc[2]) / 255.0;
+                let amp = sigma * (0.6 + 0.8 * luma.max(0.0).sqrt());
+                let shared = gauss(bits);
+                for e in enc.iter_mut() {
+                    let g = gauss(rng.next_u64());
+                    *e += amp * (0.75 * g + 0.45 * shared);
                 }
-                buf[(y * w + x) * 3 + ch] = (s + 0.5).clamp(0.0, 255.0) as u8;
+            }
+            let o = (y * w + x) * 3;
+            for ch in 0..3 {
+                buf[o + ch] = (enc[ch] + 0.5).clamp(0.0, 255.0) as u8;
             }
         }
     }

@@ -517,6 +517,8 @@ fn corn(b: &mut Builder, rng: &mut ChaCha8Rng, c: &CornPlant, base: V3, dist: f3
     let psi0 = rng.random_range(0.0..std::f32::consts::TAU);
     let segs = leaf_segments(dist);
     let low = c.lowest_leaf as f32;
+    // Far plants (a leaf is a pixel or two wide): every other leaf, a little wider.
+    let (stride, widen) = if dist > 15.0 { (2, 1.3) } else { (1, 1.0) };
     for j in 0..n {
         let f = (j as f32 + 0.5) / n.max(1) as f32;
         let zf = (low + (1.0 - low) * f + rng.random_range(-0.04..=0.04_f32)).clamp(0.02, 1.0);
@@ -542,8 +544,10 @@ fn corn(b: &mut Builder, rng: &mut ChaCha8Rng, c: &CornPlant, base: V3, dist: f3
         // Middle leaves are the longest on a corn plant.
         let size = 0.65 + 0.35 * (std::f32::consts::PI * f).sin();
         let length = drawf(rng, c.leaf_length_m) * size;
-        let width = drawf(rng, c.leaf_width_m);
-        b.leaf(attach, psi, rise, droop, length, width, cb, ct, segs, 0.004);
+        let width = drawf(rng, c.leaf_width_m) * widen;
+        if j % stride == 0 {
+            b.leaf(attach, psi, rise, droop, length, width, cb, ct, segs, 0.004);
+        }
     }
 }
 
