@@ -40,6 +40,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         _ => Preset::Default,
     };
     let plan = Plan::new(preset, args.seed);
+    let folder = pipeline::prepare_folder(&args.out)?;
     eprintln!(
         "adacrop demo ({} preset, seed {}) into {}",
         preset.name(),
@@ -47,7 +48,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.out.display()
     );
     let bar = Bar::new();
-    let report = pipeline::run_demo(&plan, &args.out, &bar)?;
+    let report = pipeline::run_demo(&plan, &folder, &bar)?;
     println!("{}", pipeline::report::summary_table(&report));
     println!(
         "wrote {}, {} and {}",

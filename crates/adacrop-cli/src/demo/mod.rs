@@ -162,10 +162,14 @@ fn target_rig(plan: &plan::TargetPlan) -> anyhow::Result<Rig> {
     })
 }
 
-/// Run the whole demo into `root` with `plan`; `progress` renders each phase. Returns the
+/// Run the whole demo into `folder` (from [`prepare_folder`]) with `plan`; `progress` renders each phase. Returns the
 /// report (also written as `report.json` and `report.md`).
-pub fn run_demo(plan: &Plan, root: &Path, progress: &dyn Progress) -> anyhow::Result<DemoReport> {
-    let folder = prepare_folder(root)?;
+pub fn run_demo(
+    plan: &Plan,
+    folder: &DemoFolder,
+    progress: &dyn Progress,
+) -> anyhow::Result<DemoReport> {
+    let root = folder.root.as_path();
     adacrop_data::write_atomic(
         &root.join(MARKER),
         serde_json::to_string_pretty(plan)?.as_bytes(),
