@@ -26,12 +26,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     );
     let mut total_pairs = 0;
     let mut total_s = 0.0;
+    let wanted = std::env::var("SYNTH_BENCH_DOMAINS").unwrap_or_default();
     for name in [
         "early-corn",
         "late-green-corn",
         "late-brown-corn",
         "orchard",
     ] {
+        if !wanted.is_empty() && !wanted.split(',').any(|w| w == name) {
+            continue;
+        }
         let synth = Synthesizer::new(Domain::resolve(name)?, &rig, RenderOptions::default())?;
         // Warm-up (page faults, thread pool).
         synth.render_frame(0, 0, &PoseRanges::default())?;
