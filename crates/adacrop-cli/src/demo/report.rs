@@ -376,3 +376,92 @@ pub fn summary_table(r: &DemoReport) -> String {
     ));
     s
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use super::super::plan::{Plan, Preset};
+
+    fn target(domain: &str, before: [f64; 3], after: [f64; 3]) -> TargetResult {
+        TargetResult {
+            domain: domain.into(),
+            row_spacing_m: 0.76,
+            adapt_pairs: 4,
+            val_images: 2,
+            before_l1_px: before,
+            methods: vec![MethodResult {
+                method: "geometric".into(),
+                run: format!("runs/{domain}-geometric"),
+                after_l1_px: after,
+                ratio: ratio(&after, &before),
+                gate: None,
+                stage1: Some("ran".into()),
+                stage1_final_disparity_px: Some(1.5),
+                iterations: vec![IterationDigest {
+                    iteration: 1,
+                    counts: LabelCounts {
+                        pairs: 4,
+                        both: 2,
+                        transferred: 1,
+                        images: 5,
+                        ..LabelCounts::default()
+                    },
+                }],
+                stopped: None,
+                seconds: 1.0,
+            }],
+        }
+    }
+
+    #[test]
+    fn improvement_flag_and_markdown_tables() {
+        let better = target("late-brown-corn", [10.0, 20.0, 30.0], [5.0, 10.0, 15.0]);
+        let worse = target("orchard", [10.0, 20.0, 30.0], [10.0, 20.0, 31.0]);
+        assert_eq!(better.methods[0].ratio, [0.5, 0.5, 0.5]);
+        assert!(improves_every_target(
+            std::slice::from_ref(&better),
+            "geometric"
+        ));
+        assert!(!improves_every_target(
+            &[better.clone(), worse.clone()],
+            "geometric"
+        ));
+        assert!(!improves_every_target(&[], "geometric"));
+        assert!(!improves_every_target(
+            std::slice::from_ref(&better),
+            "entropy"
+        ));
+        let report = DemoReport {
+            format: DEMO_REPORT_FORMAT.into(),
+            plan: Plan::new(Preset::Quick, 1),
+            threads: 2,
+            source: SourceSummary {
+                domain: "early-corn".into(),
+                train_samples: 8,
+                val_images: 2,
+                epochs: 1,
+                best_epoch: Some(1),
+                val_l1_px: Some([1.0, 2.0, 3.0]),
+                encoder: "builtin".into(),
+            },
+            targets: vec![better, worse],
+            geometric_improves_every_target: false,
+            timings: vec![Timing {
+                phase: "synth".into(),
+                seconds: 1.25,
+            }],
+            total_seconds: 75.0,
+        };
+        let md = markdown(&report);
+        assert!(md.contains("| Source model, before adaptation | 10.00 | 20.00 | 30.00 | 20.00 |"));
+        assert!(md.contains("| AdaCropFollow (geometric prior) | 5.00 | 10.00 | 15.00 | 10.00 |"));
+        assert!(md.contains("| after / before (geometric) | 0.50 | 0.50 | 0.50 | 0.50 |"));
+        assert!(md.contains("lowers the mean L1 on every target: **no**"));
+        assert!(md.contains(" 5 (2/0/0, +1) |"), "pseudo-label counts");
+        assert!(md.contains("| synth | 1.2 |") || md.contains("| synth | 1.3 |"));
+        assert!(md.contains("1 min 15 s"));
+        let summary = summary_table(&report);
+        assert_eq!(summary.lines().count(), 5, "{summary}");
+        assert!(summary.contains("5.0 / 10.0 / 15.0"));
+    }
+}
