@@ -379,8 +379,8 @@ pub fn summary_table(r: &DemoReport) -> String {
 
 #[cfg(test)]
 mod tests {
-    use super::*;
     use super::super::plan::{Plan, Preset};
+    use super::*;
 
     fn target(domain: &str, before: [f64; 3], after: [f64; 3]) -> TargetResult {
         TargetResult {
