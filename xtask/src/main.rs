@@ -37,7 +37,11 @@ fn main() -> anyhow::Result<()> {
                  fixtures   regenerate the DINOv2 reference fixtures (needs python3 with torch, transformers)",
                 TEST_COMMAND.join(" ")
             );
-            if task == "help" { Ok(()) } else { bail!("unknown task `{task}`") }
+            if task == "help" {
+                Ok(())
+            } else {
+                bail!("unknown task `{task}`")
+            }
         }
     }
 }
@@ -69,7 +73,10 @@ fn ci() -> anyhow::Result<()> {
 }
 
 fn bench(which: &str) -> anyhow::Result<()> {
-    let selected: Vec<_> = BENCHES.iter().filter(|(n, ..)| which == "all" || *n == which).collect();
+    let selected: Vec<_> = BENCHES
+        .iter()
+        .filter(|(n, ..)| which == "all" || *n == which)
+        .collect();
     if selected.is_empty() {
         bail!("unknown benchmark `{which}` (synth, encoders, decoder, dinov2, adapt, all)");
     }
@@ -100,7 +107,10 @@ fn report_tidy(problems: &[String]) -> anyhow::Result<()> {
     for p in problems {
         eprintln!("tidy: {p}");
     }
-    bail!("{} source file(s) do not open with a `//!` doc line", problems.len())
+    bail!(
+        "{} source file(s) do not open with a `//!` doc line",
+        problems.len()
+    )
 }
 
 /// Every `.rs` file under `crates/`, `xtask/` and `tests/` must open with a `//!` line saying
@@ -113,11 +123,18 @@ fn tidy(root: &Path) -> anyhow::Result<Vec<String>> {
     files.sort();
     let mut problems = Vec::new();
     for file in files {
-        let text = std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
+        let text = std::fs::read_to_string(&file)
+            .with_context(|| format!("reading {}", file.display()))?;
         let first = text.lines().next().unwrap_or("");
-        let rel = file.strip_prefix(root).unwrap_or(&file).display().to_string();
+        let rel = file
+            .strip_prefix(root)
+            .unwrap_or(&file)
+            .display()
+            .to_string();
         if !first.starts_with("//! ") || first.trim().len() < 8 {
-            problems.push(format!("{rel}: first line is {first:?}, expected `//! <what this file is for>`"));
+            problems.push(format!(
+                "{rel}: first line is {first:?}, expected `//! <what this file is for>`"
+            ));
         }
     }
     Ok(problems)
@@ -149,7 +166,11 @@ mod tests {
     #[test]
     fn every_source_file_opens_with_a_doc_line() -> anyhow::Result<()> {
         let problems = tidy(&workspace_root())?;
-        assert!(problems.is_empty(), "tidy problems:\n{}", problems.join("\n"));
+        assert!(
+            problems.is_empty(),
+            "tidy problems:\n{}",
+            problems.join("\n")
+        );
         Ok(())
     }
 

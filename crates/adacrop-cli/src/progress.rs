@@ -13,7 +13,9 @@ pub struct Bar {
 impl Bar {
     /// A bar that appears when a phase starts.
     pub fn new() -> Self {
-        Self { bar: Mutex::new(None) }
+        Self {
+            bar: Mutex::new(None),
+        }
     }
 }
 

@@ -7,9 +7,9 @@
 //! names one.
 
 pub mod backend;
-pub mod encoder;
 pub mod cache;
 pub mod checkpoint;
 pub mod codec;
 pub mod decoder;
+pub mod encoder;
 pub mod preprocess;

@@ -31,7 +31,10 @@ impl EncoderId {
     /// A filesystem-safe one-line rendering, e.g. `builtin-none-224x308`.
     pub fn slug(&self) -> String {
         let hash: String = self.weights_hash.chars().take(16).collect();
-        format!("{}-{}-{}x{}", self.name, hash, self.input_height, self.input_width)
+        format!(
+            "{}-{}-{}x{}",
+            self.name, hash, self.input_height, self.input_width
+        )
     }
 }
 
@@ -91,7 +94,9 @@ impl Default for EncoderSpec {
 #[derive(Debug, Error)]
 pub enum EncoderError {
     /// The name is not a known encoder.
-    #[error("unknown encoder `{0}` (expected builtin, dinov2-small|base|large|giant, optionally with -reg)")]
+    #[error(
+        "unknown encoder `{0}` (expected builtin, dinov2-small|base|large|giant, optionally with -reg)"
+    )]
     UnknownName(String),
     /// An input size that is not a positive multiple of 14.
     #[error("input size {height}x{width} is not a positive multiple of 14 in both dimensions")]
@@ -102,7 +107,9 @@ pub enum EncoderError {
         width: usize,
     },
     /// A DINOv2 encoder was asked for without weights (none can be downloaded).
-    #[error("encoder `{0}` needs --weights PATH (a facebook/dinov2-* model.safetensors or a torch-hub .pth)")]
+    #[error(
+        "encoder `{0}` needs --weights PATH (a facebook/dinov2-* model.safetensors or a torch-hub .pth)"
+    )]
     MissingWeights(String),
     /// Weights were given for the weight-free built-in encoder.
     #[error("the builtin encoder is weight-free; --weights is not accepted with it")]
@@ -113,7 +120,10 @@ pub enum EncoderError {
 }
 
 /// Build the encoder that `spec` names, on `device`.
-pub fn build_encoder(spec: &EncoderSpec, device: &Device) -> Result<Box<dyn Encoder>, EncoderError> {
+pub fn build_encoder(
+    spec: &EncoderSpec,
+    device: &Device,
+) -> Result<Box<dyn Encoder>, EncoderError> {
     if let Some((height, width)) = spec.input_size {
         if height == 0 || width == 0 || height % PATCH != 0 || width % PATCH != 0 {
             return Err(EncoderError::BadInputSize { height, width });
@@ -134,7 +144,12 @@ pub fn build_encoder(spec: &EncoderSpec, device: &Device) -> Result<Box<dyn Enco
                 .weights
                 .as_deref()
                 .ok_or_else(|| EncoderError::MissingWeights(name.to_string()))?;
-            Ok(Box::new(dinov2::Dinov2Encoder::load(name, weights, spec.input_size, device)?))
+            Ok(Box::new(dinov2::Dinov2Encoder::load(
+                name,
+                weights,
+                spec.input_size,
+                device,
+            )?))
         }
         other => Err(EncoderError::UnknownName(other.to_string())),
     }
