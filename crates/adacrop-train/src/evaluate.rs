@@ -73,7 +73,14 @@ fn predict_images(
     images: &[&RgbImage],
     progress: &dyn Progress,
 ) -> Result<Vec<(KeypointTriple, [f64; 3])>, TrainError> {
-    let table = FeatureTable::encode(encoder, images, false, INFERENCE_BATCH, &default_device(), progress)?;
+    let table = FeatureTable::encode(
+        encoder,
+        images,
+        false,
+        INFERENCE_BATCH,
+        &default_device(),
+        progress,
+    )?;
     predict_table(model, &table, images.len())
 }
 
@@ -136,7 +143,8 @@ pub fn predict_split(
             split.as_str()
         )));
     }
-    let table = FeatureTable::from_cache(data_dir, &dataset, &refs, encoder.as_ref(), false, progress)?;
+    let table =
+        FeatureTable::from_cache(data_dir, &dataset, &refs, encoder.as_ref(), false, progress)?;
     let predicted = predict_table(model, &table, refs.len())?;
     Ok(refs
         .iter()

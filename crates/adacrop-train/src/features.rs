@@ -180,7 +180,12 @@ impl FeatureTable {
                 features
                     .key(id, r.side == Side::Right, false)
                     .map(|k| k.content_hash)
-                    .ok_or_else(|| TrainError::Model(format!("feature cache has no hash for frame {id} ({})", r.side)))
+                    .ok_or_else(|| {
+                        TrainError::Model(format!(
+                            "feature cache has no hash for frame {id} ({})",
+                            r.side
+                        ))
+                    })
             })
             .collect::<Result<Vec<_>, _>>()?;
         Ok(Self {
@@ -205,7 +210,10 @@ impl FeatureTable {
                 let mut data = Vec::with_capacity(per * items.len());
                 for item in items {
                     let row = rows.get(item).ok_or_else(|| {
-                        TrainError::Model(format!("no features for image {} (flipped {})", item.0, item.1))
+                        TrainError::Model(format!(
+                            "no features for image {} (flipped {})",
+                            item.0, item.1
+                        ))
                     })?;
                     data.extend_from_slice(row);
                 }
@@ -221,7 +229,9 @@ impl FeatureTable {
                                 content_hash: h.clone(),
                                 flipped,
                             })
-                            .ok_or_else(|| TrainError::Model(format!("no image {i} in the feature table")))
+                            .ok_or_else(|| {
+                                TrainError::Model(format!("no image {i} in the feature table"))
+                            })
                     })
                     .collect::<Result<Vec<_>, _>>()?;
                 let batch = cache

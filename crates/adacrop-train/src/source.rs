@@ -147,7 +147,14 @@ pub fn train_source(
         config.flip,
         opts.progress,
     )?;
-    let val_table = FeatureTable::from_cache(opts.data_dir, &dataset, &val_refs, encoder.as_ref(), false, opts.progress)?;
+    let val_table = FeatureTable::from_cache(
+        opts.data_dir,
+        &dataset,
+        &val_refs,
+        encoder.as_ref(),
+        false,
+        opts.progress,
+    )?;
     let cache_seconds = t_cache.elapsed().as_secs_f64();
 
     let decoder_config = KeypointDecoderConfig::new().with_in_channels(encoder.dim());
