@@ -344,23 +344,23 @@ pub fn markdown(r: &DemoReport) -> String {
 /// The summary table printed at the end of the demo.
 pub fn summary_table(r: &DemoReport) -> String {
     let mut s = String::from("mean L1 on target val (px): VP / left / right\n");
-    s.push_str(&format!("{:<17}{:>22}", "target", "before"));
+    s.push_str(&format!("{:<17} {:>23}", "target", "before"));
     let methods: Vec<String> = r
         .targets
         .first()
         .map(|t| t.methods.iter().map(|m| m.method.clone()).collect())
         .unwrap_or_default();
     for m in &methods {
-        s.push_str(&format!("{m:>22}"));
+        s.push_str(&format!(" {m:>23}"));
     }
     s.push('\n');
     let cell = |l: &[f64; 3]| format!("{:.1} / {:.1} / {:.1}", l[0], l[1], l[2]);
     for t in &r.targets {
-        s.push_str(&format!("{:<17}{:>22}", t.domain, cell(&t.before_l1_px)));
+        s.push_str(&format!("{:<17} {:>23}", t.domain, cell(&t.before_l1_px)));
         for m in &methods {
             match t.method(m) {
-                Some(res) => s.push_str(&format!("{:>22}", cell(&res.after_l1_px))),
-                None => s.push_str(&format!("{:>22}", "-")),
+                Some(res) => s.push_str(&format!(" {:>23}", cell(&res.after_l1_px))),
+                None => s.push_str(&format!(" {:>23}", "-")),
             }
         }
         s.push('\n');
