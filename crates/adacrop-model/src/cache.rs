@@ -36,7 +36,6 @@ use image::RgbImage;
 use rayon::prelude::*;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 use thiserror::Error;
 
 use crate::encoder::{Encoder, EncoderId};
@@ -242,27 +241,12 @@ impl FeatureKey {
 
 /// Lowercase hex SHA-256 of `bytes`.
 pub fn content_hash(bytes: &[u8]) -> String {
-    let digest = Sha256::digest(bytes);
-    digest.iter().map(|b| format!("{b:02x}")).collect()
+    crate::hash::sha256_hex(bytes)
 }
 
 /// Lowercase hex SHA-256 of a file's bytes (streamed).
 pub fn hash_file(path: &Path) -> Result<String, CacheError> {
-    let mut file = File::open(path).map_err(io_err(path))?;
-    let mut hasher = Sha256::new();
-    let mut buf = vec![0u8; 1 << 16];
-    loop {
-        let n = file.read(&mut buf).map_err(io_err(path))?;
-        if n == 0 {
-            break;
-        }
-        hasher.update(&buf[..n]);
-    }
-    Ok(hasher
-        .finalize()
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect())
+    crate::hash::sha256_file(path).map_err(io_err(path))
 }
 
 /// Where the pixels of an entry to fill come from.

@@ -19,7 +19,6 @@ use burn::module::Module;
 use burn::store::{ApplyError, ModuleSnapshot, SafetensorsStore};
 use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 use thiserror::Error;
 
 use crate::codec::HeatmapCodecConfig;
@@ -262,10 +261,7 @@ fn io_error(path: &Path, source: std::io::Error) -> CheckpointError {
 }
 
 fn sha256_hex(bytes: &[u8]) -> String {
-    Sha256::digest(bytes)
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect()
+    crate::hash::sha256_hex(bytes)
 }
 
 /// Save `decoder` with `meta` into folder `dir` (created if needed). The decoder is saved in

@@ -12,4 +12,5 @@ pub mod checkpoint;
 pub mod codec;
 pub mod decoder;
 pub mod encoder;
+pub mod hash;
 pub mod preprocess;

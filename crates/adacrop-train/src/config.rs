@@ -37,6 +37,33 @@ pub enum ConfigError {
     },
 }
 
+/// Parse a JSON config document and run its `validate`; `context` names it in errors. Shared by
+/// every config type of this crate (source training, adaptation).
+pub(crate) fn parse_validated<T: serde::de::DeserializeOwned>(
+    text: &str,
+    context: &str,
+    validate: fn(&T) -> Result<(), ConfigError>,
+) -> Result<T, ConfigError> {
+    let config: T = serde_json::from_str(text).map_err(|e| ConfigError::Json {
+        context: context.to_string(),
+        message: e.to_string(),
+    })?;
+    validate(&config)?;
+    Ok(config)
+}
+
+/// Read a JSON config file, parse it and run its `validate`.
+pub(crate) fn load_validated<T: serde::de::DeserializeOwned>(
+    path: &Path,
+    validate: fn(&T) -> Result<(), ConfigError>,
+) -> Result<T, ConfigError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    parse_validated(&text, &path.display().to_string(), validate)
+}
+
 fn invalid(field: &'static str, reason: impl Into<String>) -> ConfigError {
     ConfigError::Invalid {
         field,
@@ -340,21 +367,12 @@ impl Default for SourceTrainConfig {
 impl SourceTrainConfig {
     /// Parse and validate a JSON document; `context` names it in errors.
     pub fn from_json(text: &str, context: &str) -> Result<Self, ConfigError> {
-        let config: Self = serde_json::from_str(text).map_err(|e| ConfigError::Json {
-            context: context.to_string(),
-            message: e.to_string(),
-        })?;
-        config.validate()?;
-        Ok(config)
+        parse_validated(text, context, Self::validate)
     }
 
     /// Read, parse and validate a config file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Self::from_json(&text, &path.display().to_string())
+        load_validated(path, Self::validate)
     }
 
     /// Check every field's range; the error names the field.

@@ -8,7 +8,9 @@ use adacrop_geometry::PseudoLabelTolerances;
 use adacrop_model::decoder::{TrainPhase, TrainableParts};
 use serde::{Deserialize, Serialize};
 
-use crate::config::{ConfigError, OptimizerConfig, ScheduleConfig, ScheduleKind};
+use crate::config::{
+    ConfigError, OptimizerConfig, ScheduleConfig, ScheduleKind, load_validated, parse_validated,
+};
 
 fn invalid(field: &'static str, reason: impl Into<String>) -> ConfigError {
     ConfigError::Invalid {
@@ -251,21 +253,12 @@ impl Default for AdaptConfig {
 impl AdaptConfig {
     /// Parse and validate a JSON document; `context` names it in errors.
     pub fn from_json(text: &str, context: &str) -> Result<Self, ConfigError> {
-        let config: Self = serde_json::from_str(text).map_err(|e| ConfigError::Json {
-            context: context.to_string(),
-            message: e.to_string(),
-        })?;
-        config.validate()?;
-        Ok(config)
+        parse_validated(text, context, Self::validate)
     }
 
     /// Read, parse and validate a config file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Self::from_json(&text, &path.display().to_string())
+        load_validated(path, Self::validate)
     }
 
     /// Check every field's range; the error names the field.

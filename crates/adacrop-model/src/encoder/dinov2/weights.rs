@@ -9,7 +9,6 @@ use std::path::Path;
 
 use burn::store::pytorch_reader::{DType as PtDType, PytorchReader};
 use safetensors::{Dtype as StDtype, SafeTensors};
-use sha2::{Digest, Sha256};
 
 use super::Dinov2Error;
 use super::arch::{Dinov2Arch, MlpKind, ShapeFacts};
@@ -240,25 +239,10 @@ pub(crate) fn block_key(i: usize, rest: &str) -> String {
 
 /// Hex SHA-256 of a file.
 pub(crate) fn sha256_file(path: &Path) -> Result<String, Dinov2Error> {
-    let io = |source| Dinov2Error::Io {
+    crate::hash::sha256_file(path).map_err(|source| Dinov2Error::Io {
         path: path.to_path_buf(),
         source,
-    };
-    let mut file = File::open(path).map_err(io)?;
-    let mut hasher = Sha256::new();
-    let mut buf = vec![0u8; 1 << 20];
-    loop {
-        let n = file.read(&mut buf).map_err(io)?;
-        if n == 0 {
-            break;
-        }
-        hasher.update(&buf[..n]);
-    }
-    Ok(hasher
-        .finalize()
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect())
+    })
 }
 
 fn is_pickle_container(path: &Path) -> Result<bool, Dinov2Error> {
