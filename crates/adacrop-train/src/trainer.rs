@@ -166,6 +166,17 @@ mod tests {
         linear: Linear,
     }
 
+    /// The tiny model's linear weight as a flat vector (empty if it cannot be read).
+    fn linear_weight(model: &Tiny) -> Vec<f32> {
+        model
+            .linear
+            .weight
+            .val()
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap_or_default()
+    }
+
     fn tiny(device: &Device, seed: u64) -> Tiny {
         seeded(device, seed, || Tiny {
             linear: LinearConfig::new(4, 2).init(device),
@@ -225,30 +236,9 @@ mod tests {
         let (a, _) = run(10, 5)?;
         let (b, _) = run(10, 5)?;
         let (c, _) = run(10, 6)?;
-        let wa = a
-            .model()
-            .linear
-            .weight
-            .val()
-            .into_data()
-            .try_to_vec::<f32>()
-            .unwrap_or_default();
-        let wb = b
-            .model()
-            .linear
-            .weight
-            .val()
-            .into_data()
-            .try_to_vec::<f32>()
-            .unwrap_or_default();
-        let wc = c
-            .model()
-            .linear
-            .weight
-            .val()
-            .into_data()
-            .try_to_vec::<f32>()
-            .unwrap_or_default();
+        let wa = linear_weight(a.model());
+        let wb = linear_weight(b.model());
+        let wc = linear_weight(c.model());
         assert_eq!(wa.len(), 8);
         assert_eq!(wa, wb);
         assert_ne!(wa, wc);
@@ -277,22 +267,8 @@ mod tests {
         for _ in 0..6 {
             resumed.step(|m| mse(m, &x, &y))?;
         }
-        let wf = full
-            .model()
-            .linear
-            .weight
-            .val()
-            .into_data()
-            .try_to_vec::<f32>()
-            .unwrap_or_default();
-        let wr = resumed
-            .model()
-            .linear
-            .weight
-            .val()
-            .into_data()
-            .try_to_vec::<f32>()
-            .unwrap_or_default();
+        let wf = linear_weight(full.model());
+        let wr = linear_weight(resumed.model());
         assert_eq!(wf, wr);
         Ok(())
     }
@@ -319,13 +295,7 @@ mod tests {
         let (x, y) = data(&device);
         let mut model = tiny(&device, 2);
         model.linear.weight = model.linear.weight.set_require_grad(false);
-        let w0 = model
-            .linear
-            .weight
-            .val()
-            .into_data()
-            .try_to_vec::<f32>()
-            .unwrap_or_default();
+        let w0 = linear_weight(&model);
         let b0 = model
             .linear
             .bias
@@ -340,14 +310,7 @@ mod tests {
         for _ in 0..3 {
             t.step(|m| mse(m, &x, &y))?;
         }
-        let w1 = t
-            .model()
-            .linear
-            .weight
-            .val()
-            .into_data()
-            .try_to_vec::<f32>()
-            .unwrap_or_default();
+        let w1 = linear_weight(t.model());
         let b1 = t
             .model()
             .linear
