@@ -1,40 +1,11 @@
 //! Integration tests of `adacrop train-source`, `eval` and `predict` driving the real binary on
 //! a tiny synthetic early-corn set (6 frames, encoder input 56x84, 2 epochs).
 
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
-type R = Result<(), Box<dyn std::error::Error>>;
-
-fn adacrop(args: &[&str]) -> Result<Output, std::io::Error> {
-    Command::new(env!("CARGO_BIN_EXE_adacrop"))
-        .args(args)
-        .output()
-}
-
-fn ok(args: &[&str]) -> Result<String, Box<dyn std::error::Error>> {
-    let out = adacrop(args)?;
-    if !out.status.success() {
-        return Err(format!(
-            "adacrop {args:?} failed:\n{}",
-            String::from_utf8_lossy(&out.stderr)
-        )
-        .into());
-    }
-    Ok(String::from_utf8(out.stdout)?)
-}
-
-fn fails(args: &[&str]) -> Result<String, Box<dyn std::error::Error>> {
-    let out = adacrop(args)?;
-    if out.status.success() {
-        return Err(format!("adacrop {args:?} should have failed").into());
-    }
-    Ok(String::from_utf8_lossy(&out.stderr).into_owned())
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap_or_default()
-}
+use common::{R, fails, ok, s};
 
 struct Trained {
     _tmp: tempfile::TempDir,
