@@ -157,10 +157,11 @@ fn synth_train_eval_adapt_eval() -> R {
         let stage1_ran = report["stage1"]["status"] == "ran";
         assert_eq!(
             evals.len(),
-            1 + usize::from(stage1_ran) + iterations.len(),
-            "one evaluation before, after stage 1 (if it ran) and after each iteration: {evals:?}"
+            2 + usize::from(stage1_ran) + iterations.len(),
+            "one evaluation before, after AdaBN, after stage 1 (if it ran) and after each iteration: {evals:?}"
         );
         assert_eq!(evals[0]["after"], "before");
+        assert_eq!(evals[1]["after"], "AdaBN");
         for k in 0..3 {
             let a = evals[0]["mean_l1_px"][k].as_f64().ok_or("l1")?;
             assert!(

@@ -126,8 +126,12 @@ fn adapt_cli_end_to_end() -> R {
     assert_eq!(report["method"], "oracle");
     assert_eq!(report["iterations"].as_array().map(Vec::len), Some(2));
     assert_eq!(report["pairs"], 5);
-    // before + 2 iterations (oracle skips stage 1).
-    assert_eq!(report["eval"].as_array().map(Vec::len), Some(3));
+    // before, AdaBN, 2 iterations (oracle skips stage 1).
+    let steps: Vec<&str> = report["eval"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|e| e["after"].as_str()).collect())
+        .unwrap_or_default();
+    assert_eq!(steps, ["before", "AdaBN", "iteration 1", "iteration 2"]);
     for name in [
         "config.json",
         "table.md",

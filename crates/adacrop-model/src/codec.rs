@@ -29,7 +29,7 @@
 
 use adacrop_geometry::projection::line_through_at_row;
 use adacrop_geometry::{Keypoint, KeypointTriple};
-use burn::tensor::activation::softmax;
+use burn::tensor::activation::log_softmax;
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -462,14 +462,29 @@ impl HeatmapCodec {
     /// - `heatmaps`: `[N, 3, Hh, Wh]` (raw decoder output)
     /// - returns: `[N, 3, 2]`, `(u, v)` in image pixels
     pub fn soft_argmax(&self, heatmaps: Tensor<4>) -> Tensor<3> {
+        self.soft_argmax_entropy(heatmaps).0
+    }
+
+    /// [`soft_argmax`](Self::soft_argmax) plus the entropy (nats) of each keypoint's softmax
+    /// distribution `p = softmax(beta * heatmap)`: `H = -Σ p ln p`, between about 0 for a single
+    /// sharp peak and `ln(Hh * Wh)` for a flat map. Differentiable; the stage-1 adaptation uses
+    /// it to keep the VP heatmap from flattening (a flat map puts every soft-argmax at the map
+    /// centre, which trivially agrees between the two images of a pair).
+    ///
+    /// # Shapes
+    /// - `heatmaps`: `[N, 3, Hh, Wh]` (raw decoder output)
+    /// - returns: points `[N, 3, 2]` (`(u, v)` in image pixels) and entropies `[N, 3]`
+    pub fn soft_argmax_entropy(&self, heatmaps: Tensor<4>) -> (Tensor<3>, Tensor<2>) {
         let [n, k, hh, wh] = heatmaps.dims();
         let device = heatmaps.device();
-        let probs = softmax(
+        let log_probs = log_softmax(
             heatmaps
                 .reshape([n, k, hh * wh])
                 .mul_scalar(self.config.soft_argmax_beta),
             2,
         );
+        let probs = log_probs.clone().exp();
+        let entropy = (probs.clone() * log_probs).sum_dim(2).neg().reshape([n, k]);
         let mut us = Vec::with_capacity(hh * wh);
         let mut vs = Vec::with_capacity(hh * wh);
         for y in 0..hh {
@@ -483,7 +498,7 @@ impl HeatmapCodec {
         let grid_v: Tensor<3> = Tensor::from_data(TensorData::new(vs, [1, 1, hh * wh]), &device);
         let u = (probs.clone() * grid_u).sum_dim(2);
         let v = (probs * grid_v).sum_dim(2);
-        Tensor::cat(vec![u, v], 2)
+        (Tensor::cat(vec![u, v], 2), entropy)
     }
 }
 
@@ -702,5 +717,50 @@ mod tests {
             .grad(&grads)
             .map(|g| g.abs().sum().into_scalar::<f32>());
         assert!(matches!(g, Some(v) if v > 0.0), "{g:?}");
+    }
+
+    #[test]
+    fn entropy_is_log_cells_on_flat_maps_and_small_on_sharp_ones() -> Result<(), CodecError> {
+        let c = codec()?;
+        let device = default_device();
+        let flat = Tensor::<4>::zeros([1, 3, 64, 88], &device);
+        let (_, h) = c.soft_argmax_entropy(flat);
+        let h = h
+            .into_data()
+            .convert::<f32>()
+            .to_vec::<f32>()
+            .unwrap_or_default();
+        let ln_cells = (64.0f32 * 88.0).ln();
+        assert_eq!(h.len(), 3);
+        for v in &h {
+            assert!(
+                (v - ln_cells).abs() < 1e-3,
+                "flat map entropy {v} vs {ln_cells}"
+            );
+        }
+        let (maps, _) = c.encode_batch(&[triple([160.3, 70.7], 40.2, 290.6)], &device)?;
+        let (_, h) = c.soft_argmax_entropy(maps.clone());
+        let h = h
+            .into_data()
+            .convert::<f32>()
+            .to_vec::<f32>()
+            .unwrap_or_default();
+        // A sigma-2 Gaussian target at beta 20 spreads over a few cells: well under half of a
+        // flat map's entropy.
+        for v in &h {
+            assert!(*v > 0.0 && *v < 0.5 * ln_cells, "sharp map entropy {v}");
+        }
+        // Flattening (scaling the logits down) raises the entropy.
+        let (_, h_half) = c.soft_argmax_entropy(maps.mul_scalar(0.5));
+        let h_half = h_half
+            .into_data()
+            .convert::<f32>()
+            .to_vec::<f32>()
+            .unwrap_or_default();
+        assert!(
+            h_half.iter().zip(&h).all(|(a, b)| a > b),
+            "{h_half:?} vs {h:?}"
+        );
+        Ok(())
     }
 }

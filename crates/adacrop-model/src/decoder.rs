@@ -13,7 +13,7 @@
 //! parameters, and are not counted.
 
 use burn::config::Config;
-use burn::module::{Module, ModuleVisitor, Param, ParamId};
+use burn::module::{Module, ModuleVisitor, Param, ParamId, RunningState};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
 use burn::tensor::activation::relu;
@@ -97,15 +97,33 @@ impl UpBlock {
     /// - `x`: `[N, C_in, h, w]`
     /// - returns: `[N, C_out, 2h, 2w]`
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let [_, _, h, w] = x.dims();
-        let x = interpolate(
-            x,
-            InterpolateOptions::new(InterpolateMode::Bilinear)
-                .with_align_corners(false)
-                .with_output_size([2 * h, 2 * w]),
-        );
-        let x = relu(self.bn1.forward(self.conv1.forward(x)));
+        let x = relu(self.bn1.forward(self.conv1.forward(upsample2(x))));
         relu(self.bn2.forward(self.conv2.forward(x)))
+    }
+
+    /// Replace both batch norms' running statistics by those of the block's inputs `xs` (each
+    /// `[N_i, C_in, h, w]`, all batches together), layer by layer; returns the block's outputs.
+    fn with_statistics_of(mut self, xs: Vec<Tensor<4>>) -> (Self, Vec<Tensor<4>>) {
+        let ys: Vec<Tensor<4>> = xs
+            .into_iter()
+            .map(|x| self.conv1.forward(upsample2(x)))
+            .collect();
+        self.bn1 = with_running_statistics(self.bn1, &ys);
+        let zs: Vec<Tensor<4>> = ys
+            .into_iter()
+            .map(|y| self.conv2.forward(relu(self.bn1.forward(y))))
+            .collect();
+        self.bn2 = with_running_statistics(self.bn2, &zs);
+        let out = zs.into_iter().map(|z| relu(self.bn2.forward(z))).collect();
+        (self, out)
+    }
+
+    /// Whether both batch norms normalise with batch statistics when trained (see
+    /// [`KeypointDecoder::with_batch_statistics`]).
+    fn with_batch_statistics(mut self, enabled: bool) -> Self {
+        self.bn1.training = Param::from_bool(enabled);
+        self.bn2.training = Param::from_bool(enabled);
+        self
     }
 
     /// Set gradient tracking of the two convolutions (batch norms untouched).
@@ -121,6 +139,56 @@ impl UpBlock {
         self.bn2 = set_trainable(self.bn2, trainable);
         self
     }
+}
+
+/// Bilinear x2 up-sampling with half-pixel centres (PyTorch `align_corners=False`).
+fn upsample2(x: Tensor<4>) -> Tensor<4> {
+    let [_, _, h, w] = x.dims();
+    interpolate(
+        x,
+        InterpolateOptions::new(InterpolateMode::Bilinear)
+            .with_align_corners(false)
+            .with_output_size([2 * h, 2 * w]),
+    )
+}
+
+/// `bn` with its running mean and (unbiased) variance set to the per-channel statistics of
+/// all of `ys` (`[N_i, C, H, W]` each) over batch and space, in fresh running-state storage
+/// (burn's running states are shared between clones of a module; fresh ones leave every
+/// other copy untouched).
+fn with_running_statistics(mut bn: BatchNorm, ys: &[Tensor<4>]) -> BatchNorm {
+    let Some(first) = ys.first() else {
+        return bn;
+    };
+    let [_, c, _, _] = first.dims();
+    let count: usize = ys
+        .iter()
+        .map(|y| {
+            let [n, _, h, w] = y.dims();
+            n * h * w
+        })
+        .sum();
+    let channel_sum = |t: Tensor<4>| t.sum_dim(0).sum_dim(2).sum_dim(3).reshape([c]);
+    let mean = ys
+        .iter()
+        .map(|y| channel_sum(y.clone()))
+        .reduce(|a, b| a + b)
+        .map(|s| s.div_scalar(count as f64));
+    let Some(mean) = mean else {
+        return bn;
+    };
+    let centre = mean.clone().reshape([1, c, 1, 1]);
+    let var = ys
+        .iter()
+        .map(|y| channel_sum((y.clone() - centre.clone()).square()))
+        .reduce(|a, b| a + b)
+        .map(|s| s.div_scalar(count.saturating_sub(1).max(1) as f64));
+    let Some(var) = var else {
+        return bn;
+    };
+    bn.running_mean = RunningState::new(mean);
+    bn.running_var = RunningState::new(var);
+    bn
 }
 
 /// A trainable part is unfrozen (gradients, batch statistics); a frozen one uses burn's
@@ -192,6 +260,35 @@ impl KeypointDecoder {
             .with_convs_trainable(parts.block2)
             .with_norms_trainable(parts.block2);
         self.head = set_trainable(self.head, parts.head);
+        self
+    }
+
+    /// AdaBN (Li et al., "Revisiting Batch Normalization For Practical Domain Adaptation",
+    /// 2016): every batch norm's running statistics are replaced by the statistics of its
+    /// input over all of `batches` (token grids `[N_i, D, h, w]`, e.g. every image of an
+    /// unlabelled target set), computed layer by layer so that each layer sees the
+    /// re-normalised output of the layers before it. Weights are unchanged; no labels are
+    /// used. Run it on an inference device (the batch norms then normalise with the new
+    /// statistics, not with batch statistics).
+    pub fn with_batch_norm_statistics_of(mut self, batches: &[Tensor<4>]) -> Self {
+        if batches.is_empty() {
+            return self;
+        }
+        let (block1, x) = self.block1.with_statistics_of(batches.to_vec());
+        let (block2, _) = self.block2.with_statistics_of(x);
+        self.block1 = block1;
+        self.block2 = block2;
+        self
+    }
+
+    /// With `enabled = false`, every batch norm normalises with its running statistics even
+    /// while it is trained (its scale and shift still receive gradients where trainable) and
+    /// leaves the statistics unchanged; `true` restores burn's default (batch statistics in
+    /// training, running statistics updated). Apply after
+    /// [`with_trainable`](Self::with_trainable), which resets it.
+    pub fn with_batch_statistics(mut self, enabled: bool) -> Self {
+        self.block1 = self.block1.with_batch_statistics(enabled);
+        self.block2 = self.block2.with_batch_statistics(enabled);
         self
     }
 
@@ -505,6 +602,124 @@ mod tests {
                 }
             }
             assert_eq!(changed_params, decoder.trainable_count(parts));
+        }
+    }
+
+    /// AdaBN: after re-estimation on a set of batches, every batch norm's output over that
+    /// set has per-channel mean ~beta and variance ~gamma^2 (here 0 and 1), layer by layer;
+    /// weights are unchanged and the original decoder (a clone sharing storage) keeps its
+    /// statistics.
+    #[test]
+    fn batch_norm_statistics_are_those_of_the_given_batches() {
+        let device = default_device();
+        let config = KeypointDecoderConfig::new()
+            .with_in_channels(6)
+            .with_block1_channels(8)
+            .with_block2_channels(4);
+        let decoder = config.init(&device);
+        let before = values(&decoder);
+        let batches: Vec<Tensor<4>> = (0..3)
+            .map(|i| Tensor::<4>::random([2 + i, 6, 3, 4], Distribution::Normal(2.0, 3.0), &device))
+            .collect();
+        let adapted = decoder.clone().with_batch_norm_statistics_of(&batches);
+        assert_eq!(
+            values(&decoder),
+            before,
+            "the original decoder must be untouched"
+        );
+        let after = values(&adapted);
+        for ((path, b), (_, a)) in before.iter().zip(&after) {
+            assert_eq!(b != a, path.contains("running_"), "{path}");
+        }
+        // Block 1, first batch norm: normalised conv outputs over all batches.
+        let normed: Vec<Tensor<4>> = batches
+            .iter()
+            .map(|x| {
+                adapted
+                    .block1
+                    .bn1
+                    .forward(adapted.block1.conv1.forward(upsample2(x.clone())))
+            })
+            .collect();
+        let all = Tensor::cat(normed, 0);
+        let [n, c, h, w] = all.dims();
+        let flat = all.swap_dims(0, 1).reshape([c, n * h * w]);
+        let mean = flat
+            .clone()
+            .mean_dim(1)
+            .into_data()
+            .to_vec::<f32>()
+            .unwrap_or_default();
+        let var = flat.var(1).into_data().to_vec::<f32>().unwrap_or_default();
+        assert_eq!(mean.len(), 8);
+        for (m, v) in mean.iter().zip(&var) {
+            assert!(m.abs() < 1e-3, "mean {m}");
+            assert!((v - 1.0).abs() < 1e-2, "var {v}");
+        }
+        // The last batch norm (block 2) too, through the whole re-normalised block 1.
+        let out: Vec<Tensor<4>> = batches
+            .iter()
+            .map(|x| {
+                let b2 = &adapted.block2;
+                let y = b2
+                    .conv1
+                    .forward(upsample2(adapted.block1.forward(x.clone())));
+                b2.bn2.forward(b2.conv2.forward(relu(b2.bn1.forward(y))))
+            })
+            .collect();
+        let all = Tensor::cat(out, 0);
+        let [n, c, h, w] = all.dims();
+        let flat = all.swap_dims(0, 1).reshape([c, n * h * w]);
+        let mean = flat
+            .clone()
+            .mean_dim(1)
+            .into_data()
+            .to_vec::<f32>()
+            .unwrap_or_default();
+        let var = flat.var(1).into_data().to_vec::<f32>().unwrap_or_default();
+        for (m, v) in mean.iter().zip(&var) {
+            assert!(m.abs() < 1e-3 && (v - 1.0).abs() < 1e-2, "mean {m} var {v}");
+        }
+    }
+
+    /// Without batch statistics a trained batch norm normalises with its running statistics
+    /// (the training forward equals the inference forward), leaves them unchanged, and its
+    /// scale and shift still learn.
+    #[test]
+    fn running_statistics_mode_trains_affine_but_keeps_statistics() {
+        let device = default_autodiff_device();
+        let config = KeypointDecoderConfig::new()
+            .with_in_channels(6)
+            .with_block1_channels(8)
+            .with_block2_channels(4);
+        let decoder = config
+            .init(&device)
+            .for_phase(TrainPhase::AdaptStage2)
+            .with_batch_statistics(false);
+        let before = values(&decoder.valid());
+        let tokens = Tensor::<4>::random([2, 6, 2, 3], Distribution::Normal(1.0, 2.0), &device);
+        let train_out = decoder.forward(tokens.clone());
+        let infer_out = decoder.valid().forward(tokens.clone().inner());
+        let diff = (train_out.clone().inner() - infer_out)
+            .abs()
+            .max()
+            .into_scalar::<f32>();
+        assert!(
+            diff < 1e-6,
+            "training forward differs from inference: {diff}"
+        );
+        let target = Tensor::<4>::random([2, 3, 8, 12], Distribution::Normal(0.0, 1.0), &device);
+        let loss = (train_out - target).powi_scalar(2).mean();
+        let grads = GradientsParams::from_grads(loss.backward(), &decoder);
+        let decoder = AdamWConfig::new().init().step(1e-2, decoder, grads);
+        let after = values(&decoder.valid());
+        for ((path, b), (_, a)) in before.iter().zip(&after) {
+            let changed = b != a;
+            if path.contains("running_") {
+                assert!(!changed, "{path} changed");
+            } else if path.contains(".bn") {
+                assert!(changed, "{path} did not learn");
+            }
         }
     }
 

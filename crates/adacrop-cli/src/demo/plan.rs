@@ -102,7 +102,7 @@ impl Plan {
             preset,
             seed,
             source_domain: "early-corn",
-            source_frames: 130,
+            source_frames: 230,
             source_val: 30,
             target_adapt: 48,
             target_val: 24,

@@ -140,6 +140,15 @@ pub struct Stage1Config {
     /// wrong point): with weight < 2 the two VPs may meet anywhere between the two source
     /// predictions at no extra cost but pay for moving elsewhere. 0 disables it.
     pub tether_weight: f64,
+    /// Weight of the VP sharpness guard: the rise of the VP heatmap's softmax entropy (nats)
+    /// above the source model's on the same image. Without it the network can lower the
+    /// disparity by flattening the VP heatmap (both soft-argmax points drift to the map
+    /// centre). 0 disables it.
+    pub sharpness_weight: f64,
+    /// Weight of the border-point tether: the L1 distance (px) of the two border-point
+    /// soft-argmaxes from the source model's. Stage 1's loss says nothing about the intercepts,
+    /// so without it updating the whole decoder can move them. 0 disables it.
+    pub border_tether_weight: f64,
 }
 
 impl Default for Stage1Config {
@@ -159,6 +168,8 @@ impl Default for Stage1Config {
             },
             parts: TrainPhase::AdaptStage1.default_parts().into(),
             tether_weight: 0.5,
+            sharpness_weight: 10.0,
+            border_tether_weight: 0.5,
         }
     }
 }
@@ -180,6 +191,13 @@ pub struct Stage2Config {
     pub parts: PartsConfig,
     /// Horizontal-flip augmentation (each sample flipped with probability 1/2 per epoch).
     pub flip: bool,
+    /// Whether the trained batch norms normalise with the statistics of each fine-tuning batch
+    /// (burn's and PyTorch's training behaviour, which also moves the running statistics
+    /// towards the pseudo-labelled images) or, `false`, with their running statistics, which
+    /// stay as they are (the scale and shift still learn). The pseudo-labelled images are a
+    /// small, selected subset of the target (the ones the prior accepts), so their batch
+    /// statistics are biased and noisy.
+    pub batch_statistics: bool,
     /// The geometric-prior test (`geometric` only).
     pub tolerances: PseudoLabelTolerances,
 }
@@ -191,12 +209,13 @@ impl Default for Stage2Config {
             epochs_per_iteration: 1,
             batch_size: 16,
             optimizer: OptimizerConfig {
-                lr: 1e-3,
+                lr: 1e-4,
                 weight_decay: 0.01,
                 ..OptimizerConfig::default()
             },
             parts: TrainPhase::AdaptStage2.default_parts().into(),
             flip: true,
+            batch_statistics: false,
             tolerances: PseudoLabelTolerances::default(),
         }
     }
@@ -227,6 +246,11 @@ pub struct AdaptConfig {
     pub method: Method,
     /// Seed of batch order and flips.
     pub seed: u64,
+    /// AdaBN before the gate: every batch norm's running statistics are recomputed over all
+    /// of the target's `adapt` images (label-free; Li et al. 2016). A source model whose batch
+    /// norms carry the source field's statistics otherwise meets target activations far
+    /// outside them. `false` gives the paper's procedure exactly.
+    pub adabn: bool,
     /// The stage-1 gate.
     pub gate: GateConfig,
     /// Stage 1.
@@ -242,6 +266,7 @@ impl Default for AdaptConfig {
         Self {
             method: Method::Geometric,
             seed: 1,
+            adabn: true,
             gate: GateConfig::default(),
             stage1: Stage1Config::default(),
             stage2: Stage2Config::default(),
@@ -285,11 +310,14 @@ impl AdaptConfig {
         if !s1.parts.any() {
             return Err(invalid("stage1.parts", "must train at least one part"));
         }
-        if !(s1.tether_weight.is_finite() && s1.tether_weight >= 0.0) {
-            return Err(invalid(
-                "stage1.tether_weight",
-                format!("must be >= 0, got {}", s1.tether_weight),
-            ));
+        for (field, w) in [
+            ("stage1.tether_weight", s1.tether_weight),
+            ("stage1.sharpness_weight", s1.sharpness_weight),
+            ("stage1.border_tether_weight", s1.border_tether_weight),
+        ] {
+            if !(w.is_finite() && w >= 0.0) {
+                return Err(invalid(field, format!("must be >= 0, got {w}")));
+            }
         }
         let s2 = &self.stage2;
         if s2.epochs_per_iteration == 0 {
@@ -373,6 +401,14 @@ mod tests {
             (
                 r#"{"stage1": {"tether_weight": -1}}"#,
                 "stage1.tether_weight",
+            ),
+            (
+                r#"{"stage1": {"sharpness_weight": -1}}"#,
+                "stage1.sharpness_weight",
+            ),
+            (
+                r#"{"stage1": {"border_tether_weight": -0.5}}"#,
+                "stage1.border_tether_weight",
             ),
             (
                 r#"{"stage2": {"parts": {"block1_convs": false, "block1_norms": false, "block2": false, "head": false}}}"#,

@@ -310,23 +310,58 @@ pub fn predict_rows(
     Ok(out)
 }
 
-/// Soft-argmax VPs of every row `0..rows` (inference mode).
-fn soft_vps(
+/// AdaBN: `decoder` with every batch norm's running statistics recomputed over the features
+/// of rows `0..rows` (unflipped), computed in inference mode (the weights are unchanged).
+fn recompute_batch_norm(
+    decoder: &KeypointDecoder,
+    table: &FeatureTable,
+    rows: usize,
+    device: &Device,
+) -> Result<KeypointDecoder, TrainError> {
+    let items: Vec<(usize, bool)> = (0..rows).map(|i| (i, false)).collect();
+    let batches = items
+        .chunks(INFERENCE_BATCH)
+        .map(|chunk| table.batch(chunk, device))
+        .collect::<Result<Vec<_>, _>>()?;
+    // `valid()` runs the batch norms on their running statistics; `train()` restores gradient
+    // tracking and training flags.
+    Ok(decoder
+        .valid()
+        .with_batch_norm_statistics_of(&batches)
+        .train())
+}
+
+/// The source model's soft predictions (points and entropies) of every row `0..rows`
+/// (inference mode): the references of the stage-1 guards.
+fn soft_references(
     decoder: &KeypointDecoder,
     codec: &HeatmapCodec,
     table: &FeatureTable,
     rows: usize,
     device: &Device,
-) -> Result<Vec<[f32; 2]>, TrainError> {
+) -> Result<Vec<stage1::SoftReference>, TrainError> {
     let model = decoder.valid();
     let items: Vec<(usize, bool)> = (0..rows).map(|i| (i, false)).collect();
     let mut out = Vec::with_capacity(rows);
+    let to_vec = |t: burn::tensor::TensorData| {
+        t.convert::<f32>()
+            .try_into_vec::<f32>()
+            .map_err(|e| model_err(format!("{e:?}")))
+    };
     for chunk in items.chunks(INFERENCE_BATCH) {
-        let v = stage1::soft_vp(&model, codec, table.batch(chunk, device)?)
-            .into_data()
-            .try_into_vec_as::<f32>()
-            .map_err(|e| model_err(format!("{e:?}")))?;
-        out.extend(v.chunks(2).map(|c| [c[0], c[1]]));
+        let (points, entropy) =
+            stage1::soft_predictions(&model, codec, table.batch(chunk, device)?);
+        let points = to_vec(points.into_data())?;
+        let entropy = to_vec(entropy.into_data())?;
+        out.extend(
+            points
+                .chunks(6)
+                .zip(entropy.chunks(3))
+                .map(|(p, e)| stage1::SoftReference {
+                    points: [[p[0], p[1]], [p[2], p[3]], [p[4], p[5]]],
+                    entropy: [e[0], e[1], e[2]],
+                }),
+        );
     }
     Ok(out)
 }
@@ -545,8 +580,24 @@ pub fn adapt_prepared(
     let mut steps_this_call = 0usize;
     let stop_now = |n: usize| opts.stop_after_steps.is_some_and(|s| n >= s);
 
-    // ---- Stage 1.
+    // ---- Stage 1 (AdaBN first, where configured).
     if !state.stage1_done {
+        if config.adabn && config.method != Method::None {
+            let t = Instant::now();
+            decoder = recompute_batch_norm(&decoder, &target.table, ctx.rows(), &ctx.infer)?;
+            report.notes.push(format!(
+                "AdaBN: batch-norm statistics recomputed over the {} target images",
+                ctx.rows()
+            ));
+            report
+                .timings
+                .insert("adabn".into(), t.elapsed().as_secs_f64());
+            let te = Instant::now();
+            if let Some(p) = ctx.evaluate(&decoder, "AdaBN")? {
+                report.eval.push(p);
+            }
+            *report.timings.entry("eval".into()).or_default() += te.elapsed().as_secs_f64();
+        }
         let t = Instant::now();
         let s1 = run_stage1(&ctx, &mut decoder, &mut report)?;
         let mut s1 = s1;
@@ -713,7 +764,7 @@ fn run_stage1(
             .iter()
             .map(|p| predicted[p.left].keypoints.vanishing_point[0]),
     );
-    let source_vp = soft_vps(decoder, codec, &target.table, ctx.rows(), &ctx.infer)?;
+    let source = soft_references(decoder, codec, &target.table, ctx.rows(), &ctx.infer)?;
     let stereo: Vec<&TargetPair> = target.pairs.iter().filter(|p| p.right.is_some()).collect();
     let n = stereo.len();
     let batch = config.stage1.batch_pairs.min(n).max(1);
@@ -744,13 +795,24 @@ fn run_stage1(
         let ri: Vec<(usize, bool)> = right_rows.iter().map(|&r| (r, false)).collect();
         let fl = target.table.batch(&li, &ctx.device)?;
         let fr = target.table.batch(&ri, &ctx.device)?;
-        let sl = stage1::points_tensor(&source_vp, &left_rows, &ctx.device);
-        let sr = stage1::points_tensor(&source_vp, &right_rows, &ctx.device);
+        let sl: Vec<stage1::SoftReference> = left_rows.iter().map(|&r| source[r]).collect();
+        let sr: Vec<stage1::SoftReference> = right_rows.iter().map(|&r| source[r]).collect();
+        let weights = stage1::Stage1Weights {
+            tether: s1.tether_weight,
+            sharpness: s1.sharpness_weight,
+            border_tether: s1.border_tether_weight,
+        };
         let mut terms = None;
         let loss = trainer
             .step(|m| {
-                let l = stage1::stage1_loss(m, codec, fl, fr, sl, sr, s1.tether_weight);
-                terms = Some((l.disparity.detach(), l.tether.detach(), l.pair_disparity));
+                let l = stage1::stage1_loss(m, codec, fl, fr, &sl, &sr, weights);
+                terms = Some((
+                    l.disparity.detach(),
+                    l.tether.detach(),
+                    l.sharpness.detach(),
+                    l.border_tether.detach(),
+                    l.pair_disparity,
+                ));
                 l.total
             })
             .map_err(|e| match e {
@@ -759,7 +821,8 @@ fn run_stage1(
                 )),
                 other => other,
             })?;
-        let (disparity, tether, per_pair) = terms.ok_or(TrainError::NothingToTrain)?;
+        let (disparity, tether, sharpness, border, per_pair) =
+            terms.ok_or(TrainError::NothingToTrain)?;
         let per_pair: Vec<f32> = per_pair
             .into_data()
             .try_into_vec_as::<f32>()
@@ -773,6 +836,8 @@ fn run_stage1(
             loss,
             disparity_px: f64::from(disparity.into_scalar::<f32>()),
             tether_px: f64::from(tether.into_scalar::<f32>()),
+            sharpness_nats: f64::from(sharpness.into_scalar::<f32>()),
+            border_tether_px: f64::from(border.into_scalar::<f32>()),
             fraction_over_threshold: over as f64 / per_pair.len().max(1) as f64,
         });
         ctx.opts.progress.inc(1);
@@ -828,7 +893,8 @@ fn run_stage2_iteration(
     let mut trainer = Trainer::new(
         decoder
             .clone()
-            .with_trainable(TrainableParts::from(s2.parts)),
+            .with_trainable(TrainableParts::from(s2.parts))
+            .with_batch_statistics(s2.batch_statistics),
         &s2.optimizer,
         ScheduleConfig {
             kind: ScheduleKind::Constant,

@@ -37,12 +37,16 @@ pub struct GateDecision {
 pub struct Stage1Step {
     /// 1-based step.
     pub step: usize,
-    /// Total loss (disparity + tether_weight * tether).
+    /// Total loss (disparity + the weighted tether, sharpness and border-tether terms).
     pub loss: f64,
     /// Mean L1 soft-argmax VP disparity of the batch, px.
     pub disparity_px: f64,
     /// Mean L1 distance of the batch's VPs from the source model's, px.
     pub tether_px: f64,
+    /// Mean rise of the VP softmax entropy above the source model's, nats.
+    pub sharpness_nats: f64,
+    /// Mean L1 distance of the batch's two border points from the source model's, px.
+    pub border_tether_px: f64,
     /// Fraction of the batch's pairs whose soft-argmax VPs are over the gate threshold.
     pub fraction_over_threshold: f64,
 }
@@ -110,7 +114,7 @@ pub struct IterationReport {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EvalPoint {
-    /// `before`, `stage1`, `iteration N`.
+    /// `before`, `AdaBN`, `stage 1`, `iteration N`.
     pub after: String,
     /// Mean L1 per keypoint (VP, left, right), px.
     pub mean_l1_px: [f64; 3],

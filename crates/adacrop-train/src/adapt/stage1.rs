@@ -1,11 +1,11 @@
 //! Stage 1: the gate on the source model's stereo VP disparity, and the stereo vanishing-point
 //! loss (left vs right soft-argmax VP, zero for a point at infinity in a rectified pair) with the
-//! tether that guards it against the trivial minimum.
+//! guards against the trivial minimum (VP tether, VP sharpness) and the border-point tether.
 
 use adacrop_geometry::{Keypoint, KeypointTriple};
 use adacrop_model::codec::HeatmapCodec;
 use adacrop_model::decoder::KeypointDecoder;
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Tensor, TensorData};
 
 use crate::adapt::report::GateDecision;
 
@@ -49,25 +49,50 @@ pub fn gate(
     }
 }
 
-/// The soft-argmax VP of every image of a feature batch.
-///
-/// # Shapes
-/// - `features`: `[N, D, h, w]`
-/// - returns: `[N, 2]` (u, v) in image pixels
-pub fn soft_vp(decoder: &KeypointDecoder, codec: &HeatmapCodec, features: Tensor<4>) -> Tensor<2> {
-    let points = codec.soft_argmax(decoder.forward(features));
-    let [n, _, _] = points.dims();
-    points.narrow(1, 0, 1).reshape([n, 2])
+/// The source model's soft predictions of one image, the reference of the stage-1 guards.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SoftReference {
+    /// Soft-argmax points `(u, v)` in image pixels: VP, left border point, right border point.
+    pub points: [[f32; 2]; 3],
+    /// Entropy (nats) of each channel's softmax distribution.
+    pub entropy: [f32; 3],
+}
+
+/// The soft-argmax points `[N, 3, 2]` and softmax entropies `[N, 3]` of every image of a
+/// feature batch `[N, D, h, w]`.
+pub fn soft_predictions(
+    decoder: &KeypointDecoder,
+    codec: &HeatmapCodec,
+    features: Tensor<4>,
+) -> (Tensor<3>, Tensor<2>) {
+    codec.soft_argmax_entropy(decoder.forward(features))
+}
+
+/// The weights of the stage-1 loss's guard terms (see [`stage1_loss`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Stage1Weights {
+    /// VP tether (`stage1.tether_weight`).
+    pub tether: f64,
+    /// VP heatmap sharpness (`stage1.sharpness_weight`).
+    pub sharpness: f64,
+    /// Border-point tether (`stage1.border_tether_weight`).
+    pub border_tether: f64,
 }
 
 /// The terms of the stage-1 loss of one batch.
 pub struct Stage1Loss {
-    /// `disparity + tether_weight * tether`, `[1]`.
+    /// `disparity + w_t * tether + w_s * sharpness + w_b * border_tether`, `[1]`.
     pub total: Tensor<1>,
     /// Mean over pairs of the L1 distance (px) between the left and right soft-argmax VPs.
     pub disparity: Tensor<1>,
     /// Mean over images of the L1 distance (px) of the VP from the source model's.
     pub tether: Tensor<1>,
+    /// Mean over images of how far (nats) the VP softmax entropy rose above the source
+    /// model's: `max(0, H - H_source)`.
+    pub sharpness: Tensor<1>,
+    /// Mean over images of the L1 distance (px) of the two border points from the source
+    /// model's.
+    pub border_tether: Tensor<1>,
     /// Per pair, the Euclidean soft-argmax VP disparity (px), detached.
     pub pair_disparity: Tensor<1>,
 }
@@ -75,23 +100,45 @@ pub struct Stage1Loss {
 /// The stage-1 loss of a batch of `B` pairs: one forward pass over the `2B` images (left images
 /// first), so batch norms see both views.
 ///
+/// Besides the stereo disparity of the soft-argmax VPs, three guards against the trivial
+/// minimum (both images agreeing on a wrong point) and against damage to the intercepts, each
+/// against the source model's soft predictions of the same image:
+/// - the VP tether: `0.5 * (|VP_L - VP_L,src|_1 + |VP_R - VP_R,src|_1)` per pair;
+/// - sharpness: the rise of the VP softmax entropy above the source's (a network that flattens
+///   its VP heatmap moves both soft-argmax points to the map centre and so lowers the
+///   disparity without finding the VP; this term makes flattening cost);
+/// - the border tether: `|B - B_src|_1` of the two border-point channels (the VP loss says
+///   nothing about them, but the whole decoder is updated).
+///
 /// # Shapes
 /// - `left`, `right`: `[B, D, h, w]`
-/// - `source_left`, `source_right`: `[B, 2]`, the source model's soft-argmax VPs
+/// - `source_left`, `source_right`: the references of the `B` left and right images
 pub fn stage1_loss(
     decoder: &KeypointDecoder,
     codec: &HeatmapCodec,
     left: Tensor<4>,
     right: Tensor<4>,
-    source_left: Tensor<2>,
-    source_right: Tensor<2>,
-    tether_weight: f64,
+    source_left: &[SoftReference],
+    source_right: &[SoftReference],
+    weights: Stage1Weights,
 ) -> Stage1Loss {
     let [b, _, _, _] = left.dims();
-    let vp = soft_vp(decoder, codec, Tensor::cat(vec![left, right], 0));
+    let device = left.device();
+    let (points, entropy) = soft_predictions(decoder, codec, Tensor::cat(vec![left, right], 0));
+    let refs: Vec<&SoftReference> = source_left.iter().chain(source_right).collect();
+    let n = refs.len();
+    let ref_points: Vec<f32> = refs
+        .iter()
+        .flat_map(|r| r.points.iter().flatten().copied())
+        .collect();
+    let ref_points: Tensor<3> = Tensor::from_data(TensorData::new(ref_points, [n, 3, 2]), &device);
+    let ref_entropy: Vec<f32> = refs.iter().map(|r| r.entropy[0]).collect();
+    let ref_entropy: Tensor<1> = Tensor::from_data(TensorData::new(ref_entropy, [n]), &device);
+
+    let vp = points.clone().narrow(1, 0, 1).reshape([2 * b, 2]);
     let vl = vp.clone().narrow(0, 0, b);
     let vr = vp.narrow(0, b, b);
-    let diff = vl.clone() - vr.clone();
+    let diff = vl - vr;
     let pair_disparity = diff
         .clone()
         .detach()
@@ -100,21 +147,24 @@ pub fn stage1_loss(
         .sqrt()
         .reshape([b]);
     let disparity = diff.abs().sum_dim(1).mean();
-    let tether =
-        ((vl - source_left).abs().sum_dim(1) + (vr - source_right).abs().sum_dim(1)).mean() * 0.5;
-    let total = disparity.clone() + tether.clone() * tether_weight;
+    let moved = (points - ref_points).abs().sum_dim(2).reshape([2 * b, 3]);
+    // Per image, so that the mean over the 2B images is the per-pair half sum.
+    let tether = moved.clone().narrow(1, 0, 1).mean();
+    let border_tether = moved.narrow(1, 1, 2).sum_dim(1).mean();
+    let vp_entropy = entropy.narrow(1, 0, 1).reshape([2 * b]);
+    let sharpness = (vp_entropy - ref_entropy).clamp_min(0.0).mean();
+    let total = disparity.clone()
+        + tether.clone() * weights.tether
+        + sharpness.clone() * weights.sharpness
+        + border_tether.clone() * weights.border_tether;
     Stage1Loss {
         total,
         disparity,
         tether,
+        sharpness,
+        border_tether,
         pair_disparity,
     }
-}
-
-/// Rows `rows` of a `[*, 2]` table of points as a tensor `[rows.len(), 2]`.
-pub fn points_tensor(points: &[[f32; 2]], rows: &[usize], device: &Device) -> Tensor<2> {
-    let data: Vec<f32> = rows.iter().flat_map(|&r| points[r]).collect();
-    Tensor::from_data(TensorData::new(data, [rows.len(), 2]), device)
 }
 
 #[cfg(test)]

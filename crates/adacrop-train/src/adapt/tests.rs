@@ -172,8 +172,9 @@ fn adapt_end_to_end_on_a_tiny_target() -> R {
     let first = s1.steps[0].disparity_px;
     let last = s1.steps[s1.steps.len() - 1].disparity_px;
     assert!(last < first, "batch disparity {first} -> {last}");
-    // Evaluated before and after stage 1, table written.
-    assert_eq!(r.eval.len(), 2);
+    // Evaluated before, after AdaBN and after stage 1, table written.
+    let steps: Vec<&str> = r.eval.iter().map(|e| e.after.as_str()).collect();
+    assert_eq!(steps, ["before", "AdaBN", "stage 1"]);
     assert!(AdaptRun::new(fx.root.join("s1")).table().is_file());
 
     // The gate closed (threshold above every disparity): stage 1 is skipped and says why.
@@ -316,8 +317,16 @@ fn adapt_stages_train_exactly_the_configured_parameters() -> R {
         if stage1_loss {
             let l = f.clone().narrow(0, 0, 2);
             let r = f.narrow(0, 2, 2);
-            let src = Tensor::<2>::zeros([2, 2], &device);
-            trainer.step(|m| stage1::stage1_loss(m, &codec, l, r, src.clone(), src, 0.5).total)?;
+            let src = [stage1::SoftReference {
+                points: [[0.0; 2]; 3],
+                entropy: [0.0; 3],
+            }; 2];
+            let w = stage1::Stage1Weights {
+                tether: 0.5,
+                sharpness: 1.0,
+                border_tether: 0.5,
+            };
+            trainer.step(|m| stage1::stage1_loss(m, &codec, l, r, &src, &src, w).total)?;
         } else {
             let t = Tensor::<4>::random([4, 3, 8, 12], Distribution::Normal(0.0, 1.0), &device);
             let w = Tensor::<2>::ones([4, 3], &device);
