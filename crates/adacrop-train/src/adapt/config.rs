@@ -149,6 +149,12 @@ pub struct Stage1Config {
     /// soft-argmaxes from the source model's. Stage 1's loss says nothing about the intercepts,
     /// so without it updating the whole decoder can move them. 0 disables it.
     pub border_tether_weight: f64,
+    /// Weight of the horizon guard: how far (px) each VP row lies outside the band that the
+    /// target rig's camera tilt allows for a robot pitch within `max_pitch_deg`. The stereo
+    /// disparity cannot see a VP that is wrong by the same amount in both images. 0 disables it.
+    pub horizon_weight: f64,
+    /// Largest robot pitch (degrees) the horizon guard allows.
+    pub max_pitch_deg: f64,
 }
 
 impl Default for Stage1Config {
@@ -170,8 +176,36 @@ impl Default for Stage1Config {
             tether_weight: 0.5,
             sharpness_weight: 10.0,
             border_tether_weight: 0.5,
+            horizon_weight: 1.0,
+            max_pitch_deg: 5.0,
         }
     }
+}
+
+/// Which batch norms AdaBN re-estimates on the target (`adabn`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AdabnScope {
+    /// None: the paper's procedure.
+    Off,
+    /// The two batch norms of up block 1, the layers that meet the encoder's (shifted)
+    /// features; block 2 keeps the source statistics, which the intercept heatmaps were
+    /// calibrated with.
+    Block1,
+    /// All four batch norms.
+    All,
+}
+
+/// Which weights an adaptation run keeps at the end (`stage2.keep`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum KeepRule {
+    /// The last completed step's weights.
+    Last,
+    /// Label-free model selection: the weights (after AdaBN / stage 1 / an iteration) whose
+    /// predictions the method's pseudo-label selection accepts most often, the earlier on a tie.
+    /// For `oracle` (true labels, always all accepted) it is the last step.
+    MostAccepted,
 }
 
 /// Stage 2: pseudo-label the intercepts and fine-tune.
@@ -198,6 +232,10 @@ pub struct Stage2Config {
     /// small, selected subset of the target (the ones the prior accepts), so their batch
     /// statistics are biased and noisy.
     pub batch_statistics: bool,
+    /// Which weights the run keeps (see [`KeepRule`]). The paper keeps the last; a fine-tuning
+    /// round on few or wrong pseudo-labels can make the predictions less consistent with the
+    /// prior, which this rule notices without labels.
+    pub keep: KeepRule,
     /// The geometric-prior test (`geometric` only).
     pub tolerances: PseudoLabelTolerances,
 }
@@ -216,6 +254,7 @@ impl Default for Stage2Config {
             parts: TrainPhase::AdaptStage2.default_parts().into(),
             flip: true,
             batch_statistics: false,
+            keep: KeepRule::MostAccepted,
             tolerances: PseudoLabelTolerances::default(),
         }
     }
@@ -246,11 +285,11 @@ pub struct AdaptConfig {
     pub method: Method,
     /// Seed of batch order and flips.
     pub seed: u64,
-    /// AdaBN before the gate: every batch norm's running statistics are recomputed over all
-    /// of the target's `adapt` images (label-free; Li et al. 2016). A source model whose batch
-    /// norms carry the source field's statistics otherwise meets target activations far
-    /// outside them. `false` gives the paper's procedure exactly.
-    pub adabn: bool,
+    /// AdaBN before the gate: batch-norm running statistics recomputed over all of the target's
+    /// `adapt` images (label-free; Li et al. 2016). A source model whose batch norms carry the
+    /// source field's statistics otherwise meets target activations far outside them. `off`
+    /// gives the paper's procedure exactly.
+    pub adabn: AdabnScope,
     /// The stage-1 gate.
     pub gate: GateConfig,
     /// Stage 1.
@@ -266,7 +305,7 @@ impl Default for AdaptConfig {
         Self {
             method: Method::Geometric,
             seed: 1,
-            adabn: true,
+            adabn: AdabnScope::Block1,
             gate: GateConfig::default(),
             stage1: Stage1Config::default(),
             stage2: Stage2Config::default(),
@@ -314,10 +353,17 @@ impl AdaptConfig {
             ("stage1.tether_weight", s1.tether_weight),
             ("stage1.sharpness_weight", s1.sharpness_weight),
             ("stage1.border_tether_weight", s1.border_tether_weight),
+            ("stage1.horizon_weight", s1.horizon_weight),
         ] {
             if !(w.is_finite() && w >= 0.0) {
                 return Err(invalid(field, format!("must be >= 0, got {w}")));
             }
+        }
+        if !(s1.max_pitch_deg.is_finite() && (0.0..45.0).contains(&s1.max_pitch_deg)) {
+            return Err(invalid(
+                "stage1.max_pitch_deg",
+                format!("must be in [0, 45), got {}", s1.max_pitch_deg),
+            ));
         }
         let s2 = &self.stage2;
         if s2.epochs_per_iteration == 0 {
@@ -409,6 +455,10 @@ mod tests {
             (
                 r#"{"stage1": {"border_tether_weight": -0.5}}"#,
                 "stage1.border_tether_weight",
+            ),
+            (
+                r#"{"stage1": {"max_pitch_deg": 90}}"#,
+                "stage1.max_pitch_deg",
             ),
             (
                 r#"{"stage2": {"parts": {"block1_convs": false, "block1_norms": false, "block2": false, "head": false}}}"#,

@@ -18,11 +18,13 @@
 //! ```text
 //! runs/NAME/
 //!   config.json        the resolved AdaptConfig (method included)
-//!   checkpoint/        the adapted decoder (adacrop-model's checkpoint format), last good step
+//!   checkpoint/        the adapted decoder (adacrop-model's checkpoint format): the kept step
+//!                      (`stage2.keep`), until then the last good step
 //!   report.json        AdaptReport, rewritten after every completed step
 //!   table.md           before/after mean L1 per keypoint (with --eval)
 //!   stage1.png, labels.png   plots (drawn by the CLI)
 //!   state/progress.json, state/model/   resume point: the last completed step
+//!   state/best/        the best-scored step so far (`stage2.keep = most_accepted`)
 //! ```
 
 pub mod config;
@@ -47,8 +49,8 @@ use burn::module::Module;
 use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
 
-pub use config::{AdaptConfig, Method};
-pub use report::{AdaptReport, EvalPoint, GateDecision, IterationReport, LabelCounts};
+pub use config::{AdabnScope, AdaptConfig, KeepRule, Method};
+pub use report::{AdaptReport, EvalPoint, GateDecision, IterationReport, KeptStep, LabelCounts};
 pub use stage2::{Sample, Selection, TargetPair};
 
 use crate::config::{ImageSelection, ScheduleConfig, ScheduleKind};
@@ -108,6 +110,10 @@ impl AdaptRun {
     pub fn state_model(&self) -> PathBuf {
         self.root.join("state").join("model")
     }
+    /// `state/best/` (checkpoint of the best-scored step, `stage2.keep = most_accepted`).
+    pub fn state_best(&self) -> PathBuf {
+        self.root.join("state").join("best")
+    }
 }
 
 /// `state/progress.json`: the last completed step.
@@ -122,6 +128,17 @@ pub struct ProgressState {
     pub iterations_done: usize,
     /// Stage 2 ended early (no pseudo-label): nothing is left to do.
     pub finished: bool,
+    /// The last completed step, named as in the evaluations (`before`, `AdaBN`, `stage 1`,
+    /// `iteration N`).
+    #[serde(default)]
+    pub last_step: String,
+    /// `stage2.keep = most_accepted`: the best-scored step so far and its accepted images
+    /// (its weights are in `state/best/`), and every score so far.
+    #[serde(default)]
+    pub best: Option<(String, usize)>,
+    /// Every scored step: `(step, images accepted)`.
+    #[serde(default)]
+    pub scores: Vec<(String, usize)>,
 }
 
 /// How to run.
@@ -310,12 +327,13 @@ pub fn predict_rows(
     Ok(out)
 }
 
-/// AdaBN: `decoder` with every batch norm's running statistics recomputed over the features
-/// of rows `0..rows` (unflipped), computed in inference mode (the weights are unchanged).
+/// AdaBN: `decoder` with its batch norms' running statistics (those of `scope`) recomputed over
+/// the features of rows `0..rows` (unflipped), in inference mode (the weights are unchanged).
 fn recompute_batch_norm(
     decoder: &KeypointDecoder,
     table: &FeatureTable,
     rows: usize,
+    scope: AdabnScope,
     device: &Device,
 ) -> Result<KeypointDecoder, TrainError> {
     let items: Vec<(usize, bool)> = (0..rows).map(|i| (i, false)).collect();
@@ -325,10 +343,14 @@ fn recompute_batch_norm(
         .collect::<Result<Vec<_>, _>>()?;
     // `valid()` runs the batch norms on their running statistics; `train()` restores gradient
     // tracking and training flags.
-    Ok(decoder
+    let mut out = decoder
         .valid()
         .with_batch_norm_statistics_of(&batches)
-        .train())
+        .train();
+    if scope == AdabnScope::Block1 {
+        out.block2 = decoder.block2.clone();
+    }
+    Ok(out)
 }
 
 /// The source model's soft predictions (points and entropies) of every row `0..rows`
@@ -474,9 +496,13 @@ impl Ctx<'_> {
         step: &str,
         state: ProgressState,
         report: &AdaptReport,
+        kept: Option<(&KeypointDecoder, &str)>,
     ) -> Result<(), TrainError> {
         let model = self.trained(decoder, step);
-        model.save(&self.run.checkpoint())?;
+        match kept {
+            Some((k, k_step)) => self.trained(k, k_step).save(&self.run.checkpoint())?,
+            None => model.save(&self.run.checkpoint())?,
+        }
         model.save(&self.run.state_model())?;
         write_json(&self.run.report(), report)?;
         if let Some(parent) = self.run.progress().parent() {
@@ -518,8 +544,12 @@ pub fn adapt_prepared(
         stage1_done: false,
         iterations_done: 0,
         finished: false,
+        last_step: "before".to_string(),
+        best: None,
+        scores: Vec::new(),
     };
     let mut decoder = source.decoder.clone();
+    let mut best: Option<KeypointDecoder> = None;
     let mut report;
     if opts.resume {
         if !run.progress().is_file() {
@@ -538,6 +568,9 @@ pub fn adapt_prepared(
         state = read_json(&run.progress())?;
         report = read_json(&run.report())?;
         decoder = TrainedModel::load(&run.state_model(), &ctx.device)?.decoder;
+        if state.best.is_some() {
+            best = Some(TrainedModel::load(&run.state_best(), &ctx.device)?.decoder);
+        }
     } else {
         if run.report().exists() || run.progress().exists() {
             return Err(TrainError::RunFolder(format!(
@@ -559,6 +592,7 @@ pub fn adapt_prepared(
             stage1: None,
             iterations: Vec::new(),
             stopped: None,
+            kept: None,
             eval: Vec::new(),
             timings: BTreeMap::new(),
         };
@@ -582,16 +616,27 @@ pub fn adapt_prepared(
 
     // ---- Stage 1 (AdaBN first, where configured).
     if !state.stage1_done {
-        if config.adabn && config.method != Method::None {
+        if config.adabn != AdabnScope::Off && config.method != Method::None {
             let t = Instant::now();
-            decoder = recompute_batch_norm(&decoder, &target.table, ctx.rows(), &ctx.infer)?;
+            decoder = recompute_batch_norm(
+                &decoder,
+                &target.table,
+                ctx.rows(),
+                config.adabn,
+                &ctx.infer,
+            )?;
             report.notes.push(format!(
-                "AdaBN: batch-norm statistics recomputed over the {} target images",
+                "AdaBN ({}): batch-norm statistics recomputed over the {} target images",
+                match config.adabn {
+                    AdabnScope::All => "all batch norms",
+                    _ => "block 1",
+                },
                 ctx.rows()
             ));
             report
                 .timings
                 .insert("adabn".into(), t.elapsed().as_secs_f64());
+            state.last_step = "AdaBN".to_string();
             let te = Instant::now();
             if let Some(p) = ctx.evaluate(&decoder, "AdaBN")? {
                 report.eval.push(p);
@@ -614,11 +659,14 @@ pub fn adapt_prepared(
             }
             *report.timings.entry("eval".into()).or_default() += te.elapsed().as_secs_f64();
         }
+        if ran {
+            state.last_step = "stage 1".to_string();
+        }
         state.stage1_done = true;
         if config.method == Method::None || config.stage2.iterations == 0 {
             state.finished = true;
         }
-        ctx.commit(&decoder, "stage1", state.clone(), &report)?;
+        ctx.commit(&decoder, "stage1", state.clone(), &report, None)?;
         on_step(&run, &report);
         steps_this_call += 1;
         if stop_now(steps_this_call) {
@@ -647,6 +695,17 @@ pub fn adapt_prepared(
             Method::Oracle => stage2::select_oracle(&target.pairs, &target.truth),
             Method::None => Selection::default(),
         };
+        let keep_best =
+            config.stage2.keep == KeepRule::MostAccepted && config.method != Method::Oracle;
+        if keep_best {
+            score_step(
+                &ctx,
+                &mut state,
+                &mut best,
+                &decoder,
+                selection.samples.len(),
+            )?;
+        }
         if selection.samples.is_empty() {
             let msg = format!(
                 "stage 2 iteration {k}: no pseudo-label accepted ({} pairs; rejections {:?}); stopping with the weights of the last completed step",
@@ -655,11 +714,13 @@ pub fn adapt_prepared(
             report.stopped = Some(msg.clone());
             report.notes.push(msg);
             state.finished = true;
+            let kept = best.as_ref().zip(state.best.as_ref().map(|b| b.0.as_str()));
             ctx.commit(
                 &decoder,
                 &format!("iteration {}", k - 1),
                 state.clone(),
                 &report,
+                kept,
             )?;
             on_step(&run, &report);
             break;
@@ -697,14 +758,113 @@ pub fn adapt_prepared(
         }
         *report.timings.entry("eval".into()).or_default() += te.elapsed().as_secs_f64();
         state.iterations_done = k;
-        ctx.commit(&decoder, &format!("iteration {k}"), state.clone(), &report)?;
+        state.last_step = format!("iteration {k}");
+        let kept = best.as_ref().zip(state.best.as_ref().map(|b| b.0.as_str()));
+        ctx.commit(
+            &decoder,
+            &format!("iteration {k}"),
+            state.clone(),
+            &report,
+            kept,
+        )?;
         on_step(&run, &report);
         steps_this_call += 1;
         if stop_now(steps_this_call) {
             return Ok(report);
         }
     }
+    if report.kept.is_none() && config.method != Method::None {
+        finish_keep(&ctx, &labeler, &mut state, &mut best, &decoder, &mut report)?;
+    }
     Ok(report)
+}
+
+/// Score the weights of the last completed step (`state.last_step`) by the number of images
+/// the method's selection accepted with them; a strictly better score than the best so far
+/// makes them the best (saved to `state/best/`).
+fn score_step(
+    ctx: &Ctx<'_>,
+    state: &mut ProgressState,
+    best: &mut Option<KeypointDecoder>,
+    decoder: &KeypointDecoder,
+    images: usize,
+) -> Result<(), TrainError> {
+    if state.scores.last().is_some_and(|s| s.0 == state.last_step) {
+        return Ok(());
+    }
+    state.scores.push((state.last_step.clone(), images));
+    if state.best.as_ref().is_none_or(|b| images > b.1) {
+        state.best = Some((state.last_step.clone(), images));
+        *best = Some(decoder.clone());
+        ctx.trained(decoder, &state.last_step)
+            .save(&ctx.run.state_best())?;
+    }
+    Ok(())
+}
+
+/// The end of stage 2: with `stage2.keep = most_accepted`, score the final weights too (one
+/// more prediction and selection) and write the best-scored step's weights to `checkpoint/`;
+/// record what was kept in the report.
+fn finish_keep(
+    ctx: &Ctx<'_>,
+    labeler: &PseudoLabeler,
+    state: &mut ProgressState,
+    best: &mut Option<KeypointDecoder>,
+    decoder: &KeypointDecoder,
+    report: &mut AdaptReport,
+) -> Result<(), TrainError> {
+    let config = ctx.config;
+    let keep_best = config.stage2.keep == KeepRule::MostAccepted && config.method != Method::Oracle;
+    if !keep_best {
+        report.kept = Some(KeptStep {
+            step: state.last_step.clone(),
+            images_labelled: None,
+            scores: state.scores.clone(),
+        });
+        write_json(&ctx.run.report(), report)?;
+        return Ok(());
+    }
+    if !state.scores.iter().any(|s| s.0 == state.last_step) {
+        let predicted = predict_rows(
+            decoder,
+            &ctx.source.codec,
+            &ctx.target.table,
+            ctx.rows(),
+            &ctx.infer,
+        )?;
+        let images = match config.method {
+            Method::Geometric => stage2::select_geometric(labeler, &ctx.target.pairs, &predicted)
+                .samples
+                .len(),
+            Method::Entropy => stage2::select_confident(
+                &ctx.target.pairs,
+                &predicted,
+                config.entropy.min_confidence,
+            )
+            .samples
+            .len(),
+            Method::Oracle | Method::None => 0,
+        };
+        score_step(ctx, state, best, decoder, images)?;
+    }
+    let (step, images) = state
+        .best
+        .clone()
+        .unwrap_or_else(|| (state.last_step.clone(), 0));
+    report.kept = Some(KeptStep {
+        step: step.clone(),
+        images_labelled: Some(images),
+        scores: state.scores.clone(),
+    });
+    if step != state.last_step {
+        report.notes.push(format!(
+            "kept the weights after {step} ({images} images accepted; scores {:?})",
+            state.scores
+        ));
+    }
+    let kept = best.as_ref().map(|b| (b, step.as_str()));
+    ctx.commit(decoder, &state.last_step, state.clone(), report, kept)?;
+    Ok(())
 }
 
 /// The gate and stage 1; `decoder` is updated when stage 1 runs.
@@ -778,6 +938,13 @@ fn run_stage1(
         s1.schedule,
         s1.steps,
     );
+    let cam = &target.dataset.rig.camera;
+    let horizon_band = stage1::horizon_band(
+        cam.fy,
+        cam.cy,
+        target.dataset.rig.mount.tilt_down_deg,
+        s1.max_pitch_deg,
+    );
     let mut steps = Vec::with_capacity(s1.steps);
     ctx.opts
         .progress
@@ -801,6 +968,8 @@ fn run_stage1(
             tether: s1.tether_weight,
             sharpness: s1.sharpness_weight,
             border_tether: s1.border_tether_weight,
+            horizon: s1.horizon_weight,
+            horizon_band,
         };
         let mut terms = None;
         let loss = trainer
@@ -811,6 +980,7 @@ fn run_stage1(
                     l.tether.detach(),
                     l.sharpness.detach(),
                     l.border_tether.detach(),
+                    l.horizon.detach(),
                     l.pair_disparity,
                 ));
                 l.total
@@ -821,7 +991,7 @@ fn run_stage1(
                 )),
                 other => other,
             })?;
-        let (disparity, tether, sharpness, border, per_pair) =
+        let (disparity, tether, sharpness, border, horizon, per_pair) =
             terms.ok_or(TrainError::NothingToTrain)?;
         let per_pair: Vec<f32> = per_pair
             .into_data()
@@ -838,6 +1008,7 @@ fn run_stage1(
             tether_px: f64::from(tether.into_scalar::<f32>()),
             sharpness_nats: f64::from(sharpness.into_scalar::<f32>()),
             border_tether_px: f64::from(border.into_scalar::<f32>()),
+            horizon_px: f64::from(horizon.into_scalar::<f32>()),
             fraction_over_threshold: over as f64 / per_pair.len().max(1) as f64,
         });
         ctx.opts.progress.inc(1);

@@ -47,6 +47,8 @@ pub struct Stage1Step {
     pub sharpness_nats: f64,
     /// Mean L1 distance of the batch's two border points from the source model's, px.
     pub border_tether_px: f64,
+    /// Mean distance of the batch's VP rows outside the horizon band, px.
+    pub horizon_px: f64,
     /// Fraction of the batch's pairs whose soft-argmax VPs are over the gate threshold.
     pub fraction_over_threshold: f64,
 }
@@ -120,6 +122,19 @@ pub struct EvalPoint {
     pub mean_l1_px: [f64; 3],
 }
 
+/// The weights a run kept (`stage2.keep`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct KeptStep {
+    /// The step, named as in [`EvalPoint::after`] (`before`, `AdaBN`, `stage 1`, `iteration N`).
+    pub step: String,
+    /// Images the method's pseudo-label selection accepted with these weights (`None` when the
+    /// rule is `last` and the last weights were not scored).
+    pub images_labelled: Option<usize>,
+    /// Images accepted with each scored step's weights, in order: `(step, images)`.
+    pub scores: Vec<(String, usize)>,
+}
+
 /// `report.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -146,6 +161,9 @@ pub struct AdaptReport {
     pub iterations: Vec<IterationReport>,
     /// Why stage 2 stopped early, if it did.
     pub stopped: Option<String>,
+    /// The step whose weights the run's `checkpoint/` holds, when stage 2 has finished.
+    #[serde(default)]
+    pub kept: Option<KeptStep>,
     /// Evaluations on `--eval` (empty without it).
     pub eval: Vec<EvalPoint>,
     /// Seconds: `encoding`, `stage1`, `stage2`, `eval`, `total`.
@@ -153,7 +171,8 @@ pub struct AdaptReport {
 }
 
 /// The before/after table (markdown), like the paper's Table I: mean L1 per keypoint before,
-/// after each step, and the after/before ratio of the last.
+/// after each step, and the after/before ratio of the kept step (the last when none is
+/// recorded).
 pub fn table_markdown(report: &AdaptReport) -> String {
     let mut s = format!(
         "# Adaptation of `{}` to `{}` ({})\n\nMean L1 error per keypoint (px) on the evaluation split.\n\n",
@@ -173,12 +192,26 @@ pub fn table_markdown(report: &AdaptReport) -> String {
         for p in &report.eval {
             s.push_str(&format!(" {:.2} |", p.mean_l1_px[k]));
         }
-        match (report.eval.first(), report.eval.last()) {
+        let kept = report
+            .kept
+            .as_ref()
+            .and_then(|k| report.eval.iter().find(|p| p.after == k.step))
+            .or(report.eval.last());
+        match (report.eval.first(), kept) {
             (Some(a), Some(b)) if a.mean_l1_px[k] > 0.0 => {
                 s.push_str(&format!(" {:.2} |\n", b.mean_l1_px[k] / a.mean_l1_px[k]))
             }
             _ => s.push_str(" - |\n"),
         }
+    }
+    if let Some(k) = &report.kept {
+        s.push_str(&format!("\nThe run keeps the weights after **{}**", k.step));
+        if let Some(n) = k.images_labelled {
+            s.push_str(&format!(
+                " ({n} images accepted by the pseudo-label selection)"
+            ));
+        }
+        s.push_str("; after / before is of that step.\n");
     }
     s
 }

@@ -77,11 +77,28 @@ pub struct Stage1Weights {
     pub sharpness: f64,
     /// Border-point tether (`stage1.border_tether_weight`).
     pub border_tether: f64,
+    /// Horizon band guard (`stage1.horizon_weight`).
+    pub horizon: f64,
+    /// The image rows `[v_min, v_max]` (px) between which the VP lies for robot pitch within
+    /// `stage1.max_pitch_deg` (see [`horizon_band`]).
+    pub horizon_band: [f64; 2],
+}
+
+/// The rows between which the vanishing point of the crop rows lies when the robot's pitch is
+/// within `±max_pitch_deg`, for a camera with focal length `fy` and principal row `cy` (px),
+/// tilted down by `tilt_down_deg`: the row direction projects to
+/// `v = cy - fy * tan(tilt - pitch)` whatever the heading (a rotation about the vertical axis
+/// keeps the direction horizontal); roll, at most a few degrees, is ignored (it moves the VP by
+/// `(u - cx) * sin(roll)`, a few pixels near the image centre).
+pub fn horizon_band(fy: f64, cy: f64, tilt_down_deg: f64, max_pitch_deg: f64) -> [f64; 2] {
+    let row = |pitch_deg: f64| cy - fy * (tilt_down_deg - pitch_deg).to_radians().tan();
+    let (a, b) = (row(-max_pitch_deg), row(max_pitch_deg));
+    [a.min(b), a.max(b)]
 }
 
 /// The terms of the stage-1 loss of one batch.
 pub struct Stage1Loss {
-    /// `disparity + w_t * tether + w_s * sharpness + w_b * border_tether`, `[1]`.
+    /// `disparity + w_t * tether + w_s * sharpness + w_b * border_tether + w_h * horizon`, `[1]`.
     pub total: Tensor<1>,
     /// Mean over pairs of the L1 distance (px) between the left and right soft-argmax VPs.
     pub disparity: Tensor<1>,
@@ -93,6 +110,8 @@ pub struct Stage1Loss {
     /// Mean over images of the L1 distance (px) of the two border points from the source
     /// model's.
     pub border_tether: Tensor<1>,
+    /// Mean over images of how far (px) the VP row lies outside the horizon band.
+    pub horizon: Tensor<1>,
     /// Per pair, the Euclidean soft-argmax VP disparity (px), detached.
     pub pair_disparity: Tensor<1>,
 }
@@ -108,7 +127,10 @@ pub struct Stage1Loss {
 ///   its VP heatmap moves both soft-argmax points to the map centre and so lowers the
 ///   disparity without finding the VP; this term makes flattening cost);
 /// - the border tether: `|B - B_src|_1` of the two border-point channels (the VP loss says
-///   nothing about them, but the whole decoder is updated).
+///   nothing about them, but the whole decoder is updated);
+/// - the horizon guard: how far the VP row lies outside the band the rig and a bounded robot
+///   pitch allow ([`horizon_band`]). The disparity is blind to a VP that is wrong by the same
+///   amount in both images, e.g. too high; the rig's tilt and a pitch bound are not.
 ///
 /// # Shapes
 /// - `left`, `right`: `[B, D, h, w]`
@@ -147,22 +169,36 @@ pub fn stage1_loss(
         .sqrt()
         .reshape([b]);
     let disparity = diff.abs().sum_dim(1).mean();
-    let moved = (points - ref_points).abs().sum_dim(2).reshape([2 * b, 3]);
+    let moved = (points.clone() - ref_points)
+        .abs()
+        .sum_dim(2)
+        .reshape([2 * b, 3]);
     // Per image, so that the mean over the 2B images is the per-pair half sum.
     let tether = moved.clone().narrow(1, 0, 1).mean();
     let border_tether = moved.narrow(1, 1, 2).sum_dim(1).mean();
+    let vp_rows = points
+        .clone()
+        .narrow(1, 0, 1)
+        .narrow(2, 1, 1)
+        .reshape([2 * b]);
+    let [v_min, v_max] = weights.horizon_band;
+    let horizon = (vp_rows.clone().neg().add_scalar(v_min).clamp_min(0.0)
+        + vp_rows.sub_scalar(v_max).clamp_min(0.0))
+    .mean();
     let vp_entropy = entropy.narrow(1, 0, 1).reshape([2 * b]);
     let sharpness = (vp_entropy - ref_entropy).clamp_min(0.0).mean();
     let total = disparity.clone()
         + tether.clone() * weights.tether
         + sharpness.clone() * weights.sharpness
-        + border_tether.clone() * weights.border_tether;
+        + border_tether.clone() * weights.border_tether
+        + horizon.clone() * weights.horizon;
     Stage1Loss {
         total,
         disparity,
         tether,
         sharpness,
         border_tether,
+        horizon,
         pair_disparity,
     }
 }
@@ -205,5 +241,24 @@ mod tests {
         let g = gate(&[], 10.0, 0.5);
         assert!(!g.adapt);
         assert_eq!(g.fraction, 0.0);
+    }
+
+    #[test]
+    fn horizon_band_brackets_the_canonical_vp_row() {
+        // Default rig: fy 177, cy 112, tilt 5 deg: the canonical VP row is 96.51 (the prior's).
+        let [lo, hi] = horizon_band(177.0, 112.0, 5.0, 5.0);
+        let canonical = 112.0 - 177.0 * 5f64.to_radians().tan();
+        assert!((canonical - 96.51).abs() < 0.01);
+        assert!(lo < canonical && canonical < hi);
+        // Pitch down 5 deg puts the VP on the principal row; the band is fy tan(10 deg) = 31.2 px.
+        assert!((hi - 112.0).abs() < 1e-9, "{hi}");
+        assert!(
+            (hi - lo - 177.0 * 10f64.to_radians().tan()).abs() < 1e-9,
+            "{}",
+            hi - lo
+        );
+        // A zero bound collapses it onto the canonical row.
+        let [a, b] = horizon_band(177.0, 112.0, 5.0, 0.0);
+        assert!((a - canonical).abs() < 1e-9 && (b - canonical).abs() < 1e-9);
     }
 }

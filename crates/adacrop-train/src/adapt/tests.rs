@@ -241,6 +241,35 @@ fn adapt_end_to_end_on_a_tiny_target() -> R {
             .is_some_and(|s| s.contains("iteration 1"))
     );
 
+    // Label-free model selection (`stage2.keep`). With a zero confidence threshold the entropy
+    // baseline accepts every image with any weights, so every step scores the same and
+    // `most_accepted` keeps the earliest scored one (stage 1); `last` keeps the last iteration.
+    let mut c = tiny_config(Method::Entropy);
+    c.entropy.min_confidence = 0.0;
+    let r = fx.run(&c, "keep-best", false, None)?;
+    assert_eq!(r.iterations.len(), 2);
+    let kept = r.kept.clone().ok_or("kept step recorded")?;
+    assert_eq!(kept.step, "stage 1");
+    let all = 2 * r.pairs;
+    assert_eq!(kept.images_labelled, Some(all));
+    let names: Vec<&str> = kept.scores.iter().map(|s| s.0.as_str()).collect();
+    assert_eq!(names, ["stage 1", "iteration 1", "iteration 2"]);
+    assert!(kept.scores.iter().all(|s| s.1 == all));
+    let run = AdaptRun::new(fx.root.join("keep-best"));
+    let weights = |dir: PathBuf| std::fs::read(dir.join("decoder.safetensors"));
+    assert_eq!(weights(run.checkpoint())?, weights(run.state_best())?);
+    assert_ne!(weights(run.checkpoint())?, weights(run.state_model())?);
+    let table = std::fs::read_to_string(run.table())?;
+    assert!(
+        table.contains("keeps the weights after **stage 1**"),
+        "{table}"
+    );
+    c.stage2.keep = super::KeepRule::Last;
+    let r = fx.run(&c, "keep-last", false, None)?;
+    assert_eq!(r.kept.map(|k| k.step), Some("iteration 2".to_string()));
+    let run = AdaptRun::new(fx.root.join("keep-last"));
+    assert_eq!(weights(run.checkpoint())?, weights(run.state_model())?);
+
     // The source checkpoint's bytes never changed.
     assert_eq!(dir_bytes(&source_ckpt)?, before);
     Ok(())
@@ -325,6 +354,8 @@ fn adapt_stages_train_exactly_the_configured_parameters() -> R {
                 tether: 0.5,
                 sharpness: 1.0,
                 border_tether: 0.5,
+                horizon: 1.0,
+                horizon_band: [90.0, 120.0],
             };
             trainer.step(|m| stage1::stage1_loss(m, &codec, l, r, &src, &src, w).total)?;
         } else {
