@@ -155,6 +155,12 @@ pub struct Stage1Config {
     pub horizon_weight: f64,
     /// Largest robot pitch (degrees) the horizon guard allows.
     pub max_pitch_deg: f64,
+    /// Whether the trained batch norms use batch statistics (burn/PyTorch training behaviour)
+    /// or, `false`, their running statistics, kept fixed (as after AdaBN). With batch
+    /// statistics the training forward differs from the inference forward the tethers'
+    /// references were computed with: on a 48-pair target the first step's tether was 34 px
+    /// and the border tether 74 px before any weight had changed.
+    pub batch_statistics: bool,
 }
 
 impl Default for Stage1Config {
@@ -178,6 +184,7 @@ impl Default for Stage1Config {
             border_tether_weight: 0.5,
             horizon_weight: 1.0,
             max_pitch_deg: 5.0,
+            batch_statistics: false,
         }
     }
 }

@@ -933,7 +933,8 @@ fn run_stage1(
     let mut trainer = Trainer::new(
         decoder
             .clone()
-            .with_trainable(TrainableParts::from(s1.parts)),
+            .with_trainable(TrainableParts::from(s1.parts))
+            .with_batch_statistics(s1.batch_statistics),
         &s1.optimizer,
         s1.schedule,
         s1.steps,
