@@ -641,21 +641,7 @@ mod tests {
                     .forward(adapted.block1.conv1.forward(upsample2(x.clone())))
             })
             .collect();
-        let all = Tensor::cat(normed, 0);
-        let [n, c, h, w] = all.dims();
-        let flat = all.swap_dims(0, 1).reshape([c, n * h * w]);
-        let mean = flat
-            .clone()
-            .mean_dim(1)
-            .into_data()
-            .to_vec::<f32>()
-            .unwrap_or_default();
-        let var = flat.var(1).into_data().to_vec::<f32>().unwrap_or_default();
-        assert_eq!(mean.len(), 8);
-        for (m, v) in mean.iter().zip(&var) {
-            assert!(m.abs() < 1e-3, "mean {m}");
-            assert!((v - 1.0).abs() < 1e-2, "var {v}");
-        }
+        assert_standardised(normed, 8);
         // The last batch norm (block 2) too, through the whole re-normalised block 1.
         let out: Vec<Tensor<4>> = batches
             .iter()
@@ -667,18 +653,24 @@ mod tests {
                 b2.bn2.forward(b2.conv2.forward(relu(b2.bn1.forward(y))))
             })
             .collect();
-        let all = Tensor::cat(out, 0);
+        assert_standardised(out, 4);
+    }
+
+    /// Over all of `batches` together, each of the `channels` channels has mean ~0 and
+    /// variance ~1.
+    fn assert_standardised(batches: Vec<Tensor<4>>, channels: usize) {
+        let all = Tensor::cat(batches, 0);
         let [n, c, h, w] = all.dims();
+        assert_eq!(c, channels);
         let flat = all.swap_dims(0, 1).reshape([c, n * h * w]);
-        let mean = flat
-            .clone()
-            .mean_dim(1)
-            .into_data()
-            .to_vec::<f32>()
-            .unwrap_or_default();
-        let var = flat.var(1).into_data().to_vec::<f32>().unwrap_or_default();
+        let mean = flat.clone().mean_dim(1).into_data().to_vec::<f32>();
+        let var = flat.var(1).into_data().to_vec::<f32>();
+        let (Ok(mean), Ok(var)) = (mean, var) else {
+            panic!("statistics not readable");
+        };
         for (m, v) in mean.iter().zip(&var) {
-            assert!(m.abs() < 1e-3 && (v - 1.0).abs() < 1e-2, "mean {m} var {v}");
+            assert!(m.abs() < 1e-3, "mean {m}");
+            assert!((v - 1.0).abs() < 1e-2, "var {v}");
         }
     }
 
