@@ -687,17 +687,8 @@ pub fn adapt_prepared(
             ctx.rows(),
             &ctx.infer,
         )?;
-        let selection = match config.method {
-            Method::Geometric => stage2::select_geometric(&labeler, &target.pairs, &predicted),
-            Method::Entropy => {
-                stage2::select_confident(&target.pairs, &predicted, config.entropy.min_confidence)
-            }
-            Method::Oracle => stage2::select_oracle(&target.pairs, &target.truth),
-            Method::None => Selection::default(),
-        };
-        let keep_best =
-            config.stage2.keep == KeepRule::MostAccepted && config.method != Method::Oracle;
-        if keep_best {
+        let selection = select(&ctx, &labeler, &predicted);
+        if keeps_best(config) {
             score_step(
                 &ctx,
                 &mut state,
@@ -779,6 +770,25 @@ pub fn adapt_prepared(
     Ok(report)
 }
 
+/// The method's pseudo-label selection over the target pairs' predictions.
+fn select(ctx: &Ctx<'_>, labeler: &PseudoLabeler, predicted: &[DecodedKeypoints]) -> Selection {
+    let (config, target) = (ctx.config, ctx.target);
+    match config.method {
+        Method::Geometric => stage2::select_geometric(labeler, &target.pairs, predicted),
+        Method::Entropy => {
+            stage2::select_confident(&target.pairs, predicted, config.entropy.min_confidence)
+        }
+        Method::Oracle => stage2::select_oracle(&target.pairs, &target.truth),
+        Method::None => Selection::default(),
+    }
+}
+
+/// Whether the run keeps its best-scored step (`stage2.keep = most_accepted`; never for
+/// `oracle`, whose selection accepts every image whatever the weights).
+fn keeps_best(config: &AdaptConfig) -> bool {
+    config.stage2.keep == KeepRule::MostAccepted && config.method != Method::Oracle
+}
+
 /// Score the weights of the last completed step (`state.last_step`) by the number of images
 /// the method's selection accepted with them; a strictly better score than the best so far
 /// makes them the best (saved to `state/best/`).
@@ -813,9 +823,7 @@ fn finish_keep(
     decoder: &KeypointDecoder,
     report: &mut AdaptReport,
 ) -> Result<(), TrainError> {
-    let config = ctx.config;
-    let keep_best = config.stage2.keep == KeepRule::MostAccepted && config.method != Method::Oracle;
-    if !keep_best {
+    if !keeps_best(ctx.config) {
         report.kept = Some(KeptStep {
             step: state.last_step.clone(),
             images_labelled: None,
@@ -832,19 +840,7 @@ fn finish_keep(
             ctx.rows(),
             &ctx.infer,
         )?;
-        let images = match config.method {
-            Method::Geometric => stage2::select_geometric(labeler, &ctx.target.pairs, &predicted)
-                .samples
-                .len(),
-            Method::Entropy => stage2::select_confident(
-                &ctx.target.pairs,
-                &predicted,
-                config.entropy.min_confidence,
-            )
-            .samples
-            .len(),
-            Method::Oracle | Method::None => 0,
-        };
+        let images = select(ctx, labeler, &predicted).samples.len();
         score_step(ctx, state, best, decoder, images)?;
     }
     let (step, images) = state
