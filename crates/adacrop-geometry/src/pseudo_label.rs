@@ -12,7 +12,8 @@
 //!    intercept inside its canonical range (with slack), and the base width.
 //! 4. **Pair disparity.** When both images were canonicalised, the canonical disparity of each
 //!    intercept (left-image u minus right-image u) must match the prior's.
-//! 5. **Decision.**
+//! 5. **Decision**, by the labeler's [`SelectionRule`]. With [`SelectionRule::Image`] (the
+//!    paper's per-image reading):
 //!    - both images pass and the disparity matches: both predictions become pseudo-labels;
 //!    - both pass but the disparity does not match: **no label** for either image. One of them is
 //!      wrong and nothing tells which, and a wrong pseudo-label costs more than a skipped pair;
@@ -21,10 +22,23 @@
 //!      homography); the disparity check is then reported but does not gate;
 //!    - neither passes, or a pair-level check failed: no label.
 //!
+//!    With [`SelectionRule::Intercept`] each intercept is judged on its own, across the pair:
+//!    - an intercept is accepted when both images' canonical predictions of it lie in its range
+//!      (with slack) and their canonical disparity matches the prior's. When both intercepts are
+//!      accepted, both images must also have the prior's base width, or neither is accepted;
+//!    - an accepted intercept labels **both** images: the two canonical estimates are averaged
+//!      (the right one shifted by the prior's disparity) and mapped back to each image, so the
+//!      two labels are exactly stereo-consistent;
+//!    - an intercept that is not accepted carries no label ([`PseudoLabel::intercepts`]); the
+//!      image is still labelled when its other intercept is.
+//!
+//!    The disparity test is the discriminating one: a single image's intercepts pass the range
+//!    and base-width tests by chance far more often (see `docs/adaptation.md`).
+//!
 //!    Every pseudo-label uses the shared VP, and its intercepts lie on the bottom row `v = H - 1`.
 //!
 //! A monocular pair (rig without baseline, or no right prediction) has only steps 1-3 and labels
-//! the left image alone; no transfer.
+//! the left image alone when it passes them (under either rule); no transfer.
 
 use std::fmt;
 
@@ -108,6 +122,20 @@ pub enum Intercept {
     Left,
     /// The right crop row's intercept.
     Right,
+}
+
+/// How [`PseudoLabeler::select`] turns a stereo pair's checks into pseudo-labels (module docs,
+/// step 5).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SelectionRule {
+    /// Per image: an image passing the range and base-width tests is labelled with its own
+    /// prediction and labels its mate through the prior; both passing needs the disparity too.
+    Image,
+    /// Per intercept, across the pair: an intercept whose two predictions are in range and at the
+    /// prior's disparity labels both images (averaged through the prior).
+    #[default]
+    Intercept,
 }
 
 /// One violated constraint, with the measured value, the expected one and by how much it misses.
@@ -279,6 +307,10 @@ pub struct PseudoLabel {
     pub keypoints: KeypointTriple,
     /// Where the intercepts come from.
     pub source: LabelSource,
+    /// Which intercepts (left, right) are labels; an intercept marked `false` holds the
+    /// prediction for completeness and must not be trained on. Always both under
+    /// [`SelectionRule::Image`].
+    pub intercepts: [bool; 2],
 }
 
 /// The outcome of [`PseudoLabeler::select`] for one pair.
@@ -322,17 +354,30 @@ pub struct PseudoLabeler {
     rig: Rig,
     prior: GeometricPrior,
     tolerances: PseudoLabelTolerances,
+    rule: SelectionRule,
 }
 
 impl PseudoLabeler {
-    /// The test for `rig` (validated) with `tolerances`.
+    /// The test for `rig` (validated) with `tolerances` and the default rule
+    /// ([`SelectionRule::Intercept`]).
     pub fn new(rig: &Rig, tolerances: PseudoLabelTolerances) -> Result<Self, GeometryError> {
         tolerances.validate()?;
         Ok(Self {
             rig: *rig,
             prior: GeometricPrior::from_rig(rig)?,
             tolerances,
+            rule: SelectionRule::default(),
         })
+    }
+
+    /// The same test with another selection rule.
+    pub fn with_rule(self, rule: SelectionRule) -> Self {
+        Self { rule, ..self }
+    }
+
+    /// The selection rule.
+    pub fn rule(&self) -> SelectionRule {
+        self.rule
     }
 
     /// The rig's geometric prior.
@@ -454,11 +499,25 @@ impl PseudoLabeler {
                     right_intercept: [t.right_intercept[0], v_b],
                 },
                 source,
+                intercepts: [true, true],
             }
         };
         let pair_ok = pair_violations.is_empty();
         let (mut left_label, mut right_label) = (None, None);
         match (&right, right_pred) {
+            (Some(rc), Some(rp)) if pair_ok && self.rule == SelectionRule::Intercept => {
+                if let Some((l, r)) = self.label_intercepts(
+                    &left,
+                    rc,
+                    &disparity_violations,
+                    &att,
+                    shared,
+                    [&predicted.left, &rp],
+                ) {
+                    left_label = Some(l);
+                    right_label = Some(r);
+                }
+            }
             (Some(rc), Some(rp)) if pair_ok => match (left.passed(), rc.passed()) {
                 (true, true) => {
                     if disparity_violations.is_empty() {
@@ -501,6 +560,79 @@ impl PseudoLabeler {
             left_label,
             right_label,
         }
+    }
+
+    /// [`SelectionRule::Intercept`] on a pair that passed the pair-level checks: the accepted
+    /// intercepts, averaged through the prior and mapped back to each image, and the two labels
+    /// (`None` when no intercept is accepted). `predicted` is the pair's predictions (left,
+    /// right); their VP is replaced by the shared one.
+    fn label_intercepts(
+        &self,
+        left: &ImageCheck,
+        right: &ImageCheck,
+        disparity_violations: &[Violation],
+        attitude: &Attitude,
+        shared: Keypoint,
+        predicted: [&KeypointTriple; 2],
+    ) -> Option<(PseudoLabel, PseudoLabel)> {
+        let (cl, cr) = (left.canonical?, right.canonical?);
+        let d = self.prior.intercept_disparity_px?;
+        let in_range = |check: &ImageCheck, which: Intercept| {
+            !check.violations.iter().any(
+                |v| matches!(v, Violation::InterceptRange { intercept, .. } if *intercept == which),
+            )
+        };
+        let disparity_ok = |which: Intercept| {
+            !disparity_violations
+                .iter()
+                .any(|v| matches!(v, Violation::Disparity { intercept, .. } if *intercept == which))
+        };
+        let mut ok = [Intercept::Left, Intercept::Right]
+            .map(|k| in_range(left, k) && in_range(right, k) && disparity_ok(k));
+        let width_ok = |check: &ImageCheck| {
+            !check
+                .violations
+                .iter()
+                .any(|v| matches!(v, Violation::BaseWidth { .. }))
+        };
+        if ok == [true, true] && !(width_ok(left) && width_ok(right)) {
+            ok = [false, false];
+        }
+        if ok == [false, false] {
+            return None;
+        }
+        // The left camera's canonical estimate of each intercept, from both images.
+        let mean = |l: f64, r: f64| 0.5 * (l + r + d);
+        let canonical_left = KeypointTriple {
+            vanishing_point: cl.vanishing_point,
+            left_intercept: [
+                mean(cl.left_intercept[0], cr.left_intercept[0]),
+                cl.left_intercept[1],
+            ],
+            right_intercept: [
+                mean(cl.right_intercept[0], cr.right_intercept[0]),
+                cl.right_intercept[1],
+            ],
+        };
+        let to_left =
+            image_from_canonical_triple(&canonical_left, attitude, &self.rig, Camera::Left).ok()?;
+        let to_right = self
+            .transfer(&canonical_left, attitude, Camera::Left)
+            .ok()?;
+        let v_b = self.prior.intercept_row_v;
+        let make = |fitted: &KeypointTriple, own: &KeypointTriple| {
+            let pick = |i: usize, f: Keypoint, o: Keypoint| if ok[i] { f } else { o };
+            PseudoLabel {
+                keypoints: KeypointTriple {
+                    vanishing_point: shared,
+                    left_intercept: [pick(0, fitted.left_intercept, own.left_intercept)[0], v_b],
+                    right_intercept: [pick(1, fitted.right_intercept, own.right_intercept)[0], v_b],
+                },
+                source: LabelSource::Predicted,
+                intercepts: ok,
+            }
+        };
+        Some((make(&to_left, predicted[0]), make(&to_right, predicted[1])))
     }
 
     /// Check one image's triple (whose VP is the one `attitude` was recovered from) against the
@@ -617,8 +749,123 @@ mod tests {
 
     type TestResult = Result<(), Box<dyn std::error::Error>>;
 
+    /// The per-image rule (most tests below were written for it).
     fn labeler() -> Result<PseudoLabeler, GeometryError> {
-        PseudoLabeler::new(&Rig::default_rig(), PseudoLabelTolerances::default())
+        Ok(
+            PseudoLabeler::new(&Rig::default_rig(), PseudoLabelTolerances::default())?
+                .with_rule(SelectionRule::Image),
+        )
+    }
+
+    fn intercept_labeler() -> Result<PseudoLabeler, GeometryError> {
+        let l = PseudoLabeler::new(&Rig::default_rig(), PseudoLabelTolerances::default())?;
+        assert_eq!(l.rule(), SelectionRule::Intercept, "the default rule");
+        Ok(l)
+    }
+
+    fn select_pair(
+        sel: &PseudoLabeler,
+        l: KeypointTriple,
+        r: KeypointTriple,
+        roll: f64,
+    ) -> PairSelection {
+        sel.select(
+            &StereoKeypoints {
+                left: l,
+                right: Some(r),
+            },
+            roll,
+        )
+    }
+
+    #[test]
+    fn intercept_rule_accepts_exact_pairs_with_exact_labels() -> TestResult {
+        let sel = intercept_labeler()?;
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        for i in 0..500 {
+            let pose = random_pose(&mut rng);
+            let (l, r) = exact(&pose)?;
+            let s = select_pair(&sel, l, r, pose.roll);
+            let (ll, rl) = (
+                s.left_label.ok_or("left label")?,
+                s.right_label.ok_or("right label")?,
+            );
+            assert_eq!((ll.intercepts, rl.intercepts), ([true; 2], [true; 2]));
+            assert!(
+                close(&ll.keypoints, &l, 1e-6) && close(&rl.keypoints, &r, 1e-6),
+                "pose {i}: {ll:?} {rl:?} vs {l:?} {r:?}"
+            );
+        }
+        Ok(())
+    }
+
+    /// One image's left intercept 60 px off: the left intercept is labelled in neither image,
+    /// the right intercept in both, exactly. Under the per-image rule the same pair is labelled
+    /// through the transfer instead.
+    #[test]
+    fn intercept_rule_labels_only_the_consistent_intercept() -> TestResult {
+        let sel = intercept_labeler()?;
+        let pose = Pose::from_degrees(0.05, 6.0, 1.0, 3.0);
+        let (l, r) = exact(&pose)?;
+        let s = select_pair(&sel, shift(&l, 60.0, 0.0), r, pose.roll);
+        let (ll, rl) = (
+            s.left_label.ok_or("left label")?,
+            s.right_label.ok_or("right label")?,
+        );
+        assert_eq!(ll.intercepts, [false, true]);
+        assert_eq!(rl.intercepts, [false, true]);
+        assert!((ll.keypoints.right_intercept[0] - l.right_intercept[0]).abs() < 1e-6);
+        assert!((rl.keypoints.right_intercept[0] - r.right_intercept[0]).abs() < 1e-6);
+        assert!(s.all_violations().any(|v| matches!(
+            v,
+            Violation::Disparity {
+                intercept: Intercept::Left,
+                ..
+            }
+        )));
+        // Both intercepts of the left image off: nothing consistent, no label.
+        let s = select_pair(&sel, shift(&l, 60.0, -70.0), r, pose.roll);
+        assert!(!s.has_label());
+        Ok(())
+    }
+
+    /// Small opposite errors in the two images pass the disparity test and average out.
+    #[test]
+    fn intercept_rule_averages_the_two_views() -> TestResult {
+        let sel = intercept_labeler()?;
+        let pose = Pose::from_degrees(-0.05, -4.0, 0.5, -2.0);
+        let (l, r) = exact(&pose)?;
+        let s = select_pair(&sel, shift(&l, 3.0, -2.0), shift(&r, -3.0, 2.0), pose.roll);
+        let (ll, rl) = (
+            s.left_label.ok_or("left label")?,
+            s.right_label.ok_or("right label")?,
+        );
+        assert_eq!((ll.intercepts, rl.intercepts), ([true; 2], [true; 2]));
+        assert!(close(&ll.keypoints, &l, 0.5), "{ll:?} vs {l:?}");
+        assert!(close(&rl.keypoints, &r, 0.5), "{rl:?} vs {r:?}");
+        // The labels are stereo-consistent exactly.
+        let att =
+            recover_pitch_heading(ll.keypoints.vanishing_point, pose.roll, &Rig::default_rig())?;
+        let cl =
+            canonical_from_image_triple(&ll.keypoints, &att, &Rig::default_rig(), Camera::Left)?;
+        let cr =
+            canonical_from_image_triple(&rl.keypoints, &att, &Rig::default_rig(), Camera::Right)?;
+        let d = sel.prior().intercept_disparity_px.ok_or("d")?;
+        assert!((cl.left_intercept[0] - cr.left_intercept[0] - d).abs() < 1e-6);
+        assert!((cl.right_intercept[0] - cr.right_intercept[0] - d).abs() < 1e-6);
+        Ok(())
+    }
+
+    /// Both intercepts stereo-consistent but the triangle too wide in both images: rejected.
+    #[test]
+    fn intercept_rule_needs_the_base_width_when_both_pass() -> TestResult {
+        let sel = intercept_labeler()?;
+        let pose = Pose::from_degrees(0.0, 2.0, 0.0, 1.0);
+        let (l, r) = exact(&pose)?;
+        let s = select_pair(&sel, shift(&l, 0.0, 30.0), shift(&r, 0.0, 30.0), pose.roll);
+        assert!(!s.has_label(), "{s:?}");
+        assert!(s.all_violations().any(|v| v.kind() == "base_width"));
+        Ok(())
     }
 
     fn exact(pose: &Pose) -> Result<(KeypointTriple, KeypointTriple), GeometryError> {

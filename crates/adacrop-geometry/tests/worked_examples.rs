@@ -6,7 +6,7 @@ use adacrop_geometry::homography::{
     recover_pitch_heading,
 };
 use adacrop_geometry::projection::stereo_keypoints;
-use adacrop_geometry::pseudo_label::{LabelSource, Violation};
+use adacrop_geometry::pseudo_label::{LabelSource, SelectionRule, Violation};
 use adacrop_geometry::{
     Camera, CameraView, GeometricPrior, GeometryError, KeypointTriple, Pose, PseudoLabelTolerances,
     PseudoLabeler, Rig, StereoKeypoints, navigation_from_keypoints,
@@ -116,7 +116,8 @@ fn example_3_pseudo_label() -> TestResult {
     let k = stereo_keypoints(&rig, &pose)?;
     let mut bad = k.left;
     bad.left_intercept[0] += 60.0;
-    let sel = PseudoLabeler::new(&rig, PseudoLabelTolerances::default())?;
+    let sel =
+        PseudoLabeler::new(&rig, PseudoLabelTolerances::default())?.with_rule(SelectionRule::Image);
     let s = sel.select(
         &StereoKeypoints {
             left: bad,
@@ -143,5 +144,27 @@ fn example_3_pseudo_label() -> TestResult {
     assert_intercepts("transferred left", &label.keypoints, -6.15, 244.26);
     assert!(s.pair_violations.iter().any(|v| matches!(v,
         Violation::Disparity { disparity_px, .. } if near(*disparity_px, 118.61))));
+    // The per-intercept rule (the default): the left intercept is labelled in neither image,
+    // the right one in both, at its exact position.
+    let s = sel.with_rule(SelectionRule::Intercept).select(
+        &StereoKeypoints {
+            left: bad,
+            right: k.right,
+        },
+        pose.roll,
+    );
+    let (ll, rl) = (
+        s.left_label.ok_or("left label")?,
+        s.right_label.ok_or("right label")?,
+    );
+    assert_eq!(
+        (ll.intercepts, rl.intercepts),
+        ([false, true], [false, true])
+    );
+    assert_near(
+        "left label right u",
+        ll.keypoints.right_intercept[0],
+        k.left.right_intercept[0],
+    );
     Ok(())
 }

@@ -156,6 +156,7 @@ pub fn plot_report(run: &AdaptRun, report: &AdaptReport) -> anyhow::Result<()> {
                 Panel {
                     series: vec![
                         series("images", &|c| c.images),
+                        series("intercept labels", &|c| c.intercepts),
                         series("both", &|c| c.both),
                         series("left only", &|c| c.left_only),
                         series("right only", &|c| c.right_only),
@@ -210,13 +211,15 @@ fn print_summary(run: &AdaptRun, report: &AdaptReport) {
     for it in &report.iterations {
         let c = &it.counts;
         println!(
-            "iteration {}: {} images labelled (both {}, left only {}, right only {}, transferred {}), {} pairs rejected {:?}, loss {:.4}",
+            "iteration {}: {} images labelled, {} intercept labels (pairs: both {}, left only {}, right only {}, transferred {}; {} images with one intercept), {} pairs rejected {:?}, loss {:.4}",
             it.iteration,
             c.images,
+            c.intercepts,
             c.both,
             c.left_only,
             c.right_only,
             c.transferred,
+            c.partial,
             c.rejected,
             c.rejections,
             it.loss.last().copied().unwrap_or(f64::NAN)

@@ -279,9 +279,9 @@ pub fn markdown(r: &DemoReport) -> String {
 
     s.push_str("## Pseudo-labels accepted per stage-2 iteration\n\n");
     s.push_str(
-        "Images with a pseudo-label (of 2 x pairs), and in brackets the pairs with both images \
-         accepted / left only / right only, and the labels transferred to the mate through the \
-         prior.\n\n",
+        "Images with a pseudo-label (of 2 x pairs) / intercept labels among them (two per fully \
+         labelled image), and in brackets the pairs with both images accepted / left only / \
+         right only, and the labels transferred to the mate through the prior.\n\n",
     );
     let iterations = p.stage2_iterations;
     s.push_str("| Target | Method |");
@@ -301,8 +301,13 @@ pub fn markdown(r: &DemoReport) -> String {
                     Some(i) => {
                         let c = &i.counts;
                         s.push_str(&format!(
-                            " {} ({}/{}/{}, +{}) |",
-                            c.images, c.both, c.left_only, c.right_only, c.transferred
+                            " {} / {} ({}/{}/{}, +{}) |",
+                            c.images,
+                            c.intercepts,
+                            c.both,
+                            c.left_only,
+                            c.right_only,
+                            c.transferred
                         ));
                     }
                     None => s.push_str(" - |"),

@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use adacrop_geometry::PseudoLabelTolerances;
+use adacrop_geometry::{PseudoLabelTolerances, SelectionRule};
 use adacrop_model::decoder::{TrainPhase, TrainableParts};
 use serde::{Deserialize, Serialize};
 
@@ -243,6 +243,12 @@ pub struct Stage2Config {
     /// round on few or wrong pseudo-labels can make the predictions less consistent with the
     /// prior, which this rule notices without labels.
     pub keep: KeepRule,
+    /// How the geometric prior's checks become pseudo-labels (`geometric` only): `intercept`
+    /// (default) labels each intercept whose two stereo predictions agree with the prior, in
+    /// both images; `image` labels an image whose own prediction passes the range and base-width
+    /// checks and transfers it to the mate (the paper's per-image reading). See
+    /// `docs/adaptation.md` for the measured label errors of each.
+    pub selection: SelectionRule,
     /// The geometric-prior test (`geometric` only).
     pub tolerances: PseudoLabelTolerances,
 }
@@ -262,6 +268,7 @@ impl Default for Stage2Config {
             flip: true,
             batch_statistics: false,
             keep: KeepRule::MostAccepted,
+            selection: SelectionRule::Intercept,
             tolerances: PseudoLabelTolerances::default(),
         }
     }
@@ -271,8 +278,8 @@ impl Default for Stage2Config {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EntropyConfig {
-    /// An image becomes a pseudo-label when every keypoint's heatmap peak is at least this
-    /// (targets peak at 1).
+    /// A keypoint's prediction becomes its pseudo-label when its heatmap peak is at least this
+    /// (targets peak at 1); an image is used when at least one intercept is.
     pub min_confidence: f64,
 }
 

@@ -46,7 +46,7 @@ use adacrop_model::codec::{DecodedKeypoints, HeatmapCodec};
 use adacrop_model::decoder::{KeypointDecoder, TrainableParts};
 use adacrop_model::encoder::build_encoder;
 use burn::module::Module;
-use burn::tensor::Device;
+use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
 pub use config::{AdabnScope, AdaptConfig, KeepRule, Method};
@@ -676,7 +676,8 @@ pub fn adapt_prepared(
 
     // ---- Stage 2.
     let labeler = PseudoLabeler::new(&target.dataset.rig, config.stage2.tolerances)
-        .map_err(|e| model_err(format!("target rig {}: {e}", opts.target.display())))?;
+        .map_err(|e| model_err(format!("target rig {}: {e}", opts.target.display())))?
+        .with_rule(config.stage2.selection);
     while !state.finished && state.iterations_done < config.stage2.iterations {
         let k = state.iterations_done + 1;
         let t = Instant::now();
@@ -694,7 +695,7 @@ pub fn adapt_prepared(
                 &mut state,
                 &mut best,
                 &decoder,
-                selection.samples.len(),
+                selection.counts.intercepts,
             )?;
         }
         if selection.samples.is_empty() {
@@ -826,7 +827,7 @@ fn finish_keep(
     if !keeps_best(ctx.config) {
         report.kept = Some(KeptStep {
             step: state.last_step.clone(),
-            images_labelled: None,
+            labels_accepted: None,
             scores: state.scores.clone(),
         });
         write_json(&ctx.run.report(), report)?;
@@ -840,21 +841,21 @@ fn finish_keep(
             ctx.rows(),
             &ctx.infer,
         )?;
-        let images = select(ctx, labeler, &predicted).samples.len();
-        score_step(ctx, state, best, decoder, images)?;
+        let labels = select(ctx, labeler, &predicted).counts.intercepts;
+        score_step(ctx, state, best, decoder, labels)?;
     }
-    let (step, images) = state
+    let (step, labels) = state
         .best
         .clone()
         .unwrap_or_else(|| (state.last_step.clone(), 0));
     report.kept = Some(KeptStep {
         step: step.clone(),
-        images_labelled: Some(images),
+        labels_accepted: Some(labels),
         scores: state.scores.clone(),
     });
     if step != state.last_step {
         report.notes.push(format!(
-            "kept the weights after {step} ({images} images accepted; scores {:?})",
+            "kept the weights after {step} ({labels} intercept labels accepted; scores {:?})",
             state.scores
         ));
     }
@@ -1093,10 +1094,24 @@ fn run_stage2_iteration(
                     }
                 })
                 .collect();
+            // Keypoints the selection did not label (a masked-out intercept) get weight 0.
+            let mask: Vec<f32> = chunk
+                .iter()
+                .flat_map(|&(i, f)| {
+                    let m = if f {
+                        samples[i].flipped_mask()
+                    } else {
+                        samples[i].mask
+                    };
+                    m.map(f32::from)
+                })
+                .collect();
             let features = ctx.target.table.batch(&items, &ctx.device)?;
             let (targets, weights) = codec
                 .encode_batch(&labels, &ctx.device)
                 .map_err(model_err)?;
+            let mask = Tensor::<2>::from_data(TensorData::new(mask, [chunk.len(), 3]), &ctx.device);
+            let weights = weights * mask;
             sum += trainer.step(|m| weighted_heatmap_mse(m.forward(features), targets, weights))?;
             ctx.opts.progress.inc(1);
         }

@@ -88,6 +88,13 @@ pub struct LabelCounts {
     pub transferred: usize,
     /// Images with a pseudo-label (predicted + transferred).
     pub images: usize,
+    /// Intercept labels over all labelled images (two per fully labelled image; one where the
+    /// selection labelled a single intercept).
+    #[serde(default)]
+    pub intercepts: usize,
+    /// Labelled images with a single intercept label.
+    #[serde(default)]
+    pub partial: usize,
     /// Pairs without any label.
     pub rejected: usize,
     /// Rejected pairs per violated constraint (a pair may count under several).
@@ -104,10 +111,11 @@ pub struct IterationReport {
     pub counts: LabelCounts,
     /// Mean training loss per epoch.
     pub loss: Vec<f64>,
-    /// Diagnostic only, computed only when `--eval` is given and the adapt split happens to be
-    /// labelled: mean L1 (px) of this iteration's pseudo-labels against the truth, measured
-    /// after selection (never used for selection or training); `null` otherwise.
-    pub label_l1_px: Option<[f64; 3]>,
+    /// Diagnostic only, computed only with `--diagnose-pseudo-labels` when the adapt split
+    /// happens to be labelled: mean L1 (px) per keypoint of this iteration's pseudo-labels against
+    /// the truth, over the labels the selection kept (never used for selection or training);
+    /// `null` otherwise, and per keypoint when no label of it was kept.
+    pub label_l1_px: Option<[Option<f64>; 3]>,
     /// Seconds.
     pub seconds: f64,
 }
@@ -128,10 +136,11 @@ pub struct EvalPoint {
 pub struct KeptStep {
     /// The step, named as in [`EvalPoint::after`] (`before`, `AdaBN`, `stage 1`, `iteration N`).
     pub step: String,
-    /// Images the method's pseudo-label selection accepted with these weights (`None` when the
-    /// rule is `last` and the last weights were not scored).
-    pub images_labelled: Option<usize>,
-    /// Images accepted with each scored step's weights, in order: `(step, images)`.
+    /// Intercept labels the method's pseudo-label selection accepted with these weights
+    /// ([`LabelCounts::intercepts`]; `None` when the rule is `last` and the last weights were not
+    /// scored).
+    pub labels_accepted: Option<usize>,
+    /// Intercept labels accepted with each scored step's weights, in order: `(step, labels)`.
     pub scores: Vec<(String, usize)>,
 }
 
@@ -206,9 +215,9 @@ pub fn table_markdown(report: &AdaptReport) -> String {
     }
     if let Some(k) = &report.kept {
         s.push_str(&format!("\nThe run keeps the weights after **{}**", k.step));
-        if let Some(n) = k.images_labelled {
+        if let Some(n) = k.labels_accepted {
             s.push_str(&format!(
-                " ({n} images accepted by the pseudo-label selection)"
+                " ({n} intercept labels accepted by the pseudo-label selection)"
             ));
         }
         s.push_str("; after / before is of that step.\n");

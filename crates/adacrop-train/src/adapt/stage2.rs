@@ -31,8 +31,33 @@ pub struct Sample {
     pub row: usize,
     /// The label, in image pixels.
     pub label: KeypointTriple,
+    /// Which keypoints (VP, left, right intercept) of `label` are labels; the loss ignores the
+    /// others.
+    pub mask: [bool; 3],
     /// Index of its pair in the pair list.
     pub pair: usize,
+}
+
+impl Sample {
+    /// The sample's keypoint mask after a horizontal flip (the intercepts swap).
+    pub fn flipped_mask(&self) -> [bool; 3] {
+        [self.mask[0], self.mask[2], self.mask[1]]
+    }
+}
+
+/// Fill the image and intercept counts from the samples.
+fn finish_counts(out: &mut Selection) {
+    out.counts.images = out.samples.len();
+    out.counts.intercepts = out
+        .samples
+        .iter()
+        .map(|s| usize::from(s.mask[1]) + usize::from(s.mask[2]))
+        .sum();
+    out.counts.partial = out
+        .samples
+        .iter()
+        .filter(|s| s.mask[1] != s.mask[2])
+        .count();
 }
 
 /// The pseudo-labels of one iteration.
@@ -57,9 +82,10 @@ fn count_pair(counts: &mut LabelCounts, left: bool, right: bool, transferred: us
 }
 
 /// Geometric-prior pseudo-labels: per pair, `labeler.select` on the predictions (`predicted[row]`)
-/// with the pair's roll. Accepted images keep their prediction (with the pair's shared VP as VP
-/// label), a mate completed through the prior gets the transferred label. A pair whose left image
-/// alone passed counts as `left_only` (and its right label as `transferred`).
+/// with the pair's roll, under the labeler's rule. Accepted images keep their prediction (with
+/// the pair's shared VP as VP label), a mate completed through the prior gets the transferred
+/// label, and an intercept the rule did not accept is masked out. A pair whose left image alone
+/// passed counts as `left_only` (and its right label as `transferred`).
 pub fn select_geometric(
     labeler: &PseudoLabeler,
     pairs: &[TargetPair],
@@ -98,10 +124,12 @@ pub fn select_geometric(
                 }
             }
         }
+        let mask = |l: &adacrop_geometry::PseudoLabel| [true, l.intercepts[0], l.intercepts[1]];
         if let Some(l) = sel.left_label {
             out.samples.push(Sample {
                 row: pair.left,
                 label: l.keypoints,
+                mask: mask(&l),
                 pair: p,
             });
         }
@@ -109,28 +137,32 @@ pub fn select_geometric(
             out.samples.push(Sample {
                 row,
                 label: l.keypoints,
+                mask: mask(&l),
                 pair: p,
             });
         }
     }
-    out.counts.images = out.samples.len();
+    finish_counts(&mut out);
     out
 }
 
-/// Entropy-baseline pseudo-labels: each image whose three heatmap peaks all reach
-/// `min_confidence` keeps its own decoded prediction as label (no prior, no transfer).
+/// Entropy-baseline pseudo-labels, per keypoint (FixMatch-style): each keypoint whose heatmap
+/// peak reaches `min_confidence` keeps its own decoded prediction as label (no prior, no
+/// transfer); an image is labelled when at least one of its intercepts is.
 pub fn select_confident(
     pairs: &[TargetPair],
     predicted: &[DecodedKeypoints],
     min_confidence: f64,
 ) -> Selection {
     let mut out = Selection::default();
-    let confident = |d: &DecodedKeypoints| {
-        d.keypoints.is_finite() && d.confidence.iter().all(|&c| f64::from(c) >= min_confidence)
+    let mask = |d: &DecodedKeypoints| -> Option<[bool; 3]> {
+        let m = d.confidence.map(|c| f64::from(c) >= min_confidence);
+        (d.keypoints.is_finite() && (m[1] || m[2])).then_some(m)
     };
     for (p, pair) in pairs.iter().enumerate() {
-        let l = confident(&predicted[pair.left]);
-        let r = pair.right.is_some_and(|r| confident(&predicted[r]));
+        let ml = mask(&predicted[pair.left]);
+        let mr = pair.right.and_then(|r| mask(&predicted[r]));
+        let (l, r) = (ml.is_some(), mr.is_some());
         count_pair(&mut out.counts, l, r, 0);
         if !(l || r) {
             *out.counts
@@ -138,22 +170,24 @@ pub fn select_confident(
                 .entry("low_confidence".into())
                 .or_default() += 1;
         }
-        if l {
+        if let Some(mask) = ml {
             out.samples.push(Sample {
                 row: pair.left,
                 label: predicted[pair.left].keypoints,
+                mask,
                 pair: p,
             });
         }
-        if let (true, Some(row)) = (r, pair.right) {
+        if let (Some(mask), Some(row)) = (mr, pair.right) {
             out.samples.push(Sample {
                 row,
                 label: predicted[row].keypoints,
+                mask,
                 pair: p,
             });
         }
     }
-    out.counts.images = out.samples.len();
+    finish_counts(&mut out);
     out
 }
 
@@ -168,6 +202,7 @@ pub fn select_oracle(pairs: &[TargetPair], truth: &[Option<KeypointTriple>]) -> 
             out.samples.push(Sample {
                 row: pair.left,
                 label,
+                mask: [true; 3],
                 pair: p,
             });
         }
@@ -175,6 +210,7 @@ pub fn select_oracle(pairs: &[TargetPair], truth: &[Option<KeypointTriple>]) -> 
             out.samples.push(Sample {
                 row,
                 label,
+                mask: [true; 3],
                 pair: p,
             });
         }
@@ -184,32 +220,38 @@ pub fn select_oracle(pairs: &[TargetPair], truth: &[Option<KeypointTriple>]) -> 
             .rejections
             .insert("unlabelled".into(), out.counts.rejected);
     }
-    out.counts.images = out.samples.len();
+    finish_counts(&mut out);
     out
 }
 
 /// Mean L1 per keypoint of the samples' labels against `truth[row]` (diagnostics only), over the
-/// samples whose image is labelled; `None` if none is.
-pub fn label_errors(samples: &[Sample], truth: &[Option<KeypointTriple>]) -> Option<[f64; 3]> {
+/// samples whose image is labelled and whose mask keeps the keypoint; `None` if no image is
+/// labelled, and `None` for a keypoint no such sample labels.
+pub fn label_errors(
+    samples: &[Sample],
+    truth: &[Option<KeypointTriple>],
+) -> Option<[Option<f64>; 3]> {
     let mut sums = [0.0; 3];
-    let mut n = 0usize;
+    let mut n = [0usize; 3];
     for s in samples {
         if let Some(t) = truth[s.row] {
             let (p, t) = (s.label.to_array(), t.to_array());
-            for k in 0..3 {
+            for k in (0..3).filter(|&k| s.mask[k]) {
                 sums[k] += crate::metrics::l1_px(p[k], t[k]);
+                n[k] += 1;
             }
-            n += 1;
         }
     }
-    (n > 0).then(|| sums.map(|s| s / n as f64))
+    n.iter()
+        .any(|&c| c > 0)
+        .then(|| std::array::from_fn(|k| (n[k] > 0).then(|| sums[k] / n[k] as f64)))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use adacrop_geometry::projection::stereo_keypoints;
-    use adacrop_geometry::{Pose, PseudoLabelTolerances, Rig};
+    use adacrop_geometry::{Pose, PseudoLabelTolerances, Rig, SelectionRule};
 
     fn decoded(k: KeypointTriple, c: f32) -> DecodedKeypoints {
         DecodedKeypoints {
@@ -233,7 +275,8 @@ mod tests {
     fn geometric_selection_agrees_with_the_geometry_crate() -> Result<(), String> {
         let rig = Rig::default_rig();
         let labeler = PseudoLabeler::new(&rig, PseudoLabelTolerances::default())
-            .map_err(|e| e.to_string())?;
+            .map_err(|e| e.to_string())?
+            .with_rule(SelectionRule::Image);
         let poses = [
             Pose::from_degrees(0.05, 4.0, 1.0, 2.0),
             Pose::from_degrees(-0.1, -6.0, -1.0, -3.0),
@@ -297,6 +340,80 @@ mod tests {
             .ok_or("transferred label")?;
         assert!((t.label.left_intercept[0] - truth.left_intercept[0]).abs() < 1.0);
         Ok(())
+    }
+
+    /// The same three pairs under the per-intercept rule: a spoilt intercept is masked out in
+    /// both images of its pair, the other intercept still labels both.
+    #[test]
+    fn intercept_rule_masks_the_inconsistent_intercept() -> Result<(), String> {
+        let rig = Rig::default_rig();
+        let labeler = PseudoLabeler::new(&rig, PseudoLabelTolerances::default())
+            .map_err(|e| e.to_string())?;
+        let poses = [
+            Pose::from_degrees(0.05, 4.0, 1.0, 2.0),
+            Pose::from_degrees(-0.1, -6.0, -1.0, -3.0),
+            Pose::from_degrees(0.0, 2.0, 0.5, 1.0),
+        ];
+        let (mut predicted, mut pairs, mut truth) = (Vec::new(), Vec::new(), Vec::new());
+        for (i, pose) in poses.iter().enumerate() {
+            let sk = stereo_keypoints(&rig, pose).map_err(|e| e.to_string())?;
+            let right = sk.right.ok_or("stereo rig")?;
+            let (l, r) = match i {
+                0 => (sk.left, right),
+                1 => (sk.left, shifted(right, 120.0)),
+                _ => (shifted(sk.left, -150.0), shifted(right, 120.0)),
+            };
+            pairs.push(TargetPair {
+                frame: i,
+                left: predicted.len(),
+                right: Some(predicted.len() + 1),
+                roll: pose.roll,
+            });
+            predicted.push(decoded(l, 1.0));
+            predicted.push(decoded(r, 1.0));
+            truth.push(Some(sk.left));
+            truth.push(Some(right));
+        }
+        let sel = select_geometric(&labeler, &pairs, &predicted);
+        let masks: Vec<[bool; 3]> = sel.samples.iter().map(|s| s.mask).collect();
+        let (all, no_left) = ([true; 3], [true, false, true]);
+        assert_eq!(masks, [all, all, no_left, no_left, no_left, no_left]);
+        assert_eq!(sel.counts.both, 3);
+        assert_eq!(sel.counts.images, 6);
+        assert_eq!(sel.counts.intercepts, 8);
+        assert_eq!(sel.counts.partial, 4);
+        // Every kept label is exact (the spoilt ones are masked out).
+        let e = label_errors(&sel.samples, &truth).ok_or("labelled")?;
+        for k in 0..3 {
+            assert!(e[k].is_some_and(|e| e < 1e-6), "{e:?}");
+        }
+        // A flipped sample swaps the intercept mask.
+        assert_eq!(sel.samples[2].flipped_mask(), [true, true, false]);
+        Ok(())
+    }
+
+    #[test]
+    fn confidence_selection_masks_each_keypoint() {
+        let k = KeypointTriple {
+            vanishing_point: [160.0, 80.0],
+            left_intercept: [20.0, 223.0],
+            right_intercept: [300.0, 223.0],
+        };
+        let mut a = decoded(k, 0.9);
+        a.confidence = [0.9, 0.2, 0.8];
+        let mut b = decoded(k, 0.9);
+        b.confidence = [0.9, 0.1, 0.1];
+        let pairs = [TargetPair {
+            frame: 0,
+            left: 0,
+            right: Some(1),
+            roll: 0.0,
+        }];
+        let sel = select_confident(&pairs, &[a, b], 0.5);
+        assert_eq!(sel.samples.len(), 1);
+        assert_eq!(sel.samples[0].mask, [true, false, true]);
+        assert_eq!(sel.counts.left_only, 1);
+        assert_eq!((sel.counts.intercepts, sel.counts.partial), (1, 1));
     }
 
     #[test]

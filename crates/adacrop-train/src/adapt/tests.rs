@@ -250,8 +250,9 @@ fn adapt_end_to_end_on_a_tiny_target() -> R {
     assert_eq!(r.iterations.len(), 2);
     let kept = r.kept.clone().ok_or("kept step recorded")?;
     assert_eq!(kept.step, "stage 1");
-    let all = 2 * r.pairs;
-    assert_eq!(kept.images_labelled, Some(all));
+    // Every image of every pair, with both intercepts.
+    let all = 4 * r.pairs;
+    assert_eq!(kept.labels_accepted, Some(all));
     let names: Vec<&str> = kept.scores.iter().map(|s| s.0.as_str()).collect();
     assert_eq!(names, ["stage 1", "iteration 1", "iteration 2"]);
     assert!(kept.scores.iter().all(|s| s.1 == all));
