@@ -409,6 +409,7 @@ mod tests {
                         both: 2,
                         transferred: 1,
                         images: 5,
+                        intercepts: 9,
                         ..LabelCounts::default()
                     },
                 }],
@@ -462,7 +463,7 @@ mod tests {
         assert!(md.contains("| AdaCropFollow (geometric prior) | 5.00 | 10.00 | 15.00 | 10.00 |"));
         assert!(md.contains("| after / before (geometric) | 0.50 | 0.50 | 0.50 | 0.50 |"));
         assert!(md.contains("lowers the mean L1 on every target: **no**"));
-        assert!(md.contains(" 5 (2/0/0, +1) |"), "pseudo-label counts");
+        assert!(md.contains(" 5 / 9 (2/0/0, +1) |"), "pseudo-label counts");
         assert!(md.contains("| synth | 1.2 |") || md.contains("| synth | 1.3 |"));
         assert!(md.contains("1 min 15 s"));
         let summary = summary_table(&report);

@@ -149,6 +149,11 @@ pub struct Stage1Config {
     /// soft-argmaxes from the source model's. Stage 1's loss says nothing about the intercepts,
     /// so without it updating the whole decoder can move them. 0 disables it.
     pub border_tether_weight: f64,
+    /// Weight of the intercept tether: the L1 distance (px) of the two intercepts implied by
+    /// the soft VP and border points (the line through them continued to the bottom row, as the
+    /// codec decodes) from the source model's. The border tether alone lets the intercepts
+    /// pivot when the VP moves. 0 disables it.
+    pub intercept_tether_weight: f64,
     /// Weight of the horizon guard: how far (px) each VP row lies outside the band that the
     /// target rig's camera tilt allows for a robot pitch within `max_pitch_deg`. The stereo
     /// disparity cannot see a VP that is wrong by the same amount in both images. 0 disables it.
@@ -182,6 +187,7 @@ impl Default for Stage1Config {
             tether_weight: 0.5,
             sharpness_weight: 10.0,
             border_tether_weight: 0.5,
+            intercept_tether_weight: 0.5,
             horizon_weight: 1.0,
             max_pitch_deg: 5.0,
             batch_statistics: false,
@@ -367,6 +373,7 @@ impl AdaptConfig {
             ("stage1.tether_weight", s1.tether_weight),
             ("stage1.sharpness_weight", s1.sharpness_weight),
             ("stage1.border_tether_weight", s1.border_tether_weight),
+            ("stage1.intercept_tether_weight", s1.intercept_tether_weight),
             ("stage1.horizon_weight", s1.horizon_weight),
         ] {
             if !(w.is_finite() && w >= 0.0) {

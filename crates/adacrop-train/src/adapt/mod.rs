@@ -966,6 +966,7 @@ fn run_stage1(
             tether: s1.tether_weight,
             sharpness: s1.sharpness_weight,
             border_tether: s1.border_tether_weight,
+            intercept_tether: s1.intercept_tether_weight,
             horizon: s1.horizon_weight,
             horizon_band,
         };
@@ -979,6 +980,7 @@ fn run_stage1(
                     l.sharpness.detach(),
                     l.border_tether.detach(),
                     l.horizon.detach(),
+                    l.intercept_tether.detach(),
                     l.pair_disparity,
                 ));
                 l.total
@@ -989,7 +991,7 @@ fn run_stage1(
                 )),
                 other => other,
             })?;
-        let (disparity, tether, sharpness, border, horizon, per_pair) =
+        let (disparity, tether, sharpness, border, horizon, intercepts, per_pair) =
             terms.ok_or(TrainError::NothingToTrain)?;
         let per_pair: Vec<f32> = per_pair
             .into_data()
@@ -1007,6 +1009,7 @@ fn run_stage1(
             sharpness_nats: f64::from(sharpness.into_scalar::<f32>()),
             border_tether_px: f64::from(border.into_scalar::<f32>()),
             horizon_px: f64::from(horizon.into_scalar::<f32>()),
+            intercept_tether_px: f64::from(intercepts.into_scalar::<f32>()),
             fraction_over_threshold: over as f64 / per_pair.len().max(1) as f64,
         });
         ctx.opts.progress.inc(1);

@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use crate::metrics::KEYPOINT_LABELS;
 
 /// Format tag of `report.json`.
-pub const REPORT_FORMAT: &str = "adacrop-adapt-report/1";
+pub const REPORT_FORMAT: &str = "adacrop-adapt-report/2";
 
 /// The stage-1 gate's measurement and decision.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -49,6 +49,9 @@ pub struct Stage1Step {
     pub border_tether_px: f64,
     /// Mean distance of the batch's VP rows outside the horizon band, px.
     pub horizon_px: f64,
+    /// Mean L1 distance of the batch's two soft intercepts from the source model's, px.
+    #[serde(default)]
+    pub intercept_tether_px: f64,
     /// Fraction of the batch's pairs whose soft-argmax VPs are over the gate threshold.
     pub fraction_over_threshold: f64,
 }

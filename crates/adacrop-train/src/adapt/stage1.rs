@@ -77,6 +77,8 @@ pub struct Stage1Weights {
     pub sharpness: f64,
     /// Border-point tether (`stage1.border_tether_weight`).
     pub border_tether: f64,
+    /// Intercept tether (`stage1.intercept_tether_weight`).
+    pub intercept_tether: f64,
     /// Horizon band guard (`stage1.horizon_weight`).
     pub horizon: f64,
     /// The image rows `[v_min, v_max]` (px) between which the VP lies for robot pitch within
@@ -112,8 +114,39 @@ pub struct Stage1Loss {
     pub border_tether: Tensor<1>,
     /// Mean over images of how far (px) the VP row lies outside the horizon band.
     pub horizon: Tensor<1>,
+    /// Mean over images of the L1 distance (px) of the two soft intercepts
+    /// ([`soft_intercepts`]) from the source model's.
+    pub intercept_tether: Tensor<1>,
     /// Per pair, the Euclidean soft-argmax VP disparity (px), detached.
     pub pair_disparity: Tensor<1>,
+}
+
+/// The largest factor by which [`soft_intercepts`] extends a row line beyond its border point
+/// (the line from the VP through the border point is continued to the bottom row).
+pub const MAX_INTERCEPT_EXTENSION: f64 = 10.0;
+
+/// The intercepts implied by soft-argmax points `[N, 3, 2]` (VP, left and right border
+/// points): the u (px) where the line from the VP through each border point meets the bottom
+/// row `v = bottom_row`, `[N, 2]`. This is how the codec decodes intercepts, written with
+/// tensors so that it is differentiable. The extension factor
+/// `t = (bottom_row - VP_v) / (B_v - VP_v)` is capped at [`MAX_INTERCEPT_EXTENSION`] (a border
+/// point almost level with the VP), which keeps the value and its gradient bounded.
+pub fn soft_intercepts(points: Tensor<3>, bottom_row: f64) -> Tensor<2> {
+    let [n, _, _] = points.dims();
+    let vp = points.clone().narrow(1, 0, 1);
+    let (vp_u, vp_v) = (
+        vp.clone().narrow(2, 0, 1).reshape([n, 1]),
+        vp.narrow(2, 1, 1).reshape([n, 1]),
+    );
+    let border = points.narrow(1, 1, 2);
+    let (b_u, b_v) = (
+        border.clone().narrow(2, 0, 1).reshape([n, 2]),
+        border.narrow(2, 1, 1).reshape([n, 2]),
+    );
+    let below = vp_v.clone().neg().add_scalar(bottom_row);
+    let rise = (b_v - vp_v).max_pair(below.clone().div_scalar(MAX_INTERCEPT_EXTENSION));
+    let t = below / rise;
+    vp_u.clone() + (b_u - vp_u) * t
 }
 
 /// The stage-1 loss of a batch of `B` pairs: one forward pass over the `2B` images (left images
@@ -128,6 +161,10 @@ pub struct Stage1Loss {
 ///   disparity without finding the VP; this term makes flattening cost);
 /// - the border tether: `|B - B_src|_1` of the two border-point channels (the VP loss says
 ///   nothing about them, but the whole decoder is updated);
+/// - the intercept tether: `|I - I_src|` of the two intercepts implied by the soft VP and
+///   border points ([`soft_intercepts`]). The border tether alone lets the intercepts move when
+///   the VP does: the codec continues the line from the VP through the border point to the
+///   bottom row, so a border point on a side edge pivots the intercept with every VP move;
 /// - the horizon guard: how far the VP row lies outside the band the rig and a bounded robot
 ///   pitch allow ([`horizon_band`]). The disparity is blind to a VP that is wrong by the same
 ///   amount in both images, e.g. too high; the rig's tilt and a pitch bound are not.
@@ -169,7 +206,7 @@ pub fn stage1_loss(
         .sqrt()
         .reshape([b]);
     let disparity = diff.abs().sum_dim(1).mean();
-    let moved = (points.clone() - ref_points)
+    let moved = (points.clone() - ref_points.clone())
         .abs()
         .sum_dim(2)
         .reshape([2 * b, 3]);
@@ -185,13 +222,20 @@ pub fn stage1_loss(
     let horizon = (vp_rows.clone().neg().add_scalar(v_min).clamp_min(0.0)
         + vp_rows.sub_scalar(v_max).clamp_min(0.0))
     .mean();
+    let bottom_row = codec.bottom_row();
+    let intercept_tether = (soft_intercepts(points.clone(), bottom_row)
+        - soft_intercepts(ref_points, bottom_row))
+    .abs()
+    .sum_dim(1)
+    .mean();
     let vp_entropy = entropy.narrow(1, 0, 1).reshape([2 * b]);
     let sharpness = (vp_entropy - ref_entropy).clamp_min(0.0).mean();
     let total = disparity.clone()
         + tether.clone() * weights.tether
         + sharpness.clone() * weights.sharpness
         + border_tether.clone() * weights.border_tether
-        + horizon.clone() * weights.horizon;
+        + horizon.clone() * weights.horizon
+        + intercept_tether.clone() * weights.intercept_tether;
     Stage1Loss {
         total,
         disparity,
@@ -199,6 +243,7 @@ pub fn stage1_loss(
         sharpness,
         border_tether,
         horizon,
+        intercept_tether,
         pair_disparity,
     }
 }
@@ -212,6 +257,39 @@ mod tests {
             vanishing_point: vp,
             left_intercept: [0.0, 223.0],
             right_intercept: [319.0, 223.0],
+        }
+    }
+
+    /// The soft intercepts continue VP -> border point to the bottom row, as the codec's decode
+    /// does, with the extension capped for a border point level with the VP.
+    #[test]
+    fn soft_intercepts_continue_the_row_lines_to_the_bottom_row() {
+        let device = burn::tensor::Device::flex();
+        let points = Tensor::<3>::from_data(
+            TensorData::new(
+                vec![
+                    // VP, left border point on the left edge, right one on the bottom row.
+                    160.0f32, 100.0, 0.0, 150.0, 300.0, 223.0, //
+                    // Right border point 1 px below the VP: the extension is capped at 10.
+                    160.0, 100.0, 0.0, 223.0, 319.0, 101.0,
+                ],
+                [2, 3, 2],
+            ),
+            &device,
+        );
+        let got: Vec<f32> = soft_intercepts(points, 223.0)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap_or_default();
+        let want = [
+            160.0 - 160.0 * 123.0 / 50.0,
+            300.0,
+            0.0,
+            (160.0 + 159.0 * MAX_INTERCEPT_EXTENSION) as f32,
+        ];
+        assert_eq!(got.len(), 4);
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() < 1e-3, "{got:?} vs {want:?}");
         }
     }
 

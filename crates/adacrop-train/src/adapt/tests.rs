@@ -355,6 +355,7 @@ fn adapt_stages_train_exactly_the_configured_parameters() -> R {
                 tether: 0.5,
                 sharpness: 1.0,
                 border_tether: 0.5,
+                intercept_tether: 0.5,
                 horizon: 1.0,
                 horizon_band: [90.0, 120.0],
             };
