@@ -800,8 +800,7 @@ mod tests {
     }
 
     /// One image's left intercept 60 px off: the left intercept is labelled in neither image,
-    /// the right intercept in both, exactly. Under the per-image rule the same pair is labelled
-    /// through the transfer instead.
+    /// the right intercept in both, exactly.
     #[test]
     fn intercept_rule_labels_only_the_consistent_intercept() -> TestResult {
         let sel = intercept_labeler()?;

@@ -269,23 +269,29 @@ mod tests {
         }
     }
 
-    /// Three pairs from exact projections: intact, right image spoilt, both spoilt. The counts
-    /// and labels must be exactly what the geometry crate's `select` decides on each pair.
-    #[test]
-    fn geometric_selection_agrees_with_the_geometry_crate() -> Result<(), String> {
-        let rig = Rig::default_rig();
-        let labeler = PseudoLabeler::new(&rig, PseudoLabelTolerances::default())
-            .map_err(|e| e.to_string())?
-            .with_rule(SelectionRule::Image);
+    /// The poses, pairs, predictions and true labels of three pairs from exact projections:
+    /// intact; the right image's left intercept 120 px off; that and the left image's left
+    /// intercept 150 px off.
+    #[allow(clippy::type_complexity)]
+    fn three_pairs(
+        rig: &Rig,
+    ) -> Result<
+        (
+            [Pose; 3],
+            Vec<TargetPair>,
+            Vec<DecodedKeypoints>,
+            Vec<Option<KeypointTriple>>,
+        ),
+        String,
+    > {
         let poses = [
             Pose::from_degrees(0.05, 4.0, 1.0, 2.0),
             Pose::from_degrees(-0.1, -6.0, -1.0, -3.0),
             Pose::from_degrees(0.0, 2.0, 0.5, 1.0),
         ];
-        let mut predicted = Vec::new();
-        let mut pairs = Vec::new();
+        let (mut predicted, mut pairs, mut truth) = (Vec::new(), Vec::new(), Vec::new());
         for (i, pose) in poses.iter().enumerate() {
-            let sk = stereo_keypoints(&rig, pose).map_err(|e| e.to_string())?;
+            let sk = stereo_keypoints(rig, pose).map_err(|e| e.to_string())?;
             let right = sk.right.ok_or("stereo rig")?;
             let (l, r) = match i {
                 0 => (sk.left, right),
@@ -300,7 +306,21 @@ mod tests {
             });
             predicted.push(decoded(l, 1.0));
             predicted.push(decoded(r, 1.0));
+            truth.push(Some(sk.left));
+            truth.push(Some(right));
         }
+        Ok((poses, pairs, predicted, truth))
+    }
+
+    /// Three pairs from exact projections: intact, right image spoilt, both spoilt. The counts
+    /// and labels must be exactly what the geometry crate's `select` decides on each pair.
+    #[test]
+    fn geometric_selection_agrees_with_the_geometry_crate() -> Result<(), String> {
+        let rig = Rig::default_rig();
+        let labeler = PseudoLabeler::new(&rig, PseudoLabelTolerances::default())
+            .map_err(|e| e.to_string())?
+            .with_rule(SelectionRule::Image);
+        let (poses, pairs, predicted, _) = three_pairs(&rig)?;
         let sel = select_geometric(&labeler, &pairs, &predicted);
         assert_eq!(sel.counts.pairs, 3);
         assert_eq!(sel.counts.both, 1);
@@ -349,31 +369,7 @@ mod tests {
         let rig = Rig::default_rig();
         let labeler = PseudoLabeler::new(&rig, PseudoLabelTolerances::default())
             .map_err(|e| e.to_string())?;
-        let poses = [
-            Pose::from_degrees(0.05, 4.0, 1.0, 2.0),
-            Pose::from_degrees(-0.1, -6.0, -1.0, -3.0),
-            Pose::from_degrees(0.0, 2.0, 0.5, 1.0),
-        ];
-        let (mut predicted, mut pairs, mut truth) = (Vec::new(), Vec::new(), Vec::new());
-        for (i, pose) in poses.iter().enumerate() {
-            let sk = stereo_keypoints(&rig, pose).map_err(|e| e.to_string())?;
-            let right = sk.right.ok_or("stereo rig")?;
-            let (l, r) = match i {
-                0 => (sk.left, right),
-                1 => (sk.left, shifted(right, 120.0)),
-                _ => (shifted(sk.left, -150.0), shifted(right, 120.0)),
-            };
-            pairs.push(TargetPair {
-                frame: i,
-                left: predicted.len(),
-                right: Some(predicted.len() + 1),
-                roll: pose.roll,
-            });
-            predicted.push(decoded(l, 1.0));
-            predicted.push(decoded(r, 1.0));
-            truth.push(Some(sk.left));
-            truth.push(Some(right));
-        }
+        let (_, pairs, predicted, truth) = three_pairs(&rig)?;
         let sel = select_geometric(&labeler, &pairs, &predicted);
         let masks: Vec<[bool; 3]> = sel.samples.iter().map(|s| s.mask).collect();
         let (all, no_left) = ([true; 3], [true, false, true]);
