@@ -136,7 +136,7 @@ pub struct ProgressState {
     /// (its weights are in `state/best/`), and every score so far.
     #[serde(default)]
     pub best: Option<(String, usize)>,
-    /// Every scored step: `(step, images accepted)`.
+    /// Every scored step: `(step, intercept labels accepted)`.
     #[serde(default)]
     pub scores: Vec<(String, usize)>,
 }
