@@ -43,6 +43,13 @@ pub const DEFAULT_SOFT_ARGMAX_BETA: f64 = 20.0;
 /// A decoded border point must lie at least this many pixels below the decoded vanishing point
 /// for the row line to be extended (else the intercept falls back to straight down).
 pub const MIN_LINE_DROP_PX: f64 = 1.0;
+/// Default cap on the extension factor `t = (H - 1 - VP_v) / (B_v - VP_v)` by which decoding
+/// continues the line from the VP through a border point `B` to the bottom row.
+///
+/// Labelled row lines need far less: on the synthetic domains the largest factor is 2.9 on the
+/// corn fields and 8.8 on the orchard (3 m rows seen from 0.6 m). A predicted border point
+/// almost level with the VP would otherwise multiply its error by up to `H`.
+pub const DEFAULT_MAX_LINE_EXTENSION: f64 = 10.0;
 
 /// Codec errors.
 #[derive(Debug, Error, PartialEq)]
@@ -109,6 +116,15 @@ pub struct HeatmapCodecConfig {
     /// with a peak well above 1.
     #[serde(default = "default_beta")]
     pub soft_argmax_beta: f64,
+    /// Cap on the factor by which decoding extends the line VP -> border point to the bottom
+    /// row (see [`DEFAULT_MAX_LINE_EXTENSION`]); raise it for a rig whose labelled lines need
+    /// more (e.g. very wide rows seen from a low camera).
+    #[serde(default = "default_max_line_extension")]
+    pub max_line_extension: f64,
+}
+
+fn default_max_line_extension() -> f64 {
+    DEFAULT_MAX_LINE_EXTENSION
 }
 
 fn default_sigma() -> f64 {
@@ -130,6 +146,7 @@ impl HeatmapCodecConfig {
             heatmap_height: heatmap_size_hw.0,
             sigma: DEFAULT_SIGMA,
             soft_argmax_beta: DEFAULT_SOFT_ARGMAX_BETA,
+            max_line_extension: DEFAULT_MAX_LINE_EXTENSION,
         }
     }
 }
@@ -157,6 +174,10 @@ pub struct DecodedKeypoints {
     /// For (left, right): the border point was not at least [`MIN_LINE_DROP_PX`] below the VP,
     /// so the intercept is the border point moved straight down to the bottom row.
     pub degenerate_lines: [bool; 2],
+    /// For (left, right): the line's extension factor was capped at
+    /// [`HeatmapCodecConfig::max_line_extension`] (the intercept is `VP + t_max * (B - VP)`
+    /// in `u`, on the bottom row).
+    pub capped_lines: [bool; 2],
 }
 
 /// The codec (see the module docs).
@@ -198,6 +219,12 @@ impl HeatmapCodec {
             return invalid(
                 "soft_argmax_beta",
                 format!("must be finite and > 0, got {}", config.soft_argmax_beta),
+            );
+        }
+        if !(config.max_line_extension.is_finite() && config.max_line_extension >= 1.0) {
+            return invalid(
+                "max_line_extension",
+                format!("must be finite and >= 1, got {}", config.max_line_extension),
             );
         }
         Ok(Self { config })
@@ -403,13 +430,19 @@ impl HeatmapCodec {
         let vp = points[0];
         let bottom_row = self.bottom_row();
         let mut degenerate_lines = [false; 2];
+        let mut capped_lines = [false; 2];
         let mut intercepts = [[0.0; 2]; 2];
+        let max_t = self.config.max_line_extension;
         for side in 0..2 {
             let border = points[side + 1];
-            let u = if border[1] - vp[1] >= MIN_LINE_DROP_PX {
-                line_through_at_row(vp, border, bottom_row, "decoded row").ok()
-            } else {
+            let drop = border[1] - vp[1];
+            let u = if drop < MIN_LINE_DROP_PX {
                 None
+            } else if (bottom_row - vp[1]) > max_t * drop {
+                capped_lines[side] = true;
+                Some(vp[0] + max_t * (border[0] - vp[0]))
+            } else {
+                line_through_at_row(vp, border, bottom_row, "decoded row").ok()
             };
             intercepts[side] = match u {
                 Some(u) if u.is_finite() => [u, bottom_row],
@@ -428,6 +461,7 @@ impl HeatmapCodec {
             confidence,
             heatmap_points: points,
             degenerate_lines,
+            capped_lines,
         })
     }
 
@@ -579,6 +613,7 @@ mod tests {
             let err = max_err(&kp, &decoded.keypoints);
             assert!(err < 0.5, "{kp:?} -> {:?}: {err}", decoded.keypoints);
             assert_eq!(decoded.degenerate_lines, [false, false]);
+            assert_eq!(decoded.capped_lines, [false, false]);
             for conf in decoded.confidence {
                 assert!(conf > 0.8 && conf <= 1.0, "{conf}");
             }
@@ -656,6 +691,54 @@ mod tests {
         let decoded = c.decode(&target.heatmaps)?;
         assert_eq!(decoded.degenerate_lines, [true, false]);
         assert!((decoded.keypoints.left_intercept[0] - 30.0).abs() < 0.5);
+        Ok(())
+    }
+
+    #[test]
+    fn codec_configs_without_the_extension_cap_read_the_default() -> Result<(), serde_json::Error> {
+        // Checkpoints written before `max_line_extension` existed.
+        let old = r#"{"image_width": 320, "image_height": 224, "heatmap_width": 88,
+                      "heatmap_height": 64, "sigma": 1.5, "soft_argmax_beta": 20.0}"#;
+        let config: HeatmapCodecConfig = serde_json::from_str(old)?;
+        assert_eq!(config.max_line_extension, DEFAULT_MAX_LINE_EXTENSION);
+        Ok(())
+    }
+
+    #[test]
+    fn long_line_extensions_are_capped_and_flagged() -> Result<(), CodecError> {
+        let c = codec()?;
+        // VP at v = 60; the left row line leaves the image through u = 0 at v = 70 (t = 16.3 >
+        // 10: capped), the right one at the bottom row (t = 1: not capped).
+        let mut target = c.encode(&triple([160.0, 60.0], 40.0, 280.0))?;
+        let hw = 64 * 88;
+        let other = c.encode(&triple([0.0, 70.0], 10.0, 280.0))?;
+        target.heatmaps[hw..2 * hw].copy_from_slice(&other.heatmaps[0..hw]);
+        let decoded = c.decode(&target.heatmaps)?;
+        assert_eq!(decoded.capped_lines, [true, false]);
+        assert_eq!(decoded.degenerate_lines, [false, false]);
+        let [bu, _] = decoded.heatmap_points[1];
+        let [vu, _] = decoded.keypoints.vanishing_point;
+        let want = vu + DEFAULT_MAX_LINE_EXTENSION * (bu - vu);
+        assert!((decoded.keypoints.left_intercept[0] - want).abs() < 1e-9);
+        // An uncapped codec extends the same line all the way (u ~ 160 - 16.3 * 160).
+        let loose = HeatmapCodec::new(HeatmapCodecConfig {
+            max_line_extension: 100.0,
+            ..c.config().clone()
+        })?;
+        let far = loose.decode(&target.heatmaps)?;
+        assert_eq!(far.capped_lines, [false, false]);
+        assert!(far.keypoints.left_intercept[0] < want - 500.0);
+        // The cap is validated.
+        assert!(matches!(
+            HeatmapCodec::new(HeatmapCodecConfig {
+                max_line_extension: 0.5,
+                ..c.config().clone()
+            }),
+            Err(CodecError::InvalidConfig {
+                field: "max_line_extension",
+                ..
+            })
+        ));
         Ok(())
     }
 

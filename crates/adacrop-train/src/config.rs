@@ -311,6 +311,10 @@ pub struct SourceTrainConfig {
     /// Standard deviation of the Gaussian target heatmaps, in heatmap cells.
     #[serde(default = "default_sigma")]
     pub heatmap_sigma: f64,
+    /// Cap on the factor by which decoding extends the line VP -> border point to the bottom
+    /// row (stored in the checkpoint's codec config; see `adacrop_model::codec`).
+    #[serde(default = "default_max_line_extension")]
+    pub max_line_extension: f64,
     /// Horizontal-flip augmentation (each sample flipped with probability 1/2 per epoch).
     #[serde(default = "default_true")]
     pub flip: bool,
@@ -334,6 +338,9 @@ fn default_batch_size() -> usize {
 fn default_sigma() -> f64 {
     1.5
 }
+fn default_max_line_extension() -> f64 {
+    adacrop_model::codec::DEFAULT_MAX_LINE_EXTENSION
+}
 fn default_true() -> bool {
     true
 }
@@ -356,6 +363,7 @@ impl Default for SourceTrainConfig {
             optimizer: OptimizerConfig::default(),
             schedule: ScheduleConfig::default(),
             heatmap_sigma: default_sigma(),
+            max_line_extension: default_max_line_extension(),
             flip: true,
             images: default_images(),
             seed: default_seed(),
@@ -406,6 +414,12 @@ impl SourceTrainConfig {
                     "must be in (0, 16] heatmap cells, got {}",
                     self.heatmap_sigma
                 ),
+            ));
+        }
+        if !(self.max_line_extension.is_finite() && self.max_line_extension >= 1.0) {
+            return Err(invalid(
+                "max_line_extension",
+                format!("must be finite and >= 1, got {}", self.max_line_extension),
             ));
         }
         if self.val_every == 0 {
@@ -462,6 +476,7 @@ mod tests {
                 "schedule.warmup_fraction",
             ),
             (r#"{"heatmap_sigma": 0}"#, "heatmap_sigma"),
+            (r#"{"max_line_extension": 0.5}"#, "max_line_extension"),
             (
                 r#"{"encoder": {"input_size": [100, 154]}}"#,
                 "encoder.input_size",

@@ -161,6 +161,7 @@ pub fn train_source(
     let heatmap_hw = decoder_config.heatmap_size(train_table.grid());
     let codec_config = HeatmapCodecConfig {
         sigma: config.heatmap_sigma,
+        max_line_extension: config.max_line_extension,
         ..HeatmapCodecConfig::new((camera.width, camera.height), heatmap_hw)
     };
     let codec =

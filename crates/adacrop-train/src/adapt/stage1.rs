@@ -121,17 +121,14 @@ pub struct Stage1Loss {
     pub pair_disparity: Tensor<1>,
 }
 
-/// The largest factor by which [`soft_intercepts`] extends a row line beyond its border point
-/// (the line from the VP through the border point is continued to the bottom row).
-pub const MAX_INTERCEPT_EXTENSION: f64 = 10.0;
-
 /// The intercepts implied by soft-argmax points `[N, 3, 2]` (VP, left and right border
 /// points): the u (px) where the line from the VP through each border point meets the bottom
 /// row `v = bottom_row`, `[N, 2]`. This is how the codec decodes intercepts, written with
 /// tensors so that it is differentiable. The extension factor
-/// `t = (bottom_row - VP_v) / (B_v - VP_v)` is capped at [`MAX_INTERCEPT_EXTENSION`] (a border
-/// point almost level with the VP), which keeps the value and its gradient bounded.
-pub fn soft_intercepts(points: Tensor<3>, bottom_row: f64) -> Tensor<2> {
+/// `t = (bottom_row - VP_v) / (B_v - VP_v)` is capped at `max_extension` (the codec's
+/// `max_line_extension`, as in its decode; a border point almost level with the VP), which
+/// keeps the value and its gradient bounded.
+pub fn soft_intercepts(points: Tensor<3>, bottom_row: f64, max_extension: f64) -> Tensor<2> {
     let [n, _, _] = points.dims();
     let vp = points.clone().narrow(1, 0, 1);
     let (vp_u, vp_v) = (
@@ -144,7 +141,7 @@ pub fn soft_intercepts(points: Tensor<3>, bottom_row: f64) -> Tensor<2> {
         border.narrow(2, 1, 1).reshape([n, 2]),
     );
     let below = vp_v.clone().neg().add_scalar(bottom_row);
-    let rise = (b_v - vp_v).max_pair(below.clone().div_scalar(MAX_INTERCEPT_EXTENSION));
+    let rise = (b_v - vp_v).max_pair(below.clone().div_scalar(max_extension));
     let t = below / rise;
     vp_u.clone() + (b_u - vp_u) * t
 }
@@ -223,8 +220,9 @@ pub fn stage1_loss(
         + vp_rows.sub_scalar(v_max).clamp_min(0.0))
     .mean();
     let bottom_row = codec.bottom_row();
-    let intercept_tether = (soft_intercepts(points.clone(), bottom_row)
-        - soft_intercepts(ref_points, bottom_row))
+    let max_t = codec.config().max_line_extension;
+    let intercept_tether = (soft_intercepts(points.clone(), bottom_row, max_t)
+        - soft_intercepts(ref_points, bottom_row, max_t))
     .abs()
     .sum_dim(1)
     .mean();
@@ -277,7 +275,7 @@ mod tests {
             ),
             &device,
         );
-        let got: Vec<f32> = soft_intercepts(points, 223.0)
+        let got: Vec<f32> = soft_intercepts(points, 223.0, 10.0)
             .into_data()
             .try_to_vec::<f32>()
             .unwrap_or_default();
@@ -285,7 +283,7 @@ mod tests {
             160.0 - 160.0 * 123.0 / 50.0,
             300.0,
             0.0,
-            (160.0 + 159.0 * MAX_INTERCEPT_EXTENSION) as f32,
+            160.0 + 159.0 * 10.0,
         ];
         assert_eq!(got.len(), 4);
         for (g, w) in got.iter().zip(want) {

@@ -259,6 +259,7 @@ mod tests {
             confidence: [c; 3],
             heatmap_points: k.to_array(),
             degenerate_lines: [false; 2],
+            capped_lines: [false; 2],
         }
     }
 
