@@ -64,6 +64,18 @@ fn inputs(device: &Device, n: usize, grid: (usize, usize)) -> (Tensor<4>, Tensor
     (x, y)
 }
 
+/// Multiply-add FLOPs (2 per MAC) of one image's training step for token grid `grid`: the
+/// four 3x3 convolutions' forward, their weight gradients (as many FLOPs again) and the input
+/// gradients of all but block 1's first convolution (its input, the frozen features, needs
+/// none). Batch norm, ReLU, up-sampling and the 1x1 head are under 1 % and left out.
+fn step_gflop(grid: (usize, usize)) -> f64 {
+    let (h, w) = grid;
+    let conv = |cin: usize, cout: usize, s: usize| 2.0 * (s * s * h * w * cin * cout * 9) as f64;
+    let first = conv(384, 128, 2);
+    let forward = first + conv(128, 128, 2) + conv(128, 64, 4) + conv(64, 64, 4);
+    (3.0 * forward - first) / 1e9
+}
+
 fn bench_forward(n: usize, grid: (usize, usize), reps: usize) -> f64 {
     let device = default_device();
     let decoder = KeypointDecoderConfig::new().init(&device).valid();
@@ -182,6 +194,21 @@ fn profile_layers(reps: usize) {
             let _ = conv3x3_matmul(xt.clone(), w.clone()).sum().backward();
         });
         report(&format!("  as 9 matmuls, w+x grad"), f64::NAN, both);
+    }
+    // The GEMM a 3x3 convolution 384->128 at 32x32 reduces to (one of its nine kernel taps
+    // over the zero-padded batch): what flex's matrix multiply reaches on that shape bounds
+    // what any convolution written on it could.
+    {
+        let plain = default_device();
+        let (m, k, c) = (n * 34 * 34, 384, 128);
+        let a = Tensor::<2>::random([m, k], Distribution::Normal(0.0, 1.0), &plain);
+        let b = Tensor::<2>::random([k, c], Distribution::Normal(0.0, 1.0), &plain);
+        let s = time(reps, || sync(&a.clone().matmul(b.clone())));
+        println!(
+            "  {:<34} {:>7.0} GFLOP/s",
+            format!("matmul {m}x{k}x{c}"),
+            2.0 * (m * k * c) as f64 / s / 1e9
+        );
     }
     for (c, hw) in [(128, 32), (64, 64)] {
         let bn = BatchNormConfig::new(c).init(&device);
@@ -328,6 +355,21 @@ fn main() {
                 "  {key:<34} {burn_ms:>9.2} {torch_ms:>9.2} {:>12.2}",
                 burn_ms / torch_ms
             );
+        }
+    }
+    println!("\n  effective GFLOP/s of the training step (3x3 convolutions' FLOPs / step time)");
+    for &grid in grids {
+        for &n in batches {
+            let key = format!("{}x{}_b{n}", grid.0, grid.1);
+            let step = format!("decoder_step_{key}");
+            if let (Some(b), Some(t)) = (ours.get(&step), torch.get(&step)) {
+                let g = step_gflop(grid);
+                println!(
+                    "  {key:<16} {g:>5.2} GFLOP/image: burn {:>6.0}, torch {:>6.0}",
+                    g / (b / 1e3),
+                    g / (t / 1e3)
+                );
+            }
         }
     }
     for (key, torch_ms) in &torch {
