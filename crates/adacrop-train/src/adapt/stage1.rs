@@ -291,6 +291,65 @@ mod tests {
         }
     }
 
+    /// On sharp heatmaps `soft_intercepts` of the soft-argmax points agrees with the codec's
+    /// decode, including a capped line (both use the codec's `max_line_extension`).
+    #[test]
+    fn soft_intercepts_agree_with_the_codec_decode() -> Result<(), Box<dyn std::error::Error>> {
+        use adacrop_model::codec::HeatmapCodecConfig;
+        let codec = HeatmapCodec::new(HeatmapCodecConfig {
+            sigma: 1.0,
+            ..HeatmapCodecConfig::new((320, 224), (64, 88))
+        })?;
+        let hw = 64 * 88;
+        let triple = |vp: Keypoint, l: f64, r: f64| KeypointTriple {
+            vanishing_point: vp,
+            left_intercept: [l, 223.0],
+            right_intercept: [r, 223.0],
+        };
+        // In-image and off-image intercepts, then a left border point almost level with the VP
+        // (spliced in from another triple's VP channel: t = 163 / 6 > 10, capped).
+        let mut maps = codec.encode(&triple([150.0, 70.0], 40.0, 420.0))?.heatmaps;
+        maps.extend(
+            codec
+                .encode(&triple([160.0, 60.0], -120.0, 290.0))?
+                .heatmaps,
+        );
+        let mut capped = codec.encode(&triple([160.0, 60.0], 30.0, 300.0))?.heatmaps;
+        let level = codec.encode(&triple([20.0, 66.0], 10.0, 300.0))?.heatmaps;
+        capped[hw..2 * hw].copy_from_slice(&level[..hw]);
+        maps.extend(capped);
+        let device = burn::tensor::Device::flex();
+        let heatmaps = Tensor::<4>::from_data(TensorData::new(maps, [3, 3, 64, 88]), &device);
+        let decoded = codec.decode_batch(heatmaps.clone())?;
+        assert_eq!(decoded[2].capped_lines, [true, false]);
+        let soft: Vec<f32> = soft_intercepts(
+            codec.soft_argmax(heatmaps),
+            codec.bottom_row(),
+            codec.config().max_line_extension,
+        )
+        .into_data()
+        .try_to_vec::<f32>()
+        .map_err(|e| format!("{e:?}"))?;
+        for (i, d) in decoded.iter().enumerate() {
+            let want = [
+                d.keypoints.left_intercept[0],
+                d.keypoints.right_intercept[0],
+            ];
+            for side in 0..2 {
+                let got = f64::from(soft[2 * i + side]);
+                // The soft-argmax is biased by up to ~1.3 px next to the border, and the
+                // extension multiplies that (at most 10x on the capped line).
+                let tol = if d.capped_lines[side] { 15.0 } else { 4.0 };
+                assert!(
+                    (got - want[side]).abs() < tol,
+                    "image {i} side {side}: soft {got} vs decoded {}",
+                    want[side]
+                );
+            }
+        }
+        Ok(())
+    }
+
     #[test]
     fn gate_counts_pairs_over_the_threshold_strictly() {
         // Disparities 0, 5, 10 (not over), 10.5, 30, NaN (over): 3 of 6.
