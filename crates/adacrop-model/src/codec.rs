@@ -47,8 +47,8 @@ pub const MIN_LINE_DROP_PX: f64 = 1.0;
 /// continues the line from the VP through a border point `B` to the bottom row.
 ///
 /// Labelled row lines need far less: on the synthetic domains the largest factor is 2.9 on the
-/// corn fields and 8.8 on the orchard (5 m rows seen from 1 m, tilted 15 deg). A predicted border point
-/// almost level with the VP would otherwise multiply its error by up to `H`.
+/// corn fields and 8.8 on the orchard (5 m rows seen from 1 m, tilted 15 deg). A predicted
+/// border point almost level with the VP would otherwise multiply its error by up to `H`.
 pub const DEFAULT_MAX_LINE_EXTENSION: f64 = 10.0;
 
 /// Codec errors.
