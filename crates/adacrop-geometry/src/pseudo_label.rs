@@ -763,6 +763,14 @@ mod tests {
         Ok(l)
     }
 
+    /// The pair's two labels (an error naming the missing one).
+    fn both_labels(s: &PairSelection) -> Result<(PseudoLabel, PseudoLabel), &'static str> {
+        Ok((
+            s.left_label.ok_or("left label")?,
+            s.right_label.ok_or("right label")?,
+        ))
+    }
+
     fn select_pair(
         sel: &PseudoLabeler,
         l: KeypointTriple,
@@ -786,10 +794,7 @@ mod tests {
             let pose = random_pose(&mut rng);
             let (l, r) = exact(&pose)?;
             let s = select_pair(&sel, l, r, pose.roll);
-            let (ll, rl) = (
-                s.left_label.ok_or("left label")?,
-                s.right_label.ok_or("right label")?,
-            );
+            let (ll, rl) = both_labels(&s)?;
             assert_eq!((ll.intercepts, rl.intercepts), ([true; 2], [true; 2]));
             assert!(
                 close(&ll.keypoints, &l, 1e-6) && close(&rl.keypoints, &r, 1e-6),
@@ -807,10 +812,7 @@ mod tests {
         let pose = Pose::from_degrees(0.05, 6.0, 1.0, 3.0);
         let (l, r) = exact(&pose)?;
         let s = select_pair(&sel, shift(&l, 60.0, 0.0), r, pose.roll);
-        let (ll, rl) = (
-            s.left_label.ok_or("left label")?,
-            s.right_label.ok_or("right label")?,
-        );
+        let (ll, rl) = both_labels(&s)?;
         assert_eq!(ll.intercepts, [false, true]);
         assert_eq!(rl.intercepts, [false, true]);
         assert!((ll.keypoints.right_intercept[0] - l.right_intercept[0]).abs() < 1e-6);
@@ -835,10 +837,7 @@ mod tests {
         let pose = Pose::from_degrees(-0.05, -4.0, 0.5, -2.0);
         let (l, r) = exact(&pose)?;
         let s = select_pair(&sel, shift(&l, 3.0, -2.0), shift(&r, -3.0, 2.0), pose.roll);
-        let (ll, rl) = (
-            s.left_label.ok_or("left label")?,
-            s.right_label.ok_or("right label")?,
-        );
+        let (ll, rl) = both_labels(&s)?;
         assert_eq!((ll.intercepts, rl.intercepts), ([true; 2], [true; 2]));
         assert!(close(&ll.keypoints, &l, 0.5), "{ll:?} vs {l:?}");
         assert!(close(&rl.keypoints, &r, 0.5), "{rl:?} vs {r:?}");
@@ -903,10 +902,7 @@ mod tests {
             );
             let v: Vec<String> = s.all_violations().map(|v| v.to_string()).collect();
             assert!(v.is_empty(), "pose {i} {pose:?}: {v:?}");
-            let (ll, rl) = (
-                s.left_label.ok_or("left label")?,
-                s.right_label.ok_or("right label")?,
-            );
+            let (ll, rl) = both_labels(&s)?;
             assert_eq!(
                 (ll.source, rl.source),
                 (LabelSource::Predicted, LabelSource::Predicted)

@@ -573,6 +573,16 @@ mod tests {
         }
     }
 
+    /// The targets of the triangle VP (160, 60), intercepts 40 / 280, with the left channel
+    /// replaced by a peak at `peak` (the VP channel of a triangle with its VP there).
+    fn with_left_peak_at(c: &HeatmapCodec, peak: Keypoint) -> Result<Vec<f32>, CodecError> {
+        let hw = 64 * 88;
+        let mut maps = c.encode(&triple([160.0, 60.0], 40.0, 280.0))?.heatmaps;
+        let donor = c.encode(&triple(peak, 10.0, 280.0))?.heatmaps;
+        maps[hw..2 * hw].copy_from_slice(&donor[..hw]);
+        Ok(maps)
+    }
+
     fn max_err(a: &KeypointTriple, b: &KeypointTriple) -> f64 {
         a.to_array()
             .iter()
@@ -683,12 +693,9 @@ mod tests {
     #[test]
     fn degenerate_decoded_line_falls_back_and_is_flagged() -> Result<(), CodecError> {
         let c = codec()?;
-        let mut target = c.encode(&triple([160.0, 60.0], 40.0, 280.0))?;
         // Replace the left channel by a peak level with the VP.
-        let hw = 64 * 88;
-        let other = c.encode(&triple([30.0, 60.5], 10.0, 280.0))?;
-        target.heatmaps[hw..2 * hw].copy_from_slice(&other.heatmaps[0..hw]);
-        let decoded = c.decode(&target.heatmaps)?;
+        let maps = with_left_peak_at(&c, [30.0, 60.5])?;
+        let decoded = c.decode(&maps)?;
         assert_eq!(decoded.degenerate_lines, [true, false]);
         assert!((decoded.keypoints.left_intercept[0] - 30.0).abs() < 0.5);
         Ok(())
@@ -709,11 +716,8 @@ mod tests {
         let c = codec()?;
         // VP at v = 60; the left row line leaves the image through u = 0 at v = 70 (t = 16.3 >
         // 10: capped), the right one at the bottom row (t = 1: not capped).
-        let mut target = c.encode(&triple([160.0, 60.0], 40.0, 280.0))?;
-        let hw = 64 * 88;
-        let other = c.encode(&triple([0.0, 70.0], 10.0, 280.0))?;
-        target.heatmaps[hw..2 * hw].copy_from_slice(&other.heatmaps[0..hw]);
-        let decoded = c.decode(&target.heatmaps)?;
+        let maps = with_left_peak_at(&c, [0.0, 70.0])?;
+        let decoded = c.decode(&maps)?;
         assert_eq!(decoded.capped_lines, [true, false]);
         assert_eq!(decoded.degenerate_lines, [false, false]);
         let [bu, _] = decoded.heatmap_points[1];
@@ -725,7 +729,7 @@ mod tests {
             max_line_extension: 100.0,
             ..c.config().clone()
         })?;
-        let far = loose.decode(&target.heatmaps)?;
+        let far = loose.decode(&maps)?;
         assert_eq!(far.capped_lines, [false, false]);
         assert!(far.keypoints.left_intercept[0] < want - 500.0);
         // The cap is validated.

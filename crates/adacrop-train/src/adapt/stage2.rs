@@ -253,6 +253,15 @@ mod tests {
     use adacrop_geometry::projection::stereo_keypoints;
     use adacrop_geometry::{Pose, PseudoLabelTolerances, Rig, SelectionRule};
 
+    /// A plain in-image triangle.
+    fn plain_triple() -> KeypointTriple {
+        KeypointTriple {
+            vanishing_point: [160.0, 80.0],
+            left_intercept: [20.0, 223.0],
+            right_intercept: [300.0, 223.0],
+        }
+    }
+
     fn decoded(k: KeypointTriple, c: f32) -> DecodedKeypoints {
         DecodedKeypoints {
             keypoints: k,
@@ -391,11 +400,7 @@ mod tests {
 
     #[test]
     fn confidence_selection_masks_each_keypoint() {
-        let k = KeypointTriple {
-            vanishing_point: [160.0, 80.0],
-            left_intercept: [20.0, 223.0],
-            right_intercept: [300.0, 223.0],
-        };
+        let k = plain_triple();
         let mut a = decoded(k, 0.9);
         a.confidence = [0.9, 0.2, 0.8];
         let mut b = decoded(k, 0.9);
@@ -415,11 +420,7 @@ mod tests {
 
     #[test]
     fn confidence_selection_thresholds_each_image() {
-        let k = KeypointTriple {
-            vanishing_point: [160.0, 80.0],
-            left_intercept: [20.0, 223.0],
-            right_intercept: [300.0, 223.0],
-        };
+        let k = plain_triple();
         let predicted = vec![
             decoded(k, 0.9),
             decoded(k, 0.3),
