@@ -31,7 +31,7 @@ fn main() -> anyhow::Result<()> {
         _ => {
             eprintln!(
                 "usage: cargo xtask <task>\n\n\
-                 tasks:\n  ci         fmt check, tidy, then the README's test command ({})\n  \
+                 tasks:\n  ci         fmt check, tidy, the README's test command ({}), a check of the wgpu feature\n  \
                  tidy       check that every source file opens with a `//!` line\n  \
                  bench [synth|encoders|decoder|dinov2|adapt|all]  run the benchmarks (release)\n  \
                  fixtures   regenerate the DINOv2 reference fixtures (needs python3 with torch, transformers)",
@@ -69,7 +69,16 @@ fn cargo(args: &[&str]) -> anyhow::Result<()> {
 fn ci() -> anyhow::Result<()> {
     cargo(&["fmt", "--all", "--", "--check"])?;
     report_tidy(&tidy(&workspace_root())?)?;
-    cargo(TEST_COMMAND)
+    cargo(TEST_COMMAND)?;
+    // The optional GPU backend: nothing else builds it, so type-check it here (as `.ci/run`).
+    cargo(&[
+        "check",
+        "--release",
+        "-p",
+        "adacrop-model",
+        "--features",
+        "wgpu",
+    ])
 }
 
 fn bench(which: &str) -> anyhow::Result<()> {

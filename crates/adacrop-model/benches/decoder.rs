@@ -12,6 +12,7 @@ use std::process::Command;
 use std::time::Instant;
 
 use adacrop_model::backend::{default_autodiff_device, default_device};
+use adacrop_model::conv::conv3x3;
 use adacrop_model::decoder::{KeypointDecoder, KeypointDecoderConfig, TrainPhase};
 use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsParams};
@@ -42,7 +43,7 @@ fn time(reps: usize, mut f: impl FnMut()) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
-#[derive(Default, Clone, Copy)]
+#[derive(Clone, Copy)]
 struct StepTimes {
     forward: f64,
     backward: f64,
@@ -83,40 +84,88 @@ fn bench_forward(n: usize, grid: (usize, usize), reps: usize) -> f64 {
     time(reps, || sync(&decoder.forward(x.clone())))
 }
 
-fn bench_step(n: usize, grid: (usize, usize), reps: usize) -> StepTimes {
-    let device = default_autodiff_device();
-    let mut decoder: KeypointDecoder = KeypointDecoderConfig::new()
-        .init(&device)
-        .for_phase(TrainPhase::Source);
-    let mut optim = AdamWConfig::new().init();
-    let (x, y) = inputs(&device, n, grid);
-    let mut best = StepTimes {
-        total: f64::INFINITY,
-        ..Default::default()
-    };
-    for rep in 0..=reps {
+type Forward = fn(&KeypointDecoder, Tensor<4>) -> Tensor<4>;
+
+/// A decoder, its optimiser and one random batch, stepped one training step at a time.
+struct Stepper {
+    decoder: Option<KeypointDecoder>,
+    optim: burn::optim::ModuleOptimizer,
+    x: Tensor<4>,
+    y: Tensor<4>,
+    forward: Forward,
+}
+
+impl Stepper {
+    fn new(n: usize, grid: (usize, usize), forward: Forward) -> Self {
+        let device = default_autodiff_device();
+        let (x, y) = inputs(&device, n, grid);
+        Self {
+            decoder: Some(
+                KeypointDecoderConfig::new()
+                    .init(&device)
+                    .for_phase(TrainPhase::Source),
+            ),
+            optim: AdamWConfig::new().init(),
+            x,
+            y,
+            forward,
+        }
+    }
+
+    fn step(&mut self) -> StepTimes {
+        let Some(decoder) = self.decoder.take() else {
+            unreachable!("the decoder is put back after every step")
+        };
         let t0 = Instant::now();
-        let loss = (decoder.forward(x.clone()) - y.clone())
+        let loss = ((self.forward)(&decoder, self.x.clone()) - self.y.clone())
             .powi_scalar(2)
             .mean();
         sync(&loss);
         let t1 = Instant::now();
         let grads = GradientsParams::from_grads(loss.backward(), &decoder);
         let t2 = Instant::now();
-        decoder = optim.step(1e-3, decoder, grads);
+        let decoder = self.optim.step(1e-3, decoder, grads);
         sync(&decoder.head.weight.val());
         let t3 = Instant::now();
-        let times = StepTimes {
+        self.decoder = Some(decoder);
+        StepTimes {
             forward: (t1 - t0).as_secs_f64(),
             backward: (t2 - t1).as_secs_f64(),
             optim: (t3 - t2).as_secs_f64(),
             total: (t3 - t0).as_secs_f64(),
-        };
-        if rep > 0 && times.total < best.total {
-            best = times;
         }
     }
-    best
+}
+
+fn fastest(a: StepTimes, b: StepTimes) -> StepTimes {
+    if b.total < a.total { b } else { a }
+}
+
+const SLOWEST: StepTimes = StepTimes {
+    forward: f64::INFINITY,
+    backward: f64::INFINITY,
+    optim: f64::INFINITY,
+    total: f64::INFINITY,
+};
+
+/// Best of `reps` training steps after one warm-up step.
+fn bench_step(n: usize, grid: (usize, usize), reps: usize) -> StepTimes {
+    let mut stepper = Stepper::new(n, grid, |d, x| d.forward(x));
+    stepper.step();
+    (0..reps).fold(SLOWEST, |best, _| fastest(best, stepper.step()))
+}
+
+/// The decoder's step against the same step with burn's `Conv2d` (its generic convolution
+/// backward), alternating one step of each so that a load change on a shared machine hits
+/// both alike; best of `reps` each, seconds.
+fn bench_step_ab(n: usize, grid: (usize, usize), reps: usize) -> (f64, f64) {
+    let mut burn_conv = Stepper::new(n, grid, |d, x| d.forward_with_burn_convs(x));
+    let mut ours = Stepper::new(n, grid, |d, x| d.forward(x));
+    burn_conv.step();
+    ours.step();
+    (0..reps).fold((f64::INFINITY, f64::INFINITY), |(a, b), _| {
+        (a.min(burn_conv.step().total), b.min(ours.step().total))
+    })
 }
 
 /// Forward and forward+backward time of each layer kind in isolation (batch 16, grid 16x16).
@@ -155,45 +204,43 @@ fn profile_layers(reps: usize) {
         });
         report("bilinear x2 384ch 16x16", fwd, both);
     }
+    // Each convolution through burn's `Conv2d` module (burn's generic backward) and through
+    // `adacrop_model::conv::conv3x3` (the decoder's op, handwritten backward); "w-grad only"
+    // leaves the input untracked, as for block 1's first convolution (frozen features).
     for (cin, cout, hw) in [(384, 128, 32), (128, 128, 32), (128, 64, 64), (64, 64, 64)] {
         let conv = Conv2dConfig::new([cin, cout], [3, 3])
             .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
             .with_bias(false)
             .init(&device);
-        let x = rand([n, cin, hw, hw]);
+        let w = conv.weight.val();
+        let x = Tensor::<4>::random([n, cin, hw, hw], Distribution::Normal(0.0, 1.0), &device);
+        let xt = x.clone().require_grad();
         let fwd = time(reps, || sync(&conv.forward(x.clone())));
         let both = time(reps, || {
-            let _ = conv.forward(x.clone()).sum().backward();
-        });
-        report(&format!("conv3x3 {cin}->{cout} at {hw}x{hw}"), fwd, both);
-    }
-    // Weight gradient only (input untracked, as for block 1's first conv), and the same conv
-    // written as nine shifted matmuls (a candidate replacement with a gemm-shaped backward).
-    for (cin, cout, hw) in [(384, 128, 32), (128, 64, 64)] {
-        let conv = Conv2dConfig::new([cin, cout], [3, 3])
-            .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
-            .with_bias(false)
-            .init(&device);
-        let x = Tensor::<4>::random([n, cin, hw, hw], Distribution::Normal(0.0, 1.0), &device);
-        let both = time(reps, || {
-            let _ = conv.forward(x.clone()).sum().backward();
+            let _ = conv.forward(xt.clone()).sum().backward();
         });
         report(
-            &format!("conv3x3 {cin}->{cout} {hw}x{hw} w-grad only"),
-            f64::NAN,
+            &format!("burn conv3x3 {cin}->{cout} at {hw}x{hw}"),
+            fwd,
             both,
         );
-        let w = conv.weight.val();
-        let fwd = time(reps, || sync(&conv3x3_matmul(x.clone(), w.clone())));
         let both = time(reps, || {
-            let _ = conv3x3_matmul(x.clone(), w.clone()).sum().backward();
+            let _ = conv.forward(x.clone()).sum().backward();
         });
-        report(&format!("  as 9 matmuls, w-grad only"), fwd, both);
-        let xt = x.clone().require_grad();
+        report("  w-grad only", f64::NAN, both);
+        let fwd = time(reps, || sync(&conv3x3(x.clone(), w.clone())));
         let both = time(reps, || {
-            let _ = conv3x3_matmul(xt.clone(), w.clone()).sum().backward();
+            let _ = conv3x3(xt.clone(), w.clone()).sum().backward();
         });
-        report(&format!("  as 9 matmuls, w+x grad"), f64::NAN, both);
+        report(
+            &format!("ours conv3x3 {cin}->{cout} at {hw}x{hw}"),
+            fwd,
+            both,
+        );
+        let both = time(reps, || {
+            let _ = conv3x3(x.clone(), w.clone()).sum().backward();
+        });
+        report("  w-grad only", f64::NAN, both);
     }
     // The GEMM a 3x3 convolution 384->128 at 32x32 reduces to (one of its nine kernel taps
     // over the zero-padded batch): what flex's matrix multiply reaches on that shape bounds
@@ -224,34 +271,6 @@ fn profile_layers(reps: usize) {
         });
         report(&format!("relu {c}ch {hw}x{hw}"), fwd, both);
     }
-}
-
-/// A 3x3 convolution (padding 1, no bias) as nine shifted matmuls.
-fn conv3x3_matmul(x: Tensor<4>, weight: Tensor<4>) -> Tensor<4> {
-    use burn::tensor::ops::PadMode;
-    let [n, cin, h, w] = x.dims();
-    let cout = weight.dims()[0];
-    let xp = x.pad((1, 1, 1, 1), PadMode::Constant(0.0));
-    let mut out: Option<Tensor<3>> = None;
-    for ky in 0..3 {
-        for kx in 0..3 {
-            let xk = xp
-                .clone()
-                .slice([0..n, 0..cin, ky..ky + h, kx..kx + w])
-                .reshape([n, cin, h * w]);
-            let wk = weight
-                .clone()
-                .slice([0..cout, 0..cin, ky..ky + 1, kx..kx + 1])
-                .reshape([1, cout, cin]);
-            let y = wk.matmul(xk);
-            out = Some(match out {
-                None => y,
-                Some(o) => o + y,
-            });
-        }
-    }
-    out.map(|o| o.reshape([n, cout, h, w]))
-        .unwrap_or_else(|| Tensor::zeros([n, cout, h, w], &weight.device()))
 }
 
 /// Run the PyTorch twin and parse its `key value` lines (ms/image).
@@ -335,6 +354,23 @@ fn main() {
             );
             ours.insert(format!("decoder_forward_{key}"), per(fwd));
             ours.insert(format!("decoder_step_{key}"), per(step.total));
+        }
+    }
+    println!(
+        "\n  step with burn's Conv2d (generic backward) vs the decoder's conv3x3, alternating, \
+         best of {}, ms/image",
+        reps.max(5)
+    );
+    for &grid in grids {
+        for &n in batches {
+            let key = format!("{}x{}_b{n}", grid.0, grid.1);
+            let (burn_conv, ours) = bench_step_ab(n, grid, reps.max(5));
+            println!(
+                "  {key:<16} burn conv {:>8.2}, ours {:>8.2}, speed-up {:.2}x",
+                1e3 * burn_conv / n as f64,
+                1e3 * ours / n as f64,
+                burn_conv / ours
+            );
         }
     }
     if !quick || std::env::var("ADACROP_BENCH_PROFILE").is_ok_and(|v| v == "1") {

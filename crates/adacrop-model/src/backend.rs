@@ -20,7 +20,7 @@ impl Backend {
         match self {
             Backend::Flex => Device::flex(),
             #[cfg(feature = "wgpu")]
-            Backend::Wgpu => Device::wgpu(burn::tensor::DeviceIndex::Default),
+            Backend::Wgpu => Device::wgpu(burn::tensor::DeviceKind::DefaultDevice),
         }
     }
 

@@ -12,6 +12,7 @@
 //! for what each channel's peak means). Batch-norm running statistics are buffers, not
 //! parameters, and are not counted.
 
+use crate::conv::conv3x3;
 use burn::config::Config;
 use burn::module::{Module, ModuleVisitor, Param, ParamId, RunningState};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -97,8 +98,19 @@ impl UpBlock {
     /// - `x`: `[N, C_in, h, w]`
     /// - returns: `[N, C_out, 2h, 2w]`
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let x = relu(self.bn1.forward(self.conv1.forward(upsample2(x))));
-        relu(self.bn2.forward(self.conv2.forward(x)))
+        let x = relu(self.bn1.forward(self.apply_conv1(upsample2(x))));
+        relu(self.bn2.forward(self.apply_conv2(x)))
+    }
+
+    /// `conv1` through [`conv3x3`], whose backward pass is faster than burn's on flex (the
+    /// module keeps burn's `Conv2d` for its parameter and checkpoint layout).
+    fn apply_conv1(&self, x: Tensor<4>) -> Tensor<4> {
+        conv3x3(x, self.conv1.weight.val())
+    }
+
+    /// `conv2` through [`conv3x3`].
+    fn apply_conv2(&self, x: Tensor<4>) -> Tensor<4> {
+        conv3x3(x, self.conv2.weight.val())
     }
 
     /// Replace both batch norms' running statistics by those of the block's inputs `xs` (each
@@ -106,12 +118,12 @@ impl UpBlock {
     fn with_statistics_of(mut self, xs: Vec<Tensor<4>>) -> (Self, Vec<Tensor<4>>) {
         let ys: Vec<Tensor<4>> = xs
             .into_iter()
-            .map(|x| self.conv1.forward(upsample2(x)))
+            .map(|x| self.apply_conv1(upsample2(x)))
             .collect();
         self.bn1 = with_running_statistics(self.bn1, &ys);
         let zs: Vec<Tensor<4>> = ys
             .into_iter()
-            .map(|y| self.conv2.forward(relu(self.bn1.forward(y))))
+            .map(|y| self.apply_conv2(relu(self.bn1.forward(y))))
             .collect();
         self.bn2 = with_running_statistics(self.bn2, &zs);
         let out = zs.into_iter().map(|z| relu(self.bn2.forward(z))).collect();
@@ -241,6 +253,18 @@ impl KeypointDecoder {
     pub fn forward(&self, tokens: Tensor<4>) -> Tensor<4> {
         let x = self.block1.forward(tokens);
         let x = self.block2.forward(x);
+        self.head.forward(x)
+    }
+
+    /// [`Self::forward`] with burn's `Conv2d::forward` in place of [`conv3x3`]: the same
+    /// function with burn's generic convolution backward, the reference of the gradient tests
+    /// and the baseline of `cargo xtask bench decoder`'s step comparison.
+    pub fn forward_with_burn_convs(&self, tokens: Tensor<4>) -> Tensor<4> {
+        let mut x = tokens;
+        for block in [&self.block1, &self.block2] {
+            x = relu(block.bn1.forward(block.conv1.forward(upsample2(x))));
+            x = relu(block.bn2.forward(block.conv2.forward(x)));
+        }
         self.head.forward(x)
     }
 
@@ -509,6 +533,48 @@ mod tests {
             decoder.trainable_count(TrainPhase::Source.default_parts()),
             counts.total
         );
+    }
+
+    /// Every parameter's gradient of a training loss is the same through the decoder's
+    /// `conv3x3` as through burn's `Conv2d` (tiny widths, non-square grid, all trainable).
+    #[test]
+    fn gradients_match_the_burn_conv_path() {
+        let device = default_autodiff_device();
+        let decoder = KeypointDecoderConfig::new()
+            .with_in_channels(6)
+            .with_block1_channels(5)
+            .with_block2_channels(4)
+            .init(&device)
+            .for_phase(TrainPhase::Source);
+        let x = Tensor::<4>::random([2, 6, 3, 4], Distribution::Normal(0.0, 1.0), &device);
+        let y = Tensor::<4>::random([2, 3, 12, 16], Distribution::Normal(0.0, 1.0), &device);
+        let grads_of = |out: Tensor<4>| {
+            let grads = (out - y.clone()).powi_scalar(2).mean().backward();
+            let mut all = Vec::new();
+            for conv in [
+                &decoder.block1.conv1,
+                &decoder.block1.conv2,
+                &decoder.block2.conv1,
+                &decoder.block2.conv2,
+            ] {
+                all.push(conv.weight.grad(&grads).expect("conv weight gradient"));
+            }
+            for bn in [&decoder.block1.bn1, &decoder.block2.bn2] {
+                all.push(
+                    bn.gamma
+                        .grad(&grads)
+                        .expect("gamma gradient")
+                        .reshape([1, -1, 1, 1]),
+                );
+            }
+            all
+        };
+        let ours = grads_of(decoder.forward(x.clone()));
+        let reference = grads_of(decoder.forward_with_burn_convs(x));
+        for (a, b) in ours.into_iter().zip(reference) {
+            a.into_data()
+                .assert_approx_eq::<f32>(&b.into_data(), burn::tensor::Tolerance::absolute(1e-5));
+        }
     }
 
     #[test]

@@ -10,6 +10,7 @@ pub mod backend;
 pub mod cache;
 pub mod checkpoint;
 pub mod codec;
+pub mod conv;
 pub mod decoder;
 pub mod encoder;
 pub mod hash;
