@@ -815,7 +815,7 @@ mod tests {
         let h = h
             .into_data()
             .convert::<f32>()
-            .to_vec::<f32>()
+            .try_to_vec::<f32>()
             .unwrap_or_default();
         let ln_cells = (64.0f32 * 88.0).ln();
         assert_eq!(h.len(), 3);
@@ -830,7 +830,7 @@ mod tests {
         let h = h
             .into_data()
             .convert::<f32>()
-            .to_vec::<f32>()
+            .try_to_vec::<f32>()
             .unwrap_or_default();
         // A sigma-2 Gaussian target at beta 20 spreads over a few cells: well under half of a
         // flat map's entropy.
@@ -842,7 +842,7 @@ mod tests {
         let h_half = h_half
             .into_data()
             .convert::<f32>()
-            .to_vec::<f32>()
+            .try_to_vec::<f32>()
             .unwrap_or_default();
         assert!(
             h_half.iter().zip(&h).all(|(a, b)| a > b),

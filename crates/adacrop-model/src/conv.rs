@@ -19,7 +19,7 @@
 //!   (the padded gradient) can be non-zero: a `[Cin, K] x [K, Cout]` GEMM on row windows of the
 //!   two arrays, which flex's matmul (the `gemm` crate) reads in place. The padding ring of `G`
 //!   is zero, so no product crosses an image border, and the reduction over the batch is inside
-//!   the GEMM.
+//!   the GEMM (cut into slices so that both cores share it, see [`weight_grad`]).
 //!
 //! Both formulas are the textbook identities of convolution backpropagation; the parity tests
 //! below compare them with burn's own `conv2d` gradients.
@@ -62,44 +62,53 @@ fn input_grad<B: Backend>(weight: FloatTensor<B>, grad: FloatTensor<B>) -> Float
     B::conv2d(grad, adjoint, None, same_padding())
 }
 
+/// How many slices the weight gradient's reduction axis is cut into (see [`weight_grad`]).
+const REDUCTION_SPLIT: usize = 8;
+
 /// The gradient with respect to the weight: one GEMM per kernel tap over the zero-padded,
 /// channels-last, flattened input and output gradient (see the module documentation).
+///
+/// Each tap's GEMM has a small output (`Cin x Cout`, 64x64 to 384x128) and a long reduction
+/// (`K` = every padded pixel of the batch, 18,496 to 69,696). Run as one GEMM it kept one of
+/// the two cores busy for the smaller layers (85-170 GFLOP/s); cut into [`REDUCTION_SPLIT`]
+/// slices of `K`, run as one batched matmul and summed, it ran at 200-280 GFLOP/s (measured
+/// on this machine with flex's matmul).
 fn weight_grad<B: Backend>(x: FloatTensor<B>, grad: FloatTensor<B>) -> FloatTensor<B> {
     let [n, cin, h, w] = x.shape().dims();
     let cout = grad.shape().dims::<4>()[1];
     let row = w + 2;
-    let len = n * (h + 2) * row;
-    // [N, C, H, W] -> [N * (H + 2) * (W + 2), C]: one copy that pads and transposes together.
+    // One zero image more than the batch, so that the reduction windows below can be rounded
+    // up to a multiple of the split without leaving the arrays.
+    let len = (n + 1) * (h + 2) * row;
+    // [N, C, H, W] -> [(N + 1) * (H + 2) * (W + 2), C]: one copy that pads and transposes.
     let flat = |t: FloatTensor<B>, c: usize| {
         let nhwc = B::float_permute(t, &[0, 2, 3, 1]);
         let padded = B::float_pad(
             nhwc,
-            &[(0, 0), (1, 1), (1, 1), (0, 0)],
+            &[(0, 1), (1, 1), (1, 1), (0, 0)],
             PadMode::Constant(0.0),
         );
         B::float_reshape(padded, Shape::new([len, c]))
     };
     let xs = flat(x, cin);
-    // Every position where the padded gradient can be non-zero lies in [row + 1, len - row - 1),
-    // and every tap's offset keeps that window inside the array.
-    let (start, end) = (row + 1, len - row - 1);
-    let g = B::float_slice(
-        flat(grad, cout),
-        &[Slice::from(start..end), Slice::from(0..cout)],
-    );
+    // Every row where the padded gradient can be non-zero lies in [row + 1, n (h + 2) row - row - 1);
+    // the window is that range rounded up to a multiple of the split (the extra rows of the
+    // gradient are zero), and every tap's offset keeps it inside the arrays.
+    let start = row + 1;
+    let valid = n * (h + 2) * row - 2 * row - 2;
+    let window = valid.div_ceil(REDUCTION_SPLIT) * REDUCTION_SPLIT;
+    let chunk = window / REDUCTION_SPLIT;
+    let rows = |t: FloatTensor<B>, from: usize, c: usize| {
+        let t = B::float_slice(t, &[Slice::from(from..from + window), Slice::from(0..c)]);
+        B::float_reshape(t, Shape::new([REDUCTION_SPLIT, chunk, c]))
+    };
+    let g = rows(flat(grad, cout), start, cout);
     let taps = (0..9)
         .map(|k| {
             // start + (a - 1) * row + (b - 1) for tap (a, b) = (k / 3, k % 3).
-            let shifted = (k / 3) * row + k % 3;
-            let xk = B::float_slice(
-                xs.clone(),
-                &[
-                    Slice::from(shifted..shifted + (end - start)),
-                    Slice::from(0..cin),
-                ],
-            );
-            // [Cin, K] x [K, Cout]: flex's gemm reads the transposed view without a copy.
-            let tap = B::float_matmul(B::float_swap_dims(xk, 0, 1), g.clone());
+            let xk = rows(xs.clone(), (k / 3) * row + k % 3, cin);
+            // [S, Cin, K/S] x [S, K/S, Cout], summed over the S slices.
+            let tap = B::float_sum_dim(B::float_matmul(B::float_swap_dims(xk, 1, 2), g.clone()), 0);
             B::float_reshape(tap, Shape::new([cin, cout, 1]))
         })
         .collect();

@@ -729,8 +729,8 @@ mod tests {
         let [n, c, h, w] = all.dims();
         assert_eq!(c, channels);
         let flat = all.swap_dims(0, 1).reshape([c, n * h * w]);
-        let mean = flat.clone().mean_dim(1).into_data().to_vec::<f32>();
-        let var = flat.var(1).into_data().to_vec::<f32>();
+        let mean = flat.clone().mean_dim(1).into_data().try_to_vec::<f32>();
+        let var = flat.var(1).into_data().try_to_vec::<f32>();
         let (Ok(mean), Ok(var)) = (mean, var) else {
             panic!("statistics not readable");
         };
