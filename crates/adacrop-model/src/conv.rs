@@ -241,6 +241,23 @@ mod tests {
         );
     }
 
+    /// Adaptation stage 2 freezes block 1's convolutions but trains the batch norms before
+    /// them: only the input is tracked, and its gradient is still the reference's.
+    #[test]
+    fn input_gradient_alone_matches_and_weight_has_none() {
+        let device = default_autodiff_device();
+        let x = random([2, 3, 5, 4], &device).require_grad();
+        let w = random([2, 3, 3, 3], &device);
+        let grads = conv3x3(x.clone(), w.clone()).powi_scalar(2).sum().backward();
+        let dx = x.grad(&grads).expect("input gradient");
+        assert!(w.grad(&grads).is_none());
+        let grads = reference(x.clone(), w).powi_scalar(2).sum().backward();
+        dx.into_data().assert_approx_eq::<f32>(
+            &x.grad(&grads).expect("reference gradient").into_data(),
+            Tolerance::<f32>::absolute(1e-4),
+        );
+    }
+
     /// A module's conv weight works unchanged through this op (the decoder keeps burn's
     /// `Conv2d` modules for their parameters).
     #[test]

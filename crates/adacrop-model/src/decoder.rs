@@ -550,24 +550,22 @@ mod tests {
         let y = Tensor::<4>::random([2, 3, 12, 16], Distribution::Normal(0.0, 1.0), &device);
         let grads_of = |out: Tensor<4>| {
             let grads = (out - y.clone()).powi_scalar(2).mean().backward();
+            let flat4 = |p: &Param<Tensor<4>>| p.grad(&grads).map(|g| g.reshape([-1]));
+            let flat1 = |p: &Param<Tensor<1>>| p.grad(&grads);
             let mut all = Vec::new();
-            for conv in [
-                &decoder.block1.conv1,
-                &decoder.block1.conv2,
-                &decoder.block2.conv1,
-                &decoder.block2.conv2,
-            ] {
-                all.push(conv.weight.grad(&grads).expect("conv weight gradient"));
+            for block in [&decoder.block1, &decoder.block2] {
+                all.push(flat4(&block.conv1.weight));
+                all.push(flat4(&block.conv2.weight));
+                for bn in [&block.bn1, &block.bn2] {
+                    all.push(flat1(&bn.gamma));
+                    all.push(flat1(&bn.beta));
+                }
             }
-            for bn in [&decoder.block1.bn1, &decoder.block2.bn2] {
-                all.push(
-                    bn.gamma
-                        .grad(&grads)
-                        .expect("gamma gradient")
-                        .reshape([1, -1, 1, 1]),
-                );
-            }
-            all
+            all.push(flat4(&decoder.head.weight));
+            all.push(decoder.head.bias.as_ref().and_then(flat1));
+            all.into_iter()
+                .map(|g| g.expect("every parameter has a gradient"))
+                .collect::<Vec<Tensor<1>>>()
         };
         let ours = grads_of(decoder.forward(x.clone()));
         let reference = grads_of(decoder.forward_with_burn_convs(x));
