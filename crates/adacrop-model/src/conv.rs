@@ -13,8 +13,9 @@
 //!   `= conv(dY, W')[ci, y, x]` with `W'[ci, co, a, b] = W[co, ci, 2 - a, 2 - b]`. It runs on the
 //!   backend's forward convolution, the fast path.
 //! - **Weight gradient**: nine GEMMs, one per kernel tap, on zero-padded channels-last copies of
-//!   the input and of the output gradient, flattened to `[N * (H + 2) * (W + 2), C]`. In that
-//!   flat layout a tap `(a, b)` is a constant row offset `s = (a - 1)(W + 2) + (b - 1)`, so
+//!   the input and of the output gradient, flattened to `[(N + 1) * (H + 2) * (W + 2), C]` (one
+//!   zero image more than the batch, see [`weight_grad`]). In that flat layout a tap `(a, b)` is
+//!   a constant row offset `s = (a - 1)(W + 2) + (b - 1)`, so
 //!   `dW[:, :, a, b]^T = X[p + s, :]^T G[p, :]` summed over the flat positions `p` where `G`
 //!   (the padded gradient) can be non-zero: a `[Cin, K] x [K, Cout]` GEMM on row windows of the
 //!   two arrays, which flex's matmul (the `gemm` crate) reads in place. The padding ring of `G`
@@ -91,9 +92,10 @@ fn weight_grad<B: Backend>(x: FloatTensor<B>, grad: FloatTensor<B>) -> FloatTens
         B::float_reshape(padded, Shape::new([len, c]))
     };
     let xs = flat(x, cin);
-    // Every row where the padded gradient can be non-zero lies in [row + 1, n (h + 2) row - row - 1);
-    // the window is that range rounded up to a multiple of the split (the extra rows of the
-    // gradient are zero), and every tap's offset keeps it inside the arrays.
+    // Every row where the padded gradient can be non-zero lies in
+    // [row + 1, n (h + 2) row - row - 1); the window is that range rounded up to a multiple of
+    // the split (the extra rows of the gradient are zero), and every tap's offset (at most
+    // 2 row + 2) keeps it inside the arrays, which end at least (h + 2) row > 7 rows later.
     let start = row + 1;
     let valid = n * (h + 2) * row - 2 * row - 2;
     let window = valid.div_ceil(REDUCTION_SPLIT) * REDUCTION_SPLIT;
@@ -186,14 +188,16 @@ mod tests {
         burn::tensor::module::conv2d(x, weight, None, same_padding())
     }
 
+    /// The forward is burn's own `conv2d`, bit for bit (so switching the decoder to this op
+    /// changed no prediction of a given model).
     #[test]
-    fn forward_matches_burn_conv2d_on_both_devices() {
+    fn forward_is_burn_conv2d_exactly_on_both_devices() {
         for device in [default_device(), default_autodiff_device()] {
             let x = random([2, 5, 7, 6], &device);
             let w = random([4, 5, 3, 3], &device);
             conv3x3(x.clone(), w.clone())
                 .into_data()
-                .assert_approx_eq::<f32>(&reference(x, w).into_data(), Tolerance::default());
+                .assert_eq(&reference(x, w).into_data(), true);
         }
     }
 
@@ -248,7 +252,10 @@ mod tests {
         let device = default_autodiff_device();
         let x = random([2, 3, 5, 4], &device).require_grad();
         let w = random([2, 3, 3, 3], &device);
-        let grads = conv3x3(x.clone(), w.clone()).powi_scalar(2).sum().backward();
+        let grads = conv3x3(x.clone(), w.clone())
+            .powi_scalar(2)
+            .sum()
+            .backward();
         let dx = x.grad(&grads).expect("input gradient");
         assert!(w.grad(&grads).is_none());
         let grads = reference(x.clone(), w).powi_scalar(2).sum().backward();
