@@ -14,13 +14,13 @@
 //!   backend's forward convolution, the fast path.
 //! - **Weight gradient**: nine GEMMs, one per kernel tap, on zero-padded channels-last copies of
 //!   the input and of the output gradient, flattened to `[(N + 1) * (H + 2) * (W + 2), C]` (one
-//!   zero image more than the batch, see [`weight_grad`]). In that flat layout a tap `(a, b)` is
+//!   zero image more than the batch, see `weight_grad`). In that flat layout a tap `(a, b)` is
 //!   a constant row offset `s = (a - 1)(W + 2) + (b - 1)`, so
 //!   `dW[:, :, a, b]^T = X[p + s, :]^T G[p, :]` summed over the flat positions `p` where `G`
 //!   (the padded gradient) can be non-zero: a `[Cin, K] x [K, Cout]` GEMM on row windows of the
 //!   two arrays, which flex's matmul (the `gemm` crate) reads in place. The padding ring of `G`
 //!   is zero, so no product crosses an image border, and the reduction over the batch is inside
-//!   the GEMM (cut into slices so that both cores share it, see [`weight_grad`]).
+//!   the GEMM (cut into slices so that both cores share it, see `weight_grad`).
 //!
 //! Both formulas are the textbook identities of convolution backpropagation; the parity tests
 //! below compare them with burn's own `conv2d` gradients.

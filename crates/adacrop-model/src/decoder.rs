@@ -2,11 +2,11 @@
 //! that turn a frozen token grid `[N, D, h, w]` into three keypoint heatmaps `[N, 3, 4h, 4w]`,
 //! plus the training phases (which parameters each phase updates) and parameter-count listings.
 //!
-//! Architecture for `D = 384` (the paper's ViT-S/14 width), parameter counts in brackets:
-//! - `block1` [590,336]: bilinear x2 (half-pixel, PyTorch `align_corners=False`), conv3x3
+//! Architecture for `D = 384` (the paper's ViT-S/14 width), parameter counts in parentheses:
+//! - `block1` (590,336): bilinear x2 (half-pixel, PyTorch `align_corners=False`), conv3x3
 //!   384->128 (no bias) + BN + ReLU, conv3x3 128->128 (no bias) + BN + ReLU;
-//! - `block2` [110,848]: bilinear x2, conv3x3 128->64 + BN + ReLU, conv3x3 64->64 + BN + ReLU;
-//! - `head` [195]: conv1x1 64->3 with bias, raw heatmaps (no activation).
+//! - `block2` (110,848): bilinear x2, conv3x3 128->64 + BN + ReLU, conv3x3 64->64 + BN + ReLU;
+//! - `head` (195): conv1x1 64->3 with bias, raw heatmaps (no activation).
 //!
 //! Output channel order: vanishing point, left intercept, right intercept (see [`crate::codec`]
 //! for what each channel's peak means). Batch-norm running statistics are buffers, not

@@ -9,7 +9,7 @@
 //! `adacrop_geometry::projection::stereo_keypoints` with the domain's row spacing, the same
 //! geometry that places the plants, so pixels and labels agree.
 //!
-//! [`generate`] writes an `adacrop-dataset/1` folder, in parallel and deterministically: frame
+//! [`generate()`] writes an `adacrop-dataset/1` folder, in parallel and deterministically: frame
 //! `i` depends only on `(seed, i)`.
 
 pub mod color;
