@@ -1,7 +1,8 @@
 //! Decoder benchmark (`cargo xtask bench decoder`): forward ms/image and training-step ms/image
 //! (forward + MSE + backward + AdamW) of the paper's decoder at batch 16 and 64 for token grids
-//! 16x16, 16x22 and 8x11, with the step split into forward / backward / optimiser, a per-layer
-//! profile, and the same measurements of PyTorch (`benches/decoder_torch.py`) in the same run.
+//! 16x16, 16x22 and 8x11, with the step split into forward / backward / optimiser; the step
+//! through burn's `Conv2d` against the decoder's `conv3x3` (alternating steps); a per-layer
+//! profile; and the same measurements of PyTorch (`benches/decoder_torch.py`) in the same run.
 //!
 //! Environment: `ADACROP_BENCH_REPS` (timed repetitions, default 3), `ADACROP_BENCH_TORCH=0`
 //! skips PyTorch, `ADACROP_BENCH_QUICK=1` runs batch 16 on 16x16 only (add
