@@ -226,43 +226,47 @@ mod tests {
             .assert_approx_eq::<f32>(&dw_ref.into_data(), tol);
     }
 
+    /// With only one of input and weight tracked: that one's gradient is the reference's and
+    /// the other has none.
+    fn check_one_sided(x_shape: [usize; 4], track_input: bool) {
+        let device = default_autodiff_device();
+        let x = random(x_shape, &device);
+        let w = random([2, x_shape[1], 3, 3], &device);
+        let (x, w) = if track_input {
+            (x.require_grad(), w)
+        } else {
+            (x, w.require_grad())
+        };
+        let (tracked, untracked) = if track_input { (&x, &w) } else { (&w, &x) };
+        let loss = |f: fn(Tensor<4>, Tensor<4>) -> Tensor<4>| {
+            f(x.clone(), w.clone()).powi_scalar(2).sum().backward()
+        };
+        let grads = loss(conv3x3);
+        assert!(untracked.grad(&grads).is_none());
+        let ours = tracked
+            .grad(&grads)
+            .expect("gradient of the tracked tensor");
+        let reference_grads = loss(reference);
+        ours.into_data().assert_approx_eq::<f32>(
+            &tracked
+                .grad(&reference_grads)
+                .expect("reference gradient")
+                .into_data(),
+            Tolerance::<f32>::absolute(1e-4),
+        );
+    }
+
     /// The decoder's first convolution sees frozen features: only the weight is tracked.
     #[test]
     fn weight_gradient_alone_matches_and_input_has_none() {
-        let device = default_autodiff_device();
-        let x = random([2, 3, 4, 4], &device);
-        let w = random([2, 3, 3, 3], &device).require_grad();
-        let grads = conv3x3(x.clone(), w.clone())
-            .powi_scalar(2)
-            .sum()
-            .backward();
-        let dw = w.grad(&grads).expect("weight gradient");
-        assert!(x.grad(&grads).is_none());
-        let grads = reference(x, w.clone()).powi_scalar(2).sum().backward();
-        dw.into_data().assert_approx_eq::<f32>(
-            &w.grad(&grads).expect("reference gradient").into_data(),
-            Tolerance::<f32>::absolute(1e-4),
-        );
+        check_one_sided([2, 3, 4, 4], false);
     }
 
     /// Adaptation stage 2 freezes block 1's convolutions but trains the batch norms before
     /// them: only the input is tracked, and its gradient is still the reference's.
     #[test]
     fn input_gradient_alone_matches_and_weight_has_none() {
-        let device = default_autodiff_device();
-        let x = random([2, 3, 5, 4], &device).require_grad();
-        let w = random([2, 3, 3, 3], &device);
-        let grads = conv3x3(x.clone(), w.clone())
-            .powi_scalar(2)
-            .sum()
-            .backward();
-        let dx = x.grad(&grads).expect("input gradient");
-        assert!(w.grad(&grads).is_none());
-        let grads = reference(x.clone(), w).powi_scalar(2).sum().backward();
-        dx.into_data().assert_approx_eq::<f32>(
-            &x.grad(&grads).expect("reference gradient").into_data(),
-            Tolerance::<f32>::absolute(1e-4),
-        );
+        check_one_sided([2, 3, 5, 4], true);
     }
 
     /// A module's conv weight works unchanged through this op (the decoder keeps burn's
