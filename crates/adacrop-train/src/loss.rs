@@ -28,11 +28,11 @@ pub fn weighted_heatmap_mse(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use burn::tensor::{Device, TensorData};
+    use burn::tensor::TensorData;
 
     #[test]
     fn weights_select_keypoints_and_sum_over_cells() {
-        let device = Device::flex();
+        let device = adacrop_model::backend::default_device();
         // Two images, two keypoints, 1x2 maps.
         let p = Tensor::<4>::from_data(
             TensorData::new(

@@ -204,7 +204,7 @@ mod tests {
     }
 
     fn run(steps: usize, seed: u64) -> Result<(Trainer<Tiny>, Vec<f64>), TrainError> {
-        let device = Device::flex().autodiff();
+        let device = adacrop_model::backend::default_autodiff_device();
         let (x, y) = data(&device);
         let mut t = Trainer::new(
             tiny(&device, seed),
@@ -247,7 +247,7 @@ mod tests {
 
     #[test]
     fn restore_continues_exactly_like_an_uninterrupted_run() -> Result<(), TrainError> {
-        let device = Device::flex().autodiff();
+        let device = adacrop_model::backend::default_autodiff_device();
         let (x, y) = data(&device);
         let cfg = OptimizerConfig {
             lr: 0.05,
@@ -275,7 +275,7 @@ mod tests {
 
     #[test]
     fn nan_loss_is_an_error_and_keeps_the_weights() -> Result<(), TrainError> {
-        let device = Device::flex().autodiff();
+        let device = adacrop_model::backend::default_autodiff_device();
         let mut t = Trainer::new(
             tiny(&device, 1),
             &OptimizerConfig::default(),
@@ -291,7 +291,7 @@ mod tests {
 
     #[test]
     fn frozen_parameters_stay_fixed() -> Result<(), TrainError> {
-        let device = Device::flex().autodiff();
+        let device = adacrop_model::backend::default_autodiff_device();
         let (x, y) = data(&device);
         let mut model = tiny(&device, 2);
         model.linear.weight = model.linear.weight.set_require_grad(false);

@@ -262,7 +262,7 @@ mod tests {
     /// does, with the extension capped for a border point level with the VP.
     #[test]
     fn soft_intercepts_continue_the_row_lines_to_the_bottom_row() {
-        let device = burn::tensor::Device::flex();
+        let device = adacrop_model::backend::default_device();
         let points = Tensor::<3>::from_data(
             TensorData::new(
                 vec![
@@ -318,7 +318,7 @@ mod tests {
         let level = codec.encode(&triple([20.0, 66.0], 10.0, 300.0))?.heatmaps;
         capped[hw..2 * hw].copy_from_slice(&level[..hw]);
         maps.extend(capped);
-        let device = burn::tensor::Device::flex();
+        let device = adacrop_model::backend::default_device();
         let heatmaps = Tensor::<4>::from_data(TensorData::new(maps, [3, 3, 64, 88]), &device);
         let decoded = codec.decode_batch(heatmaps.clone())?;
         assert_eq!(decoded[2].capped_lines, [true, false]);
