@@ -343,10 +343,17 @@ pub fn run_demo(
                 .map(|m| m.mean_l1_px)
                 .collect();
             let (before_l1, after) = (to3(&before_l1)?, to3(&after)?);
+            let after_median: Vec<f64> = eval
+                .metrics
+                .keypoints
+                .iter()
+                .map(|m| m.median_l1_px)
+                .collect();
             methods.push(MethodResult {
                 method: method_name.to_string(),
                 run: format!("runs/{}-{method_name}", t.domain),
                 after_l1_px: after,
+                after_median_l1_px: to3(&after_median)?,
                 ratio: ratio(&after, &before_l1),
                 gate: report.gate.clone(),
                 stage1: report.stage1.as_ref().map(|s| s.status.clone()),
@@ -376,12 +383,19 @@ pub fn run_demo(
             .iter()
             .map(|m| m.mean_l1_px)
             .collect();
+        let before_median: Vec<f64> = before[k]
+            .metrics
+            .keypoints
+            .iter()
+            .map(|m| m.median_l1_px)
+            .collect();
         targets.push(TargetResult {
             domain: t.domain.to_string(),
             row_spacing_m: target_rigs[k].field.row_spacing_m,
             adapt_pairs: plan.target_adapt,
             val_images: before[k].metrics.images,
             before_l1_px: to3(&before_l1)?,
+            before_median_l1_px: to3(&before_median)?,
             methods,
         });
         geometric_evals.push(geometric_eval);

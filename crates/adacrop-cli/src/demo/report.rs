@@ -48,6 +48,8 @@ pub struct MethodResult {
     pub run: String,
     /// Mean L1 per keypoint on the target's val split after adaptation, px (`adacrop eval`).
     pub after_l1_px: [f64; 3],
+    /// Median L1 per keypoint after adaptation, px (robust to a few far-off intercepts).
+    pub after_median_l1_px: [f64; 3],
     /// `after / before` per keypoint.
     pub ratio: [f64; 3],
     /// The stage-1 gate on the source model (`null` where it does not apply, e.g. `oracle`).
@@ -77,6 +79,8 @@ pub struct TargetResult {
     pub val_images: usize,
     /// The source model on the target's val split (before adaptation), px.
     pub before_l1_px: [f64; 3],
+    /// Median L1 per keypoint before adaptation, px.
+    pub before_median_l1_px: [f64; 3],
     /// Per method.
     pub methods: Vec<MethodResult>,
 }
@@ -248,6 +252,7 @@ pub fn markdown(r: &DemoReport) -> String {
             "no"
         }
     ));
+    s.push_str(&median_table(r));
 
     s.push_str("## Stage-1 gate (source model's left/right VP disparity)\n\n");
     s.push_str("| Target | Method | Pairs | Over threshold | Fraction | Threshold (px) | Mean disparity (px) | Decision | Stage 1 |\n");
@@ -346,6 +351,47 @@ pub fn markdown(r: &DemoReport) -> String {
     s
 }
 
+/// The median L1 per keypoint of every model on every target, one row per target.
+fn median_table(r: &DemoReport) -> String {
+    let mut s = String::from(
+        "### Median L1 per keypoint (px), VP / left / right\n\n\
+         A mean is moved by a few images whose predicted row line leaves the image near the \
+         vanishing point's height (its extension to the bottom row can land far off); the median \
+         is not.\n\n",
+    );
+    let methods: Vec<&str> = r
+        .targets
+        .first()
+        .map(|t| t.methods.iter().map(|m| m.method.as_str()).collect())
+        .unwrap_or_default();
+    s.push_str("| Target | Before |");
+    for m in &methods {
+        s.push_str(&format!(" {m} |"));
+    }
+    s.push_str("\n|---|---:|");
+    for _ in &methods {
+        s.push_str("---:|");
+    }
+    s.push('\n');
+    let cell = |l: &[f64; 3]| format!("{:.1} / {:.1} / {:.1}", l[0], l[1], l[2]);
+    for t in &r.targets {
+        s.push_str(&format!(
+            "| {} | {} |",
+            t.domain,
+            cell(&t.before_median_l1_px)
+        ));
+        for m in &methods {
+            match t.method(m) {
+                Some(res) => s.push_str(&format!(" {} |", cell(&res.after_median_l1_px))),
+                None => s.push_str(" - |"),
+            }
+        }
+        s.push('\n');
+    }
+    s.push('\n');
+    s
+}
+
 /// The summary table printed at the end of the demo.
 pub fn summary_table(r: &DemoReport) -> String {
     let mut s = String::from("mean L1 on target val (px): VP / left / right\n");
@@ -394,10 +440,12 @@ mod tests {
             adapt_pairs: 4,
             val_images: 2,
             before_l1_px: before,
+            before_median_l1_px: before.map(|x| x / 2.0),
             methods: vec![MethodResult {
                 method: "geometric".into(),
                 run: format!("runs/{domain}-geometric"),
                 after_l1_px: after,
+                after_median_l1_px: after.map(|x| x * 0.3),
                 ratio: ratio(&after, &before),
                 gate: None,
                 stage1: Some("ran".into()),
@@ -463,6 +511,11 @@ mod tests {
         assert!(md.contains("| AdaCropFollow (geometric prior) | 5.00 | 10.00 | 15.00 | 10.00 |"));
         assert!(md.contains("| after / before (geometric) | 0.50 | 0.50 | 0.50 | 0.50 |"));
         assert!(md.contains("lowers the mean L1 on every target: **no**"));
+        assert!(
+            md.contains("| late-brown-corn | 5.0 / 10.0 / 15.0 | 1.5 / 3.0 / 4.5 |"),
+            "median table: {md}"
+        );
+        assert!(md.contains("| orchard | 5.0 / 10.0 / 15.0 | 3.0 / 6.0 / 9.3 |"));
         assert!(md.contains(" 5 / 9 (2/0/0, +1) |"), "pseudo-label counts");
         assert!(md.contains("| synth | 1.2 |") || md.contains("| synth | 1.3 |"));
         assert!(md.contains("1 min 15 s"));
