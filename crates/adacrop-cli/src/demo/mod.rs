@@ -17,6 +17,7 @@ use adacrop_model::backend::default_device;
 use adacrop_synth::{Domain, GenerateSpec, PoseRanges, RenderOptions, SplitPlan, Synthesizer};
 use adacrop_train::adapt::{AdaptOptions, Method, adapt};
 use adacrop_train::evaluate::{Evaluation, evaluate_split};
+use adacrop_train::metrics::{KeypointMetrics, Metrics};
 use adacrop_train::model::TrainedModel;
 use adacrop_train::runlog::RunFolder;
 use adacrop_train::source::{SourceOptions, train_source};
@@ -334,26 +335,13 @@ pub fn run_demo(
                     Ok((report, eval, seconds))
                 },
             )?;
-            let before_l1 = before[k].metrics.keypoints.iter().map(|m| m.mean_l1_px);
-            let before_l1: Vec<f64> = before_l1.collect();
-            let after: Vec<f64> = eval
-                .metrics
-                .keypoints
-                .iter()
-                .map(|m| m.mean_l1_px)
-                .collect();
-            let (before_l1, after) = (to3(&before_l1)?, to3(&after)?);
-            let after_median: Vec<f64> = eval
-                .metrics
-                .keypoints
-                .iter()
-                .map(|m| m.median_l1_px)
-                .collect();
+            let before_l1 = per_keypoint(&before[k].metrics, |m| m.mean_l1_px)?;
+            let after = per_keypoint(&eval.metrics, |m| m.mean_l1_px)?;
             methods.push(MethodResult {
                 method: method_name.to_string(),
                 run: format!("runs/{}-{method_name}", t.domain),
                 after_l1_px: after,
-                after_median_l1_px: to3(&after_median)?,
+                after_median_l1_px: per_keypoint(&eval.metrics, |m| m.median_l1_px)?,
                 ratio: ratio(&after, &before_l1),
                 gate: report.gate.clone(),
                 stage1: report.stage1.as_ref().map(|s| s.status.clone()),
@@ -377,25 +365,13 @@ pub fn run_demo(
                 geometric_eval = Some(eval);
             }
         }
-        let before_l1: Vec<f64> = before[k]
-            .metrics
-            .keypoints
-            .iter()
-            .map(|m| m.mean_l1_px)
-            .collect();
-        let before_median: Vec<f64> = before[k]
-            .metrics
-            .keypoints
-            .iter()
-            .map(|m| m.median_l1_px)
-            .collect();
         targets.push(TargetResult {
             domain: t.domain.to_string(),
             row_spacing_m: target_rigs[k].field.row_spacing_m,
             adapt_pairs: plan.target_adapt,
             val_images: before[k].metrics.images,
-            before_l1_px: to3(&before_l1)?,
-            before_median_l1_px: to3(&before_median)?,
+            before_l1_px: per_keypoint(&before[k].metrics, |m| m.mean_l1_px)?,
+            before_median_l1_px: per_keypoint(&before[k].metrics, |m| m.median_l1_px)?,
             methods,
         });
         geometric_evals.push(geometric_eval);
@@ -444,9 +420,13 @@ pub fn write_report(folder: &DemoFolder, report: &DemoReport) -> anyhow::Result<
     Ok(())
 }
 
-fn to3(v: &[f64]) -> anyhow::Result<[f64; 3]> {
-    match v {
-        [a, b, c] => Ok([*a, *b, *c]),
-        _ => anyhow::bail!("expected 3 keypoint metrics, got {}", v.len()),
+/// One statistic of each of the three keypoints (VP, left, right) of an evaluation.
+fn per_keypoint(
+    metrics: &Metrics,
+    stat: impl Fn(&KeypointMetrics) -> f64,
+) -> anyhow::Result<[f64; 3]> {
+    match metrics.keypoints.as_slice() {
+        [a, b, c] => Ok([stat(a), stat(b), stat(c)]),
+        v => anyhow::bail!("expected 3 keypoint metrics, got {}", v.len()),
     }
 }
