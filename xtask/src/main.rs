@@ -1,9 +1,11 @@
-//! Project automation (`cargo xtask <task>`): `ci`, `tidy`, `bench`, `fixtures`.
+//! Project automation (`cargo xtask <task>`): `ci`, `tidy`, `bench`, `fixtures`, `seeds`.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use anyhow::{Context, bail};
+
+mod seeds;
 
 /// The README's test command; `.ci/run` and `cargo xtask ci` run exactly this.
 const TEST_COMMAND: &[&str] = &["test", "--release", "--workspace"];
@@ -28,13 +30,15 @@ fn main() -> anyhow::Result<()> {
         }
         "bench" => bench(args.get(1).map(String::as_str).unwrap_or("all")),
         "fixtures" => fixtures(),
+        "seeds" => seeds::run(&workspace_root(), &seeds::parse_args(&args[1..])?),
         _ => {
             eprintln!(
                 "usage: cargo xtask <task>\n\n\
                  tasks:\n  ci         fmt check, tidy, the README's test command ({}), a check of the wgpu feature\n  \
                  tidy       check that every source file opens with a `//!` line\n  \
                  bench [synth|encoders|decoder|dinov2|adapt|all]  run the benchmarks (release)\n  \
-                 fixtures   regenerate the DINOv2 reference fixtures (needs python3 with torch, transformers)",
+                 fixtures   regenerate the DINOv2 reference fixtures (needs python3 with torch, transformers)\n  \
+                 seeds [--seeds 1,2,3] [--quick] [--out DIR]  run `adacrop demo` per seed (resumable) and summarise the spread of Table I",
                 TEST_COMMAND.join(" ")
             );
             if task == "help" {
