@@ -229,12 +229,14 @@ pub fn summarize(reports: &[(u64, Value)]) -> anyhow::Result<Summary> {
         md,
         "After / before mean L1 on each target's val split (Table I's ratio; below 1 is better), \
          mean +- sample standard deviation over the {} seeds, and in how many seeds each keypoint \
-         improved. Each seed generates its own fields and trains its own source model.\n",
+         improved; the `geometric < entropy` rows count the seeds where the paper's method ended \
+         with a lower error than the confidence baseline. Each seed generates its own fields and \
+         trains its own source model.\n",
         seeds.len()
     )?;
     writeln!(
         md,
-        "| Target | Method | VP | Left intercept | Right intercept | improved (VP / left / right) |"
+        "| Target | Method | VP | Left intercept | Right intercept | seeds improved (VP / left / right) |"
     )?;
     writeln!(md, "|---|---|---:|---:|---:|---|")?;
     let fmt = |(m, sd): (f64, Option<f64>)| match sd {
@@ -283,8 +285,36 @@ pub fn summarize(reports: &[(u64, Value)]) -> anyhow::Result<Summary> {
                 "improved_seeds": improved,
             }));
         }
-        json_targets
-            .push(json!({ "domain": domain, "before_l1_px": befores, "methods": json_methods }));
+        // The issue's comparison: the paper's method against the confidence baseline, per seed.
+        let position = |name: &str| methods.iter().position(|m| m == name);
+        let mut versus = Value::Null;
+        if let (Some(g), Some(e)) = (position("geometric"), position("entropy")) {
+            let mut wins = [0usize; 3];
+            for (seed, r) in reports {
+                let ms = &targets_of(r, *seed)?[k]["methods"];
+                let ctx = format!("seed {seed} {domain}");
+                let ga = triple(&ms[g], "after_l1_px", &ctx)?;
+                let ea = triple(&ms[e], "after_l1_px", &ctx)?;
+                for i in 0..3 {
+                    wins[i] += usize::from(ga[i] < ea[i]);
+                }
+            }
+            versus = json!(wins);
+            writeln!(
+                md,
+                "| {domain} | geometric < entropy | | | | {} / {} / {} of {} |",
+                wins[0],
+                wins[1],
+                wins[2],
+                seeds.len()
+            )?;
+        }
+        json_targets.push(json!({
+            "domain": domain,
+            "before_l1_px": befores,
+            "methods": json_methods,
+            "geometric_beats_entropy_seeds": versus,
+        }));
     }
     let every: Vec<u64> = reports
         .iter()
@@ -393,6 +423,14 @@ mod tests {
             s.markdown
         );
         assert!(s.markdown.contains("in 1 of 2 seeds (seeds 1)"));
+        // geometric after vs entropy after: VP 20<50, 60<100; left 25<50, 32>20; right 60>40, 40<120.
+        let wins: Vec<usize> =
+            serde_json::from_value(s.json["targets"][0]["geometric_beats_entropy_seeds"].clone())?;
+        assert_eq!(wins, vec![2, 1, 1]);
+        assert!(
+            s.markdown
+                .contains("| late-brown-corn | geometric < entropy | | | | 2 / 1 / 1 of 2 |")
+        );
         Ok(())
     }
 
