@@ -166,17 +166,19 @@ fn triple(v: &Value, field: &str, context: &str) -> anyhow::Result<[f64; 3]> {
     }
 }
 
+/// The `targets` array of a demo report.
+fn targets_of(r: &Value, seed: u64) -> anyhow::Result<&[Value]> {
+    r.get("targets")
+        .and_then(Value::as_array)
+        .map(Vec::as_slice)
+        .with_context(|| format!("seed {seed}: report has no `targets`"))
+}
+
 /// Summarise demo `report.json`s (`adacrop-demo-report/1`), given with their seeds. Every
 /// report must have the same targets and methods, in the same order.
 pub fn summarize(reports: &[(u64, Value)]) -> anyhow::Result<Summary> {
     let Some((_, first)) = reports.first() else {
         bail!("no demo report to summarise");
-    };
-    let targets_of = |r: &Value, seed: u64| -> anyhow::Result<Vec<Value>> {
-        r.get("targets")
-            .and_then(Value::as_array)
-            .cloned()
-            .with_context(|| format!("seed {seed}: report has no `targets`"))
     };
     let layout = |r: &Value, seed: u64| -> anyhow::Result<Vec<(String, Vec<String>)>> {
         targets_of(r, seed)?
