@@ -110,6 +110,11 @@ pub struct GateConfig {
     pub vp_disparity_px: f64,
     /// Stage 1 runs when more than this fraction of pairs is inconsistent. Paper: 0.5.
     pub min_fraction: f64,
+    /// *Not in the paper*; `None` (the default) = off. Stage 1 also runs when more than this
+    /// fraction of the images' predicted VP rows lie outside the horizon band that the rig's
+    /// tilt and `stage1.max_pitch_deg` allow: VPs that agree between the two views but are all
+    /// wrong by the same amount pass the disparity test.
+    pub horizon_fraction: Option<f64>,
 }
 
 impl Default for GateConfig {
@@ -117,6 +122,7 @@ impl Default for GateConfig {
         Self {
             vp_disparity_px: 10.0,
             min_fraction: 0.5,
+            horizon_fraction: None,
         }
     }
 }
@@ -360,6 +366,14 @@ impl AdaptConfig {
                 format!("must be in [0, 1], got {}", g.min_fraction),
             ));
         }
+        if let Some(f) = g.horizon_fraction
+            && !(0.0..=1.0).contains(&f)
+        {
+            return Err(invalid(
+                "gate.horizon_fraction",
+                format!("must be in [0, 1] or null, got {f}"),
+            ));
+        }
         let s1 = &self.stage1;
         if s1.batch_pairs == 0 {
             return Err(invalid("stage1.batch_pairs", "must be at least 1"));
@@ -464,6 +478,10 @@ mod tests {
     fn out_of_range_values_name_their_field() {
         for (json, field) in [
             (r#"{"gate": {"min_fraction": 1.5}}"#, "gate.min_fraction"),
+            (
+                r#"{"gate": {"horizon_fraction": -0.1}}"#,
+                "gate.horizon_fraction",
+            ),
             (r#"{"stage1": {"batch_pairs": 0}}"#, "stage1.batch_pairs"),
             (
                 r#"{"stage1": {"tether_weight": -1}}"#,

@@ -885,11 +885,40 @@ fn run_stage1(
         return Ok(skipped("skipped: monocular target".into()));
     }
     let predicted = predict_rows(decoder, codec, &target.table, ctx.rows(), &ctx.infer)?;
-    let gate = stage1::gate(
+    let mut gate = stage1::gate(
         &stereo_predictions(&target.pairs, &predicted),
         config.gate.vp_disparity_px,
         config.gate.min_fraction,
     );
+    let cam = &target.dataset.rig.camera;
+    let horizon_band = stage1::horizon_band(
+        cam.fy,
+        cam.cy,
+        target.dataset.rig.mount.tilt_down_deg,
+        config.stage1.max_pitch_deg,
+    );
+    if let Some(limit) = config.gate.horizon_fraction {
+        let rows: Vec<f64> = predicted
+            .iter()
+            .map(|p| p.keypoints.vanishing_point[1])
+            .collect();
+        let outside = stage1::outside_horizon_fraction(&rows, horizon_band);
+        gate.outside_horizon_fraction = Some(outside);
+        if !gate.adapt && gate.pairs > 0 && outside > limit {
+            gate.adapt = true;
+            report.notes.push(format!(
+                "gate: the VPs agree between the views ({:.1} % of pairs over {} px) but {:.1} % of \
+                 the VP rows lie outside the horizon band [{:.1}, {:.1}] px (more than {:.0} %): \
+                 stage 1 runs",
+                100.0 * gate.fraction,
+                gate.threshold_px,
+                100.0 * outside,
+                horizon_band[0],
+                horizon_band[1],
+                100.0 * limit
+            ));
+        }
+    }
     report.gate = Some(gate.clone());
     match config.method {
         Method::None => return Ok(skipped("skipped: method none".into())),
@@ -935,13 +964,6 @@ fn run_stage1(
         &s1.optimizer,
         s1.schedule,
         s1.steps,
-    );
-    let cam = &target.dataset.rig.camera;
-    let horizon_band = stage1::horizon_band(
-        cam.fy,
-        cam.cy,
-        target.dataset.rig.mount.tilt_down_deg,
-        s1.max_pitch_deg,
     );
     let mut steps = Vec::with_capacity(s1.steps);
     ctx.opts

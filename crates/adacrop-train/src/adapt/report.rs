@@ -29,6 +29,10 @@ pub struct GateDecision {
     pub mean_disparity_px: f64,
     /// Whether stage 1 runs.
     pub adapt: bool,
+    /// With `gate.horizon_fraction`: the fraction of images whose predicted VP row lies outside
+    /// the horizon band (`null` when that test is off).
+    #[serde(default)]
+    pub outside_horizon_fraction: Option<f64>,
 }
 
 /// One stage-1 optimiser step.

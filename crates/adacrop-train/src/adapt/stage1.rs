@@ -46,7 +46,22 @@ pub fn gate(
             finite.iter().sum::<f64>() / finite.len() as f64
         },
         adapt: !d.is_empty() && fraction > min_fraction,
+        outside_horizon_fraction: None,
     }
+}
+
+/// The horizon test of the gate (`gate.horizon_fraction`): the fraction of `vp_rows` (one per
+/// image, px) outside `band` (see [`horizon_band`]); a non-finite row counts as outside. 0 for
+/// no image.
+pub fn outside_horizon_fraction(vp_rows: &[f64], band: [f64; 2]) -> f64 {
+    if vp_rows.is_empty() {
+        return 0.0;
+    }
+    let outside = vp_rows
+        .iter()
+        .filter(|v| !(**v >= band[0] && **v <= band[1]))
+        .count();
+    outside as f64 / vp_rows.len() as f64
 }
 
 /// The source model's soft predictions of one image, the reference of the stage-1 guards.
@@ -376,6 +391,14 @@ mod tests {
         let g = gate(&[], 10.0, 0.5);
         assert!(!g.adapt);
         assert_eq!(g.fraction, 0.0);
+    }
+
+    #[test]
+    fn outside_horizon_fraction_counts_rows_outside_the_band() {
+        let band = [40.0, 80.0];
+        assert_eq!(outside_horizon_fraction(&[], band), 0.0);
+        let rows = [39.9, 40.0, 60.0, 80.0, 80.1, f64::NAN, 100.0, 50.0];
+        assert!((outside_horizon_fraction(&rows, band) - 4.0 / 8.0).abs() < 1e-12);
     }
 
     #[test]

@@ -189,6 +189,32 @@ fn adapt_end_to_end_on_a_tiny_target() -> R {
         s1.status
     );
     assert!(s1.steps.is_empty());
+    assert_eq!(
+        r.gate.as_ref().and_then(|g| g.outside_horizon_fraction),
+        None
+    );
+
+    // The same closed disparity gate with the horizon test on: with a zero pitch bound the band
+    // is one row wide, every predicted VP row lies outside it, and stage 1 runs; a limit of 1
+    // can never be exceeded, so stage 1 stays skipped.
+    let mut c = tiny_config(Method::Geometric);
+    c.gate.vp_disparity_px = 1e6;
+    c.gate.horizon_fraction = Some(0.5);
+    c.stage1.max_pitch_deg = 0.0;
+    c.stage2.iterations = 0;
+    let r = fx.run(&c, "horizon", false, None)?;
+    let g = r.gate.clone().ok_or("gate measured")?;
+    assert!(g.adapt && g.fraction == 0.0, "{g:?}");
+    assert!(g.outside_horizon_fraction.is_some_and(|f| f > 0.5), "{g:?}");
+    assert_eq!(r.stage1.ok_or("stage 1 report")?.status, "ran");
+    assert!(
+        r.notes.iter().any(|n| n.contains("horizon band")),
+        "{:?}",
+        r.notes
+    );
+    c.gate.horizon_fraction = Some(1.0);
+    let r = fx.run(&c, "horizon-off", false, None)?;
+    assert!(r.stage1.ok_or("stage 1 report")?.status.contains("skipped"));
 
     // Resume after a simulated kill (after stage 1 and after iteration 1) gives the same weights
     // as an uninterrupted run. Oracle labels keep every iteration supplied with labels.
