@@ -1,6 +1,7 @@
 //! Stage 1: the gate on the source model's stereo VP disparity (and its optional horizon test,
-//! `gate.horizon_fraction`), and the stereo vanishing-point loss (left vs right soft-argmax VP, zero for a point at infinity in a rectified pair) with the
-//! guards against the trivial minimum (VP tether, VP sharpness) and the border-point tether.
+//! `gate.horizon_fraction`), and the stereo vanishing-point loss (left vs right soft-argmax VP,
+//! zero for a point at infinity in a rectified pair) with the guards against the trivial minimum
+//! (VP tether, VP sharpness) and the border-point tether.
 
 use adacrop_geometry::{Keypoint, KeypointTriple};
 use adacrop_model::codec::HeatmapCodec;
