@@ -12,7 +12,7 @@
 //! for what each channel's peak means). Batch-norm running statistics are buffers, not
 //! parameters, and are not counted.
 
-use crate::conv::conv3x3;
+use crate::conv::{conv3x3, up_conv3x3};
 use burn::config::Config;
 use burn::module::{Module, ModuleVisitor, Param, ParamId, RunningState};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -98,14 +98,15 @@ impl UpBlock {
     /// - `x`: `[N, C_in, h, w]`
     /// - returns: `[N, C_out, 2h, 2w]`
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let x = relu(self.bn1.forward(self.apply_conv1(upsample2(x))));
+        let x = relu(self.bn1.forward(self.apply_conv1(x)));
         relu(self.bn2.forward(self.apply_conv2(x)))
     }
 
-    /// `conv1` through [`conv3x3`], whose backward pass is faster than burn's on flex (the
-    /// module keeps burn's `Conv2d` for its parameter and checkpoint layout).
+    /// The up-sampling and `conv1` as one op, [`up_conv3x3`], faster than burn's
+    /// `interpolate` + `Conv2d` on flex (the module keeps burn's `Conv2d` for its parameter and
+    /// checkpoint layout).
     fn apply_conv1(&self, x: Tensor<4>) -> Tensor<4> {
-        conv3x3(x, self.conv1.weight.val())
+        up_conv3x3(x, self.conv1.weight.val())
     }
 
     /// `conv2` through [`conv3x3`].
@@ -116,10 +117,7 @@ impl UpBlock {
     /// Replace both batch norms' running statistics by those of the block's inputs `xs` (each
     /// `[N_i, C_in, h, w]`, all batches together), layer by layer; returns the block's outputs.
     fn with_statistics_of(mut self, xs: Vec<Tensor<4>>) -> (Self, Vec<Tensor<4>>) {
-        let ys: Vec<Tensor<4>> = xs
-            .into_iter()
-            .map(|x| self.apply_conv1(upsample2(x)))
-            .collect();
+        let ys: Vec<Tensor<4>> = xs.into_iter().map(|x| self.apply_conv1(x)).collect();
         self.bn1 = with_running_statistics(self.bn1, &ys);
         let zs: Vec<Tensor<4>> = ys
             .into_iter()

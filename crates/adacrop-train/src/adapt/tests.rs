@@ -157,6 +157,11 @@ fn adapt_end_to_end_on_a_tiny_target() -> R {
     // Stage 1 reduces the VP disparity (decoded VPs over all pairs).
     let mut c = tiny_config(Method::Geometric);
     c.stage2.iterations = 0;
+    // Every step on all six pairs: the decrease measured is of the objective stage 1 descends,
+    // not of the noise between 4-pair batches (with those, the decoded disparity of this
+    // barely trained model rose or fell with float rounding: 24 -> 35 px after a change of
+    // the convolution kernels' summation order; full-batch 24 -> 2.7 px).
+    c.stage1.batch_pairs = 6;
     let r = fx.run(&c, "s1", false, None)?;
     let gate = r.gate.clone().ok_or("gate measured")?;
     let s1 = r.stage1.clone().ok_or("stage 1 report")?;

@@ -1,0 +1,625 @@
+//! CPU kernels of the 3x3 convolution (stride 1, zero padding 1, no bias) on `f32` slices:
+//! the forward pass and both gradients as GEMMs read straight out of one zero-padded,
+//! channels-last copy of the input, with no im2col buffer.
+//!
+//! **Layout.** A batch `[N, C, H, W]` is copied to a flat array of `R = G + P + G` rows of `C`
+//! floats: the `P = N (H + 2)(W + 2)` pixels of the zero-padded images in row-major order,
+//! channels last, plus `G = W + 3` zero guard rows before and after. In it a kernel tap
+//! `(a, b)` (`a`, `b` in 0..3) is a constant row offset `(a - 1)(W + 2) + (b - 1)`, and — the
+//! point of the layout — the three taps `b = 0, 1, 2` of one kernel row `a` are *adjacent*
+//! rows, so the `3 C` inputs that kernel row multiplies at padded position `p` are one
+//! contiguous run of the array, starting at row `G + p + (a - 1)(W + 2) - 1`. Seen as a matrix
+//! with row stride `C` (the runs of consecutive positions overlap), that is the im2col matrix
+//! of kernel row `a`, and the `gemm` crate reads it in place.
+//!
+//! - **Forward**: `Y[p, :] = sum_a X_a[p, :] W_a`, three `[P, 3 Cin] x [3 Cin, Cout]` GEMMs
+//!   accumulated into one `[P, Cout]` buffer (`W_a[b Cin + ci, co] = W[co, ci, a, b]`); the
+//!   interior pixels of `Y` are then copied out as `[N, Cout, H, W]` (the padding ring of `Y`
+//!   is computed and discarded: 6-13 % more rows at the decoder's 64x64 and 32x32 grids).
+//! - **Input gradient**: the forward with the adjoint kernel (channel axes swapped, taps
+//!   rotated by 180 degrees): `dX = conv(dY, W')`, `W'[ci, co, a, b] = W[co, ci, 2 - a, 2 - b]`.
+//! - **Weight gradient**: `dW_a = X_a^T G` with `G` the padded, channels-last output gradient
+//!   (its zero ring keeps products from crossing image borders): three `[3 Cin, P] x
+//!   [P, Cout]` GEMMs. Their output is small and their reduction long, so the positions are
+//!   cut into [`REDUCTION_CHUNKS`] fixed slices computed in parallel and summed in a fixed
+//!   order (the result does not depend on the thread count).
+//!
+//! - **Bilinear x2 up-sampling fused in** ([`Padded::from_nchw_upsampled`]): the decoder's
+//!   blocks up-sample before their first convolution; the up-sampled image is written straight
+//!   into the padded layout, and its gradient is the up-sampling's adjoint
+//!   ([`upsample2_adjoint`]) of the convolution's input gradient. Half-pixel centres (PyTorch
+//!   `align_corners=False`): output `o` samples input coordinate `o / 2 - 1/4`, clamped to the
+//!   image, so along each axis `out[2i] = 3/4 x[i] + 1/4 x[max(i - 1, 0)]` and
+//!   `out[2i + 1] = 3/4 x[i] + 1/4 x[min(i + 1, n - 1)]`.
+//!
+//! These are the textbook identities of convolution backpropagation; the tests compare every
+//! kernel with a direct loop over the definition.
+
+// The one module of the workspace with `unsafe` (the workspace lint denies it elsewhere): the
+// `gemm` crate's entry point takes raw pointers and strides, which is what lets it read the
+// overlapping im2col rows above in place. Each call states why its reads and writes stay in
+// bounds; the shapes are checked by assertions before.
+#![allow(unsafe_code)]
+
+use rayon::prelude::*;
+
+/// A batch in the flat, zero-padded, channels-last layout of the module documentation.
+pub(crate) struct Padded {
+    data: Vec<f32>,
+    n: usize,
+    c: usize,
+    h: usize,
+    w: usize,
+}
+
+/// How many fixed slices the weight gradient's reduction over positions is cut into.
+pub(crate) const REDUCTION_CHUNKS: usize = 8;
+
+impl Padded {
+    /// Copies `x` (`[n, c, h, w]`, contiguous) into the padded layout.
+    pub(crate) fn from_nchw(x: &[f32], n: usize, c: usize, h: usize, w: usize) -> Self {
+        assert_eq!(x.len(), n * c * h * w, "input length and shape disagree");
+        let row = w + 2;
+        let guard = row + 1;
+        let image = (h + 2) * row * c;
+        let mut data = vec![0.0f32; (2 * guard) * c + n * image];
+        data[guard * c..guard * c + n * image]
+            .par_chunks_mut(image)
+            .zip(x.par_chunks(c * h * w))
+            .for_each(|(dst, src)| {
+                for y in 0..h {
+                    let out_row = &mut dst[(y + 1) * row * c..(y + 2) * row * c];
+                    for ci in 0..c {
+                        let in_row = &src[(ci * h + y) * w..(ci * h + y + 1) * w];
+                        for (xx, &v) in in_row.iter().enumerate() {
+                            out_row[(xx + 1) * c + ci] = v;
+                        }
+                    }
+                }
+            });
+        Self { data, n, c, h, w }
+    }
+
+    /// Copies the bilinear x2 up-sampling of `x` (`[n, c, h, w]`, contiguous), an
+    /// `[n, c, 2h, 2w]` batch, into the padded layout without materialising it first.
+    pub(crate) fn from_nchw_upsampled(x: &[f32], n: usize, c: usize, h: usize, w: usize) -> Self {
+        assert_eq!(x.len(), n * c * h * w, "input length and shape disagree");
+        let (h2, w2) = (2 * h, 2 * w);
+        let row = w2 + 2;
+        let guard = row + 1;
+        let image = (h2 + 2) * row * c;
+        let mut data = vec![0.0f32; (2 * guard) * c + n * image];
+        let cols = taps2(w);
+        data[guard * c..guard * c + n * image]
+            .par_chunks_mut(image)
+            .zip(x.par_chunks(c * h * w))
+            .for_each(|(dst, src)| {
+                let mut line = vec![0.0f32; w];
+                for (yy, &(y0, y1)) in taps2(h).iter().enumerate() {
+                    let out_row = &mut dst[(yy + 1) * row * c..(yy + 2) * row * c];
+                    for ci in 0..c {
+                        let plane = &src[ci * h * w..(ci + 1) * h * w];
+                        let (r0, r1) = (&plane[y0 * w..(y0 + 1) * w], &plane[y1 * w..(y1 + 1) * w]);
+                        for ((l, &a), &b) in line.iter_mut().zip(r0).zip(r1) {
+                            *l = 0.75 * a + 0.25 * b;
+                        }
+                        for (xx, &(x0, x1)) in cols.iter().enumerate() {
+                            out_row[(xx + 1) * c + ci] = 0.75 * line[x0] + 0.25 * line[x1];
+                        }
+                    }
+                }
+            });
+        Self {
+            data,
+            n,
+            c,
+            h: h2,
+            w: w2,
+        }
+    }
+
+    fn row(&self) -> usize {
+        self.w + 2
+    }
+
+    fn guard(&self) -> usize {
+        self.row() + 1
+    }
+
+    /// Padded positions `P`.
+    fn positions(&self) -> usize {
+        self.n * (self.h + 2) * self.row()
+    }
+
+    /// Pointer to the start of kernel row `a`'s im2col run for position 0.
+    fn tap_row_ptr(&self, a: usize) -> *const f32 {
+        // G + (a - 1)(W + 2) - 1 = a (W + 2) for G = W + 3: in bounds for a in 0..3.
+        let offset = a * self.row() * self.c;
+        debug_assert!(offset < self.data.len());
+        // SAFETY: `offset` is within `data` (the guard rows are at least one kernel row long).
+        unsafe { self.data.as_ptr().add(offset) }
+    }
+}
+
+/// The two input indices of each of the `2 len` outputs of a bilinear x2 up-sampling along one
+/// axis, `(near, far)` with weights 3/4 and 1/4 (see the module documentation).
+fn taps2(len: usize) -> Vec<(usize, usize)> {
+    (0..2 * len)
+        .map(|o| {
+            let i = o / 2;
+            let far = if o % 2 == 0 {
+                i.saturating_sub(1)
+            } else {
+                (i + 1).min(len - 1)
+            };
+            (i, far)
+        })
+        .collect()
+}
+
+/// The adjoint of the bilinear x2 up-sampling: `d` (`[n, c, 2h, 2w]`, the gradient of the
+/// up-sampled batch) summed back onto the `[n, c, h, w]` input.
+pub(crate) fn upsample2_adjoint(d: &[f32], n: usize, c: usize, h: usize, w: usize) -> Vec<f32> {
+    assert_eq!(
+        d.len(),
+        n * c * 4 * h * w,
+        "gradient length and shape disagree"
+    );
+    let (rows, cols) = (taps2(h), taps2(w));
+    let mut out = vec![0.0f32; n * c * h * w];
+    out.par_chunks_mut(h * w)
+        .zip(d.par_chunks(4 * h * w))
+        .for_each(|(dst, src)| {
+            let mut line = vec![0.0f32; w];
+            for (yy, &(y0, y1)) in rows.iter().enumerate() {
+                // Columns first: the output row's 2w values onto w.
+                line.iter_mut().for_each(|l| *l = 0.0);
+                for (&v, &(x0, x1)) in src[yy * 2 * w..(yy + 1) * 2 * w].iter().zip(&cols) {
+                    line[x0] += 0.75 * v;
+                    line[x1] += 0.25 * v;
+                }
+                for (xx, &l) in line.iter().enumerate() {
+                    dst[y0 * w + xx] += 0.75 * l;
+                    dst[y1 * w + xx] += 0.25 * l;
+                }
+            }
+        });
+    out
+}
+
+/// Whether the gemm calls of a product of this size should use the thread pool.
+fn parallelism(m: usize, n: usize, k: usize) -> gemm::Parallelism {
+    if m * n * k >= 1 << 18 && rayon::current_num_threads() > 1 {
+        gemm::Parallelism::Rayon(0)
+    } else {
+        gemm::Parallelism::None
+    }
+}
+
+/// The forward convolution of `x` with `weight` (`[cout, cin, 3, 3]`), as `[n, cout, h, w]`.
+pub(crate) fn forward(x: &Padded, weight: &[f32], cout: usize) -> Vec<f32> {
+    let (n, cin, h, w) = (x.n, x.c, x.h, x.w);
+    assert_eq!(
+        weight.len(),
+        cout * cin * 9,
+        "weight length and shape disagree"
+    );
+    let p = x.positions();
+    let k = 3 * cin;
+    // W_a[b cin + ci, co] = W[co, ci, a, b].
+    let mut taps = vec![0.0f32; 3 * k * cout];
+    for co in 0..cout {
+        for ci in 0..cin {
+            for a in 0..3 {
+                for b in 0..3 {
+                    taps[a * k * cout + (b * cin + ci) * cout + co] =
+                        weight[((co * cin + ci) * 3 + a) * 3 + b];
+                }
+            }
+        }
+    }
+    let mut y = vec![0.0f32; p * cout];
+    for a in 0..3 {
+        // SAFETY: the lhs reads rows `a (W + 2) + p' .. + 3` (in units of cin) for p' < P, whose
+        // last element is at (P + 2 G) cin - 1 = data.len() - 1; the rhs is `taps[a]`
+        // ([k, cout] row-major) and dst is `y` ([P, cout] row-major), both sized exactly.
+        unsafe {
+            gemm::gemm(
+                p,
+                cout,
+                k,
+                y.as_mut_ptr(),
+                1,
+                cout as isize,
+                a > 0,
+                x.tap_row_ptr(a),
+                1,
+                cin as isize,
+                taps.as_ptr().add(a * k * cout),
+                1,
+                cout as isize,
+                1.0,
+                1.0,
+                false,
+                false,
+                false,
+                parallelism(p, cout, k),
+            );
+        }
+    }
+    // The interior pixels, back to [n, cout, h, w].
+    let row = w + 2;
+    let mut out = vec![0.0f32; n * cout * h * w];
+    out.par_chunks_mut(cout * h * w)
+        .zip(y.par_chunks(((h + 2) * row) * cout))
+        .for_each(|(dst, src)| {
+            for yy in 0..h {
+                let in_row = &src[(yy + 1) * row * cout..(yy + 2) * row * cout];
+                for co in 0..cout {
+                    let out_row = &mut dst[(co * h + yy) * w..(co * h + yy + 1) * w];
+                    for (xx, o) in out_row.iter_mut().enumerate() {
+                        *o = in_row[(xx + 1) * cout + co];
+                    }
+                }
+            }
+        });
+    out
+}
+
+/// The adjoint kernel `W'[ci, co, a, b] = W[co, ci, 2 - a, 2 - b]` (`[cin, cout, 3, 3]`).
+pub(crate) fn adjoint(weight: &[f32], cout: usize, cin: usize) -> Vec<f32> {
+    let mut out = vec![0.0f32; weight.len()];
+    for co in 0..cout {
+        for ci in 0..cin {
+            for a in 0..3 {
+                for b in 0..3 {
+                    out[((ci * cout + co) * 3 + a) * 3 + b] =
+                        weight[((co * cin + ci) * 3 + (2 - a)) * 3 + (2 - b)];
+                }
+            }
+        }
+    }
+    out
+}
+
+/// The weight gradient `[cout, cin, 3, 3]` of a convolution of `x` whose output gradient is
+/// `grad` (both padded; same batch and image size).
+pub(crate) fn weight_grad(x: &Padded, grad: &Padded) -> Vec<f32> {
+    assert_eq!(
+        (x.n, x.h, x.w),
+        (grad.n, grad.h, grad.w),
+        "input and gradient disagree"
+    );
+    let (cin, cout) = (x.c, grad.c);
+    let p = x.positions();
+    let k = 3 * cin;
+    let chunk = p.div_ceil(REDUCTION_CHUNKS);
+    // Per chunk: the three [3 cin, cout] tap-row products over its positions.
+    let partials: Vec<Vec<f32>> = (0..REDUCTION_CHUNKS)
+        .into_par_iter()
+        .map(|s| {
+            let start = (s * chunk).min(p);
+            let len = chunk.min(p - start);
+            let mut dst = vec![0.0f32; 3 * k * cout];
+            if len == 0 {
+                return dst;
+            }
+            for a in 0..3 {
+                // SAFETY: lhs element (i, q) is x.data[(a (W + 2) + start + q) cin + i] with
+                // i < 3 cin, q < len: within data as in `forward`. rhs element (q, co) is
+                // grad.data[(G + start + q) cout + co], within grad.data (q < P). dst is
+                // [3 cin, cout] row-major inside `dst`.
+                unsafe {
+                    gemm::gemm(
+                        k,
+                        cout,
+                        len,
+                        dst.as_mut_ptr().add(a * k * cout),
+                        1,
+                        cout as isize,
+                        false,
+                        x.tap_row_ptr(a).add(start * cin),
+                        cin as isize,
+                        1,
+                        grad.data.as_ptr().add((grad.guard() + start) * cout),
+                        1,
+                        cout as isize,
+                        0.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
+                }
+            }
+            dst
+        })
+        .collect();
+    let mut sum = vec![0.0f32; 3 * k * cout];
+    for part in &partials {
+        for (s, v) in sum.iter_mut().zip(part) {
+            *s += v;
+        }
+    }
+    // sum[a][(b cin + ci) cout + co] -> dW[co, ci, a, b].
+    let mut out = vec![0.0f32; cout * cin * 9];
+    for a in 0..3 {
+        for b in 0..3 {
+            for ci in 0..cin {
+                let src = &sum[a * k * cout + (b * cin + ci) * cout..][..cout];
+                for (co, &v) in src.iter().enumerate() {
+                    out[((co * cin + ci) * 3 + a) * 3 + b] = v;
+                }
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A deterministic pseudo-random fill in [-1, 1).
+    fn fill(len: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        (0..len)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    /// `x[n, c, y, x]` with zero outside the image.
+    fn at(x: &[f32], [_, c, h, w]: [usize; 4], ni: usize, ci: usize, y: i64, xx: i64) -> f32 {
+        if y < 0 || xx < 0 || y >= h as i64 || xx >= w as i64 {
+            0.0
+        } else {
+            x[((ni * c + ci) * h + y as usize) * w + xx as usize]
+        }
+    }
+
+    /// The convolution by its definition.
+    fn direct(x: &[f32], shape: [usize; 4], weight: &[f32], cout: usize) -> Vec<f32> {
+        let [n, cin, h, w] = shape;
+        let mut out = vec![0.0f32; n * cout * h * w];
+        for ni in 0..n {
+            for co in 0..cout {
+                for y in 0..h {
+                    for xx in 0..w {
+                        let mut acc = 0.0f64;
+                        for ci in 0..cin {
+                            for a in 0..3 {
+                                for b in 0..3 {
+                                    acc += f64::from(weight[((co * cin + ci) * 3 + a) * 3 + b])
+                                        * f64::from(at(
+                                            x,
+                                            shape,
+                                            ni,
+                                            ci,
+                                            y as i64 + a as i64 - 1,
+                                            xx as i64 + b as i64 - 1,
+                                        ));
+                                }
+                            }
+                        }
+                        out[((ni * cout + co) * h + y) * w + xx] = acc as f32;
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    fn assert_close(a: &[f32], b: &[f32], tol: f32) {
+        assert_eq!(a.len(), b.len());
+        let worst = a
+            .iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst <= tol, "max |diff| {worst} > {tol}");
+    }
+
+    /// Non-square images, a batch, channel counts that are not multiples of a SIMD width.
+    const SHAPE: [usize; 4] = [3, 5, 6, 9];
+    const COUT: usize = 7;
+
+    #[test]
+    fn forward_matches_the_definition() {
+        let x = fill(SHAPE.iter().product(), 1);
+        let weight = fill(COUT * SHAPE[1] * 9, 2);
+        let [n, c, h, w] = SHAPE;
+        let ours = forward(&Padded::from_nchw(&x, n, c, h, w), &weight, COUT);
+        assert_close(&ours, &direct(&x, SHAPE, &weight, COUT), 1e-5);
+    }
+
+    /// <conv(x, W), g> = <x, conv(g, W')>: the adjoint kernel gives the input gradient.
+    #[test]
+    fn input_gradient_is_the_adjoint() {
+        let [n, c, h, w] = SHAPE;
+        let x = fill(n * c * h * w, 3);
+        let weight = fill(COUT * c * 9, 4);
+        let g = fill(n * COUT * h * w, 5);
+        let y = direct(&x, SHAPE, &weight, COUT);
+        let dx = forward(
+            &Padded::from_nchw(&g, n, COUT, h, w),
+            &adjoint(&weight, COUT, c),
+            c,
+        );
+        let lhs: f64 = y.iter().zip(&g).map(|(a, b)| f64::from(a * b)).sum();
+        let rhs: f64 = x.iter().zip(&dx).map(|(a, b)| f64::from(a * b)).sum();
+        assert!(
+            (lhs - rhs).abs() < 1e-3 * lhs.abs().max(1.0),
+            "{lhs} vs {rhs}"
+        );
+        // And element-wise: dx = conv(g, W') by the definition.
+        assert_close(
+            &dx,
+            &direct(&g, [n, COUT, h, w], &adjoint(&weight, COUT, c), c),
+            1e-5,
+        );
+    }
+
+    /// dW[co, ci, a, b] = sum over the batch and pixels of g[co] x[ci] shifted by the tap.
+    #[test]
+    fn weight_gradient_matches_the_definition() {
+        let [n, c, h, w] = SHAPE;
+        let x = fill(n * c * h * w, 6);
+        let g = fill(n * COUT * h * w, 7);
+        let ours = weight_grad(
+            &Padded::from_nchw(&x, n, c, h, w),
+            &Padded::from_nchw(&g, n, COUT, h, w),
+        );
+        let mut reference = vec![0.0f32; COUT * c * 9];
+        for co in 0..COUT {
+            for ci in 0..c {
+                for a in 0..3 {
+                    for b in 0..3 {
+                        let mut acc = 0.0f64;
+                        for ni in 0..n {
+                            for y in 0..h {
+                                for xx in 0..w {
+                                    acc += f64::from(g[((ni * COUT + co) * h + y) * w + xx])
+                                        * f64::from(at(
+                                            &x,
+                                            SHAPE,
+                                            ni,
+                                            ci,
+                                            y as i64 + a as i64 - 1,
+                                            xx as i64 + b as i64 - 1,
+                                        ));
+                                }
+                            }
+                        }
+                        reference[((co * c + ci) * 3 + a) * 3 + b] = acc as f32;
+                    }
+                }
+            }
+        }
+        assert_close(&ours, &reference, 1e-4);
+    }
+
+    /// Bilinear x2 by its definition (half-pixel centres, clamped): `[n, c, 2h, 2w]`.
+    fn upsample_direct(x: &[f32], [n, c, h, w]: [usize; 4]) -> Vec<f32> {
+        let coord = |o: usize, len: usize| -> (usize, usize, f32) {
+            let s = (o as f32 + 0.5) / 2.0 - 0.5;
+            let s = s.max(0.0);
+            let i0 = (s.floor() as usize).min(len - 1);
+            let i1 = (i0 + 1).min(len - 1);
+            (i0, i1, s - i0 as f32)
+        };
+        let mut out = vec![0.0f32; n * c * 4 * h * w];
+        for p in 0..n * c {
+            for yo in 0..2 * h {
+                let (y0, y1, fy) = coord(yo, h);
+                for xo in 0..2 * w {
+                    let (x0, x1, fx) = coord(xo, w);
+                    let v = |y: usize, xx: usize| x[(p * h + y) * w + xx];
+                    out[(p * 2 * h + yo) * 2 * w + xo] = (1.0 - fy)
+                        * ((1.0 - fx) * v(y0, x0) + fx * v(y0, x1))
+                        + fy * ((1.0 - fx) * v(y1, x0) + fx * v(y1, x1));
+                }
+            }
+        }
+        out
+    }
+
+    /// The fused up-sampling writes the up-sampled batch: convolving it equals convolving the
+    /// explicit up-sampling.
+    #[test]
+    fn upsampled_padding_is_the_upsampling() {
+        let [n, c, h, w] = SHAPE;
+        let x = fill(n * c * h * w, 13);
+        let up = upsample_direct(&x, SHAPE);
+        let weight = fill(COUT * c * 9, 14);
+        let fused = forward(&Padded::from_nchw_upsampled(&x, n, c, h, w), &weight, COUT);
+        let explicit = forward(&Padded::from_nchw(&up, n, c, 2 * h, 2 * w), &weight, COUT);
+        assert_close(&fused, &explicit, 1e-5);
+        assert_close(
+            &fused,
+            &direct(&up, [n, c, 2 * h, 2 * w], &weight, COUT),
+            1e-5,
+        );
+    }
+
+    /// <up(x), d> = <x, up^T(d)>, and up^T of a one-hot picks the up-sampling's weights.
+    #[test]
+    fn upsampling_adjoint_is_the_transpose() {
+        let [n, c, h, w] = SHAPE;
+        let x = fill(n * c * h * w, 15);
+        let d = fill(n * c * 4 * h * w, 16);
+        let up = upsample_direct(&x, SHAPE);
+        let back = upsample2_adjoint(&d, n, c, h, w);
+        let lhs: f64 = up.iter().zip(&d).map(|(a, b)| f64::from(a * b)).sum();
+        let rhs: f64 = x.iter().zip(&back).map(|(a, b)| f64::from(a * b)).sum();
+        assert!(
+            (lhs - rhs).abs() < 1e-4 * lhs.abs().max(1.0),
+            "{lhs} vs {rhs}"
+        );
+        // Column j of the up-sampling matrix, for every input pixel j of a 1-image batch.
+        let (h1, w1) = (3, 4);
+        for j in 0..h1 * w1 {
+            let mut e = vec![0.0f32; h1 * w1];
+            e[j] = 1.0;
+            let column = upsample_direct(&e, [1, 1, h1, w1]);
+            for (o, &want) in column.iter().enumerate() {
+                let mut one_hot = vec![0.0f32; 4 * h1 * w1];
+                one_hot[o] = 1.0;
+                let got = upsample2_adjoint(&one_hot, 1, 1, h1, w1)[j];
+                assert!(
+                    (got - want).abs() < 1e-6,
+                    "pixel {j}, output {o}: {got} vs {want}"
+                );
+            }
+        }
+    }
+
+    /// Fewer positions than reduction chunks (a 1x1 image): empty chunks contribute nothing.
+    #[test]
+    fn tiny_inputs_work() {
+        let x = fill(2, 8);
+        let weight = fill(3 * 2 * 9, 9);
+        let padded = Padded::from_nchw(&x, 1, 2, 1, 1);
+        assert_close(
+            &forward(&padded, &weight, 3),
+            &direct(&x, [1, 2, 1, 1], &weight, 3),
+            1e-6,
+        );
+        let g = fill(3, 10);
+        let dw = weight_grad(&padded, &Padded::from_nchw(&g, 1, 3, 1, 1));
+        // Only the centre tap sees the single pixel.
+        for co in 0..3 {
+            for ci in 0..2 {
+                for t in 0..9 {
+                    let v = dw[(co * 2 + ci) * 9 + t];
+                    let want = if t == 4 { g[co] * x[ci] } else { 0.0 };
+                    assert!((v - want).abs() < 1e-6, "tap {t}: {v} vs {want}");
+                }
+            }
+        }
+    }
+
+    /// The same inputs give bit-identical weight gradients under one and several threads.
+    #[test]
+    fn weight_gradient_does_not_depend_on_the_thread_count() {
+        let [n, c, h, w] = SHAPE;
+        let x = Padded::from_nchw(&fill(n * c * h * w, 11), n, c, h, w);
+        let g = Padded::from_nchw(&fill(n * COUT * h * w, 12), n, COUT, h, w);
+        let one = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .expect("thread pool")
+            .install(|| weight_grad(&x, &g));
+        let many = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .expect("thread pool")
+            .install(|| weight_grad(&x, &g));
+        assert_eq!(one, many);
+    }
+}
