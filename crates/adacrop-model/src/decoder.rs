@@ -13,6 +13,7 @@
 //! parameters, and are not counted.
 
 use crate::conv::{conv3x3, up_conv3x3};
+use crate::norm::batch_norm_relu;
 use burn::config::Config;
 use burn::module::{Module, ModuleVisitor, Param, ParamId, RunningState};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -98,8 +99,8 @@ impl UpBlock {
     /// - `x`: `[N, C_in, h, w]`
     /// - returns: `[N, C_out, 2h, 2w]`
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let x = relu(self.bn1.forward(self.apply_conv1(x)));
-        relu(self.bn2.forward(self.apply_conv2(x)))
+        let x = batch_norm_relu(&self.bn1, self.apply_conv1(x));
+        batch_norm_relu(&self.bn2, self.apply_conv2(x))
     }
 
     /// The up-sampling and `conv1` as one op, [`up_conv3x3`], faster than burn's

@@ -13,5 +13,7 @@ pub mod codec;
 pub mod conv;
 pub mod decoder;
 pub mod encoder;
+mod flex_raw;
 pub mod hash;
+pub mod norm;
 pub mod preprocess;

@@ -33,12 +33,15 @@ use burn::backend::autodiff::{
     grads::Gradients,
     ops::{Backward, Ops, OpsKind},
 };
-use burn::backend::ops::{FloatTensorOps, ModuleOps};
+use burn::backend::ops::ModuleOps;
 use burn::backend::{
     Backend, Dispatch, Flex, TensorMetadata, backend_extension, tensor::FloatTensor,
 };
 use burn::tensor::ops::{ConvOptions, InterpolateMode, InterpolateOptions, PadMode};
-use burn::tensor::{DType, Shape, Slice, Tensor, TensorData};
+use burn::tensor::{Shape, Slice, Tensor};
+
+use crate::flex_raw::{flex_f32, flex_tensor};
+use std::borrow::Cow;
 
 mod kernels;
 
@@ -61,12 +64,12 @@ pub trait Conv3x3Backend: Backend {
 
 impl Conv3x3Backend for Flex {
     fn up_conv3x3(x: FloatTensor<Self>, weight: FloatTensor<Self>) -> FloatTensor<Self> {
-        match (flex_f32(&x), flex_f32(&weight)) {
+        match (flex4(&x), flex4(&weight)) {
             (Some((xs, [n, cin, h, w])), Some((ws, [cout, wcin, 3, 3]))) if wcin == cin => {
                 let padded = kernels::Padded::from_nchw_upsampled(&xs, n, cin, h, w);
                 flex_tensor(
                     kernels::forward(&padded, &ws, cout),
-                    [n, cout, 2 * h, 2 * w],
+                    &[n, cout, 2 * h, 2 * w],
                     &x,
                 )
             }
@@ -78,10 +81,10 @@ impl Conv3x3Backend for Flex {
     }
 
     fn conv3x3(x: FloatTensor<Self>, weight: FloatTensor<Self>) -> FloatTensor<Self> {
-        match (flex_f32(&x), flex_f32(&weight)) {
+        match (flex4(&x), flex4(&weight)) {
             (Some((xs, [n, cin, h, w])), Some((ws, [cout, wcin, 3, 3]))) if wcin == cin => {
                 let padded = kernels::Padded::from_nchw(&xs, n, cin, h, w);
-                flex_tensor(kernels::forward(&padded, &ws, cout), [n, cout, h, w], &x)
+                flex_tensor(kernels::forward(&padded, &ws, cout), &[n, cout, h, w], &x)
             }
             _ => Self::conv2d(x, weight, None, same_padding()),
         }
@@ -134,7 +137,7 @@ impl Conv3x3Grads for Flex {
         need_weight: bool,
     ) -> (Option<FloatTensor<Self>>, Option<FloatTensor<Self>>) {
         let (Some((xs, [n, cin, h, w])), Some((ws, [cout, _, _, _])), Some((gs, _))) =
-            (flex_f32(&x), flex_f32(&weight), flex_f32(&grad))
+            (flex4(&x), flex4(&weight), flex4(&grad))
         else {
             let up = upsample2_backend::<Self>(x.clone());
             let (d_up, dw) = Self::conv3x3_grads(up, weight, grad, need_input, need_weight);
@@ -149,7 +152,7 @@ impl Conv3x3Grads for Flex {
             let d_up = kernels::forward(&g, &adjoint, cin);
             flex_tensor(
                 kernels::upsample2_adjoint(&d_up, n, cin, h, w),
-                [n, cin, h, w],
+                &[n, cin, h, w],
                 &x,
             )
         });
@@ -157,7 +160,7 @@ impl Conv3x3Grads for Flex {
             let padded = kernels::Padded::from_nchw_upsampled(&xs, n, cin, h, w);
             flex_tensor(
                 kernels::weight_grad(&padded, &g),
-                [cout, cin, 3, 3],
+                &[cout, cin, 3, 3],
                 &weight,
             )
         });
@@ -172,7 +175,7 @@ impl Conv3x3Grads for Flex {
         need_weight: bool,
     ) -> (Option<FloatTensor<Self>>, Option<FloatTensor<Self>>) {
         let (Some((xs, [n, cin, h, w])), Some((ws, [cout, _, _, _])), Some((gs, _))) =
-            (flex_f32(&x), flex_f32(&weight), flex_f32(&grad))
+            (flex4(&x), flex4(&weight), flex4(&grad))
         else {
             let dx = need_input.then(|| input_grad::<Self>(weight, grad.clone()));
             let dw = need_weight.then(|| weight_grad::<Self>(x, grad));
@@ -181,13 +184,13 @@ impl Conv3x3Grads for Flex {
         let g = kernels::Padded::from_nchw(&gs, n, cout, h, w);
         let dx = need_input.then(|| {
             let adjoint = kernels::adjoint(&ws, cout, cin);
-            flex_tensor(kernels::forward(&g, &adjoint, cin), [n, cin, h, w], &x)
+            flex_tensor(kernels::forward(&g, &adjoint, cin), &[n, cin, h, w], &x)
         });
         let dw = need_weight.then(|| {
             let padded = kernels::Padded::from_nchw(&xs, n, cin, h, w);
             flex_tensor(
                 kernels::weight_grad(&padded, &g),
-                [cout, cin, 3, 3],
+                &[cout, cin, 3, 3],
                 &weight,
             )
         });
@@ -198,26 +201,12 @@ impl Conv3x3Grads for Flex {
 #[cfg(feature = "wgpu")]
 impl Conv3x3Grads for burn::backend::Cube {}
 
-/// The values of a rank-4 `f32` flex tensor in row-major order and its shape (`None` for
-/// another dtype or rank; a strided tensor is made contiguous first).
-fn flex_f32(t: &FloatTensor<Flex>) -> Option<(std::borrow::Cow<'_, [f32]>, [usize; 4])> {
-    if t.dtype() != DType::F32 {
-        return None;
-    }
-    if t.shape().num_dims() != 4 {
-        return None;
-    }
-    let dims: [usize; 4] = t.shape().dims::<4>();
-    let values = match t.as_slice::<f32>() {
-        Some(s) => std::borrow::Cow::Borrowed(s),
-        None => std::borrow::Cow::Owned(t.to_contiguous().as_slice::<f32>()?.to_vec()),
-    };
-    Some((values, dims))
-}
-
-/// A flex tensor of `values` with `shape`, on the device of `like`.
-fn flex_tensor(values: Vec<f32>, shape: [usize; 4], like: &FloatTensor<Flex>) -> FloatTensor<Flex> {
-    Flex::float_from_data(TensorData::new(values, shape), &like.device())
+/// [`flex_f32`] for a non-empty rank-4 tensor: its values and `[N, C, H, W]` (`None` sends an
+/// empty or other tensor to the backend's generic path).
+fn flex4(t: &FloatTensor<Flex>) -> Option<(Cow<'_, [f32]>, [usize; 4])> {
+    let (values, dims) = flex_f32(t)?;
+    let dims: [usize; 4] = dims.as_slice().try_into().ok()?;
+    dims.iter().all(|&d| d > 0).then_some((values, dims))
 }
 
 fn same_padding() -> ConvOptions<2> {
