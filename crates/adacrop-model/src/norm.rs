@@ -177,13 +177,23 @@ impl NormReluGrads for Flex {
         epsilon: f64,
         batch_statistics: bool,
     ) -> [FloatTensor<Self>; 3] {
-        let (Some((xs, dims)), Some((gam, _)), Some((ms, _)), Some((vs, _)), Some((ys, _))) = (
+        let raw = (
             flex_f32(&x),
             flex_f32(&gamma),
             flex_f32(&mean),
             flex_f32(&var),
             flex_f32(&output),
-        ) else {
+            flex_f32(&grad),
+        );
+        let (
+            Some((xs, dims)),
+            Some((gam, _)),
+            Some((ms, _)),
+            Some((vs, _)),
+            Some((ys, _)),
+            Some((dys, _)),
+        ) = raw
+        else {
             return generic_grads::<Self>(
                 x,
                 gamma,
@@ -195,7 +205,7 @@ impl NormReluGrads for Flex {
                 batch_statistics,
             );
         };
-        let (Some((dys, _)), Some([n, c, h, w])) = (flex_f32(&grad), dims4(&dims)) else {
+        let Some([n, c, h, w]) = dims4(&dims) else {
             return generic_grads::<Self>(
                 x,
                 gamma,

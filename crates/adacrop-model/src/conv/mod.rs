@@ -103,12 +103,9 @@ pub trait Conv3x3Grads: Backend {
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
         grad: FloatTensor<Self>,
-        need_input: bool,
-        need_weight: bool,
-    ) -> (Option<FloatTensor<Self>>, Option<FloatTensor<Self>>) {
-        let dx = need_input.then(|| input_grad::<Self>(weight, grad.clone()));
-        let dw = need_weight.then(|| weight_grad::<Self>(x, grad));
-        (dx, dw)
+        need: Needed,
+    ) -> Grads<Self> {
+        generic_grads::<Self>(x, weight, grad, need, false)
     }
 
     /// `(dX, dW)` for the output gradient `grad` of `up_conv3x3(x, weight)`: the convolution's
@@ -117,85 +114,112 @@ pub trait Conv3x3Grads: Backend {
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
         grad: FloatTensor<Self>,
-        need_input: bool,
-        need_weight: bool,
-    ) -> (Option<FloatTensor<Self>>, Option<FloatTensor<Self>>) {
-        let [_, _, h, w] = x.shape().dims::<4>();
-        let up = upsample2_backend::<Self>(x.clone());
-        let (d_up, dw) = Self::conv3x3_grads(up, weight, grad, need_input, need_weight);
-        let dx = d_up.map(|d| Self::interpolate_backward(x, d, [2 * h, 2 * w], upsample_options()));
-        (dx, dw)
+        need: Needed,
+    ) -> Grads<Self> {
+        generic_grads::<Self>(x, weight, grad, need, true)
     }
 }
 
-impl Conv3x3Grads for Flex {
-    fn up_conv3x3_grads(
-        x: FloatTensor<Self>,
-        weight: FloatTensor<Self>,
-        grad: FloatTensor<Self>,
-        need_input: bool,
-        need_weight: bool,
-    ) -> (Option<FloatTensor<Self>>, Option<FloatTensor<Self>>) {
-        let (Some((xs, [n, cin, h, w])), Some((ws, [cout, _, _, _])), Some((gs, _))) =
-            (flex4(&x), flex4(&weight), flex4(&grad))
-        else {
-            let up = upsample2_backend::<Self>(x.clone());
-            let (d_up, dw) = Self::conv3x3_grads(up, weight, grad, need_input, need_weight);
-            let [_, _, h, w] = x.shape().dims::<4>();
-            let dx =
-                d_up.map(|d| Self::interpolate_backward(x, d, [2 * h, 2 * w], upsample_options()));
-            return (dx, dw);
-        };
-        let g = kernels::Padded::from_nchw(&gs, n, cout, 2 * h, 2 * w);
-        let dx = need_input.then(|| {
-            let adjoint = kernels::adjoint(&ws, cout, cin);
-            let d_up = kernels::forward(&g, &adjoint, cin);
-            flex_tensor(
-                kernels::upsample2_adjoint(&d_up, n, cin, h, w),
-                &[n, cin, h, w],
-                &x,
-            )
-        });
-        let dw = need_weight.then(|| {
-            let padded = kernels::Padded::from_nchw_upsampled(&xs, n, cin, h, w);
-            flex_tensor(
-                kernels::weight_grad(&padded, &g),
-                &[cout, cin, 3, 3],
-                &weight,
-            )
-        });
-        (dx, dw)
-    }
+/// Which of the input and weight gradients a backward step needs.
+#[derive(Debug, Clone, Copy)]
+pub struct Needed {
+    /// The input's.
+    pub input: bool,
+    /// The weight's.
+    pub weight: bool,
+}
 
+/// `(dX, dW)`, each present when asked for.
+pub type Grads<B> = (Option<FloatTensor<B>>, Option<FloatTensor<B>>);
+
+/// The gradients by the formulas of the module documentation as backend tensor ops; with
+/// `upsample`, of the up-sampled convolution (the input's taken back through the backend's
+/// `interpolate_backward`).
+fn generic_grads<B: Backend>(
+    x: FloatTensor<B>,
+    weight: FloatTensor<B>,
+    grad: FloatTensor<B>,
+    need: Needed,
+    upsample: bool,
+) -> Grads<B> {
+    let [_, _, h, w] = x.shape().dims::<4>();
+    let conv_input = if upsample {
+        upsample2_backend::<B>(x.clone())
+    } else {
+        x.clone()
+    };
+    let dw = need
+        .weight
+        .then(|| weight_grad::<B>(conv_input, grad.clone()));
+    let dx = need.input.then(|| {
+        let d = input_grad::<B>(weight, grad);
+        if upsample {
+            B::interpolate_backward(x, d, [2 * h, 2 * w], upsample_options())
+        } else {
+            d
+        }
+    });
+    (dx, dw)
+}
+
+impl Conv3x3Grads for Flex {
     fn conv3x3_grads(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
         grad: FloatTensor<Self>,
-        need_input: bool,
-        need_weight: bool,
-    ) -> (Option<FloatTensor<Self>>, Option<FloatTensor<Self>>) {
-        let (Some((xs, [n, cin, h, w])), Some((ws, [cout, _, _, _])), Some((gs, _))) =
-            (flex4(&x), flex4(&weight), flex4(&grad))
-        else {
-            let dx = need_input.then(|| input_grad::<Self>(weight, grad.clone()));
-            let dw = need_weight.then(|| weight_grad::<Self>(x, grad));
-            return (dx, dw);
-        };
-        let g = kernels::Padded::from_nchw(&gs, n, cout, h, w);
-        let dx = need_input.then(|| {
-            let adjoint = kernels::adjoint(&ws, cout, cin);
-            flex_tensor(kernels::forward(&g, &adjoint, cin), &[n, cin, h, w], &x)
-        });
-        let dw = need_weight.then(|| {
-            let padded = kernels::Padded::from_nchw(&xs, n, cin, h, w);
-            flex_tensor(
-                kernels::weight_grad(&padded, &g),
-                &[cout, cin, 3, 3],
-                &weight,
-            )
-        });
-        (dx, dw)
+        need: Needed,
+    ) -> Grads<Self> {
+        flex_grads(x, weight, grad, need, false)
     }
+
+    fn up_conv3x3_grads(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        need: Needed,
+    ) -> Grads<Self> {
+        flex_grads(x, weight, grad, need, true)
+    }
+}
+
+/// The flex kernels' gradients of `conv3x3` (`upsample: false`) and `up_conv3x3` (`true`).
+fn flex_grads(
+    x: FloatTensor<Flex>,
+    weight: FloatTensor<Flex>,
+    grad: FloatTensor<Flex>,
+    need: Needed,
+    upsample: bool,
+) -> Grads<Flex> {
+    let (Some((xs, [n, cin, h, w])), Some((ws, [cout, _, _, _])), Some((gs, _))) =
+        (flex4(&x), flex4(&weight), flex4(&grad))
+    else {
+        return generic_grads::<Flex>(x, weight, grad, need, upsample);
+    };
+    let scale = if upsample { 2 } else { 1 };
+    let g = kernels::Padded::from_nchw(&gs, n, cout, scale * h, scale * w);
+    let dx = need.input.then(|| {
+        let adjoint = kernels::adjoint(&ws, cout, cin);
+        let d = kernels::forward(&g, &adjoint, cin);
+        let d = if upsample {
+            kernels::upsample2_adjoint(&d, n, cin, h, w)
+        } else {
+            d
+        };
+        flex_tensor(d, &[n, cin, h, w], &x)
+    });
+    let dw = need.weight.then(|| {
+        let padded = if upsample {
+            kernels::Padded::from_nchw_upsampled(&xs, n, cin, h, w)
+        } else {
+            kernels::Padded::from_nchw(&xs, n, cin, h, w)
+        };
+        flex_tensor(
+            kernels::weight_grad(&padded, &g),
+            &[cout, cin, 3, 3],
+            &weight,
+        )
+    });
+    (dx, dw)
 }
 
 #[cfg(feature = "wgpu")]
@@ -316,11 +340,14 @@ impl<B: Backend + Conv3x3Grads> Backward<B, 2> for Conv3x3Backward {
         let [node_x, node_weight] = ops.parents;
         let grad = grads.consume::<B>(&ops.node);
         let (x, weight) = ops.state;
-        let (need_x, need_w) = (node_x.is_some(), node_weight.is_some());
+        let need = Needed {
+            input: node_x.is_some(),
+            weight: node_weight.is_some(),
+        };
         let (dx, dw) = if self.upsample {
-            B::up_conv3x3_grads(x, weight, grad, need_x, need_w)
+            B::up_conv3x3_grads(x, weight, grad, need)
         } else {
-            B::conv3x3_grads(x, weight, grad, need_x, need_w)
+            B::conv3x3_grads(x, weight, grad, need)
         };
         if let (Some(node), Some(dx)) = (node_x, dx) {
             grads.register::<B>(node.id, dx);
@@ -396,20 +423,29 @@ mod tests {
         burn::tensor::module::conv2d(x, weight, None, same_padding())
     }
 
-    /// The forward agrees with burn's own `conv2d` on both devices (to float rounding: on flex
-    /// it is this module's kernel, a different summation order).
-    #[test]
-    fn forward_matches_burn_conv2d_on_both_devices() {
+    /// `op` against `reference` on both devices (to float rounding: on flex the op is this
+    /// module's kernel, a different summation order).
+    fn check_forward(
+        op: fn(Tensor<4>, Tensor<4>) -> Tensor<4>,
+        reference: fn(Tensor<4>, Tensor<4>) -> Tensor<4>,
+        x_shape: [usize; 4],
+        w_shape: [usize; 4],
+    ) {
         for device in [default_device(), default_autodiff_device()] {
-            let x = random([2, 5, 7, 6], &device);
-            let w = random([4, 5, 3, 3], &device);
-            conv3x3(x.clone(), w.clone())
+            let x = random(x_shape, &device);
+            let w = random(w_shape, &device);
+            op(x.clone(), w.clone())
                 .into_data()
                 .assert_approx_eq::<f32>(
                     &reference(x, w).into_data(),
                     Tolerance::<f32>::absolute(1e-5),
                 );
         }
+    }
+
+    #[test]
+    fn forward_matches_burn_conv2d_on_both_devices() {
+        check_forward(conv3x3, reference, [2, 5, 7, 6], [4, 5, 3, 3]);
     }
 
     /// A strided (permuted) input goes through the kernels like a contiguous one.
@@ -507,16 +543,7 @@ mod tests {
 
     #[test]
     fn up_conv_forward_matches_burn_on_both_devices() {
-        for device in [default_device(), default_autodiff_device()] {
-            let x = random([2, 5, 4, 7], &device);
-            let w = random([3, 5, 3, 3], &device);
-            up_conv3x3(x.clone(), w.clone())
-                .into_data()
-                .assert_approx_eq::<f32>(
-                    &up_reference(x, w).into_data(),
-                    Tolerance::<f32>::absolute(1e-5),
-                );
-        }
+        check_forward(up_conv3x3, up_reference, [2, 5, 4, 7], [3, 5, 3, 3]);
     }
 
     /// Both gradients of the fused op against burn's autodiff through `interpolate` and
