@@ -1,9 +1,10 @@
 //! Batch normalisation followed by ReLU as one op, with a handwritten backward pass.
 //!
 //! `y = relu(gamma (x - mean) / sqrt(var + eps) + beta)`, per channel (axis 1 of
-//! `[N, C, H, W]`). The statistics are inputs: the batch's own (training with batch statistics,
-//! [`channel_statistics`]) or the running ones. With `v = gamma (x - mean) / sqrt(var + eps) +
-//! beta`, `g = dy [v > 0]` (the ReLU's gradient, `[y > 0]` read from the output),
+//! `[N, C, H, W]`). The statistics are inputs: the batch's own (training with batch
+//! statistics, [`NormReluBackend::channel_statistics`]) or the running ones. With
+//! `v = gamma (x - mean) / sqrt(var + eps) + beta`, `g = dy [v > 0]` (the ReLU's gradient,
+//! `[y > 0]` read from the output),
 //! `x^ = (x - mean) / sqrt(var + eps)` and `M = N H W` values per channel:
 //!
 //! - `dbeta = sum g`, `dgamma = sum g x^` (sums per channel over batch and space);
