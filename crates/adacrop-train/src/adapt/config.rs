@@ -172,6 +172,22 @@ pub struct Stage1Config {
     /// references were computed with: on a 48-pair target the first step's tether was 34 px
     /// and the border tether 74 px before any weight had changed.
     pub batch_statistics: bool,
+    /// Which model's soft border points the border and intercept tethers hold: `adapted`
+    /// (default) the model stage 1 starts from (after AdaBN), `source` the source checkpoint's
+    /// (before AdaBN). Not in the paper; see `docs/adaptation.md` ("A lead for the late-green
+    /// intercepts") for where each helps.
+    pub border_reference: BorderReference,
+}
+
+/// The reference of stage 1's border and intercept tethers (`stage1.border_reference`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BorderReference {
+    /// The model stage 1 starts from (after AdaBN, where AdaBN runs).
+    #[default]
+    Adapted,
+    /// The source checkpoint, before AdaBN.
+    Source,
 }
 
 impl Default for Stage1Config {
@@ -197,6 +213,7 @@ impl Default for Stage1Config {
             horizon_weight: 1.0,
             max_pitch_deg: 5.0,
             batch_statistics: false,
+            border_reference: BorderReference::Adapted,
         }
     }
 }
@@ -472,6 +489,26 @@ mod tests {
                 .unwrap_or_default();
             assert!(msg.contains(name), "{json}: {msg}");
         }
+    }
+
+    /// `stage1.border_reference` reads both values and names the valid ones for a typo.
+    #[test]
+    fn border_reference_parses() -> Result<(), ConfigError> {
+        let c = AdaptConfig::from_json(r#"{"stage1": {"border_reference": "source"}}"#, "t")?;
+        assert_eq!(c.stage1.border_reference, BorderReference::Source);
+        assert_eq!(
+            AdaptConfig::default().stage1.border_reference,
+            BorderReference::Adapted
+        );
+        let msg = AdaptConfig::from_json(r#"{"stage1": {"border_reference": "sorce"}}"#, "t")
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(
+            msg.contains("sorce") && msg.contains("adapted") && msg.contains("source"),
+            "{msg}"
+        );
+        Ok(())
     }
 
     #[test]

@@ -49,7 +49,7 @@ use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
-pub use config::{AdabnScope, AdaptConfig, KeepRule, Method};
+pub use config::{AdabnScope, AdaptConfig, BorderReference, KeepRule, Method};
 pub use report::{AdaptReport, EvalPoint, GateDecision, IterationReport, KeptStep, LabelCounts};
 pub use stage2::{Sample, Selection, TargetPair};
 
@@ -616,6 +616,8 @@ pub fn adapt_prepared(
 
     // ---- Stage 1 (AdaBN first, where configured).
     if !state.stage1_done {
+        // The source model, before AdaBN (`stage1.border_reference = source`).
+        let pre_adabn = decoder.clone();
         if config.adabn != AdabnScope::Off && config.method != Method::None {
             let t = Instant::now();
             decoder = recompute_batch_norm(
@@ -644,7 +646,7 @@ pub fn adapt_prepared(
             *report.timings.entry("eval".into()).or_default() += te.elapsed().as_secs_f64();
         }
         let t = Instant::now();
-        let s1 = run_stage1(&ctx, &mut decoder, &mut report)?;
+        let s1 = run_stage1(&ctx, &mut decoder, &pre_adabn, &mut report)?;
         let mut s1 = s1;
         s1.seconds = t.elapsed().as_secs_f64();
         let ran = s1.status == "ran";
@@ -868,6 +870,7 @@ fn finish_keep(
 fn run_stage1(
     ctx: &Ctx<'_>,
     decoder: &mut KeypointDecoder,
+    pre_adabn: &KeypointDecoder,
     report: &mut AdaptReport,
 ) -> Result<Stage1Report, TrainError> {
     let config = ctx.config;
@@ -950,7 +953,12 @@ fn run_stage1(
             .iter()
             .map(|p| predicted[p.left].keypoints.vanishing_point[0]),
     );
-    let source = soft_references(decoder, codec, &target.table, ctx.rows(), &ctx.infer)?;
+    let mut source = soft_references(decoder, codec, &target.table, ctx.rows(), &ctx.infer)?;
+    if config.stage1.border_reference == BorderReference::Source {
+        let before_adabn =
+            soft_references(pre_adabn, codec, &target.table, ctx.rows(), &ctx.infer)?;
+        stage1::take_border_points(&mut source, &before_adabn);
+    }
     let stereo: Vec<&TargetPair> = target.pairs.iter().filter(|p| p.right.is_some()).collect();
     let n = stereo.len();
     let batch = config.stage1.batch_pairs.min(n).max(1);

@@ -74,6 +74,15 @@ pub struct SoftReference {
     pub entropy: [f32; 3],
 }
 
+/// Replace the two border points of each reference by `from`'s (same images, same order); the
+/// VP and the entropies stay (`stage1.border_reference = source`).
+pub fn take_border_points(references: &mut [SoftReference], from: &[SoftReference]) {
+    for (r, f) in references.iter_mut().zip(from) {
+        r.points[1] = f.points[1];
+        r.points[2] = f.points[2];
+    }
+}
+
 /// The soft-argmax points `[N, 3, 2]` and softmax entropies `[N, 3]` of every image of a
 /// feature batch `[N, D, h, w]`.
 pub fn soft_predictions(
@@ -265,6 +274,27 @@ pub fn stage1_loss(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `take_border_points` swaps in the two border points only.
+    #[test]
+    fn border_points_come_from_the_other_reference() {
+        let r = |base: f32| SoftReference {
+            points: [
+                [base, base + 1.0],
+                [base + 2.0, base + 3.0],
+                [base + 4.0, base + 5.0],
+            ],
+            entropy: [base, base, base],
+        };
+        let mut refs = vec![r(0.0), r(10.0)];
+        take_border_points(&mut refs, &[r(100.0), r(200.0)]);
+        assert_eq!(refs[0].points, [[0.0, 1.0], [102.0, 103.0], [104.0, 105.0]]);
+        assert_eq!(
+            refs[1].points,
+            [[10.0, 11.0], [202.0, 203.0], [204.0, 205.0]]
+        );
+        assert_eq!(refs[1].entropy, [10.0; 3]);
+    }
 
     fn triple(vp: Keypoint) -> KeypointTriple {
         KeypointTriple {
