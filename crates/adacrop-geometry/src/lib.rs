@@ -40,6 +40,7 @@ pub use pose::{Attitude, Pose};
 pub use prior::{CameraPrior, GeometricPrior};
 pub use projection::{Camera, CameraView, stereo_keypoints};
 pub use pseudo_label::{
-    PairSelection, PseudoLabel, PseudoLabelTolerances, PseudoLabeler, SelectionRule, Violation,
+    PairSelection, PriorMisfit, PseudoLabel, PseudoLabelTolerances, PseudoLabeler, SelectionRule,
+    Violation,
 };
 pub use rig::{Field, Intrinsics, Mount, Rig, RigError, StereoCamera};

@@ -736,6 +736,61 @@ impl PseudoLabeler {
         };
         image_from_canonical_triple(&shifted, attitude, &self.rig, mate)
     }
+
+    /// How far a selected pair's predictions are from the prior, whether or not they passed:
+    /// the pass/fail test of [`select`](Self::select) read as continuous residuals. `None`
+    /// where the pair's predictions could not be brought to the canonical frame (degenerate VP,
+    /// no attitude), which is the worst fit.
+    ///
+    /// A label-free measure of how well a model's intercepts agree with the rig's geometry on
+    /// a target: summed over pairs, it falls as predictions approach keypoints the prior
+    /// allows (it is 0 for exact keypoints of any pose within the prior).
+    pub fn misfit(&self, selection: &PairSelection) -> Option<PriorMisfit> {
+        let left = selection.left.canonical?;
+        let right = match &selection.right {
+            Some(check) => Some(check.canonical?),
+            None => None,
+        };
+        let mut m = PriorMisfit::default();
+        let mut per_image = |c: &KeypointTriple, cam_prior: &CameraPrior| {
+            for (u, range) in [
+                (c.left_intercept[0], cam_prior.left_intercept_u),
+                (c.right_intercept[0], cam_prior.right_intercept_u),
+            ] {
+                m.intercept_range_px += (range[0] - u).max(u - range[1]).max(0.0);
+            }
+            let width = c.right_intercept[0] - c.left_intercept[0];
+            m.base_width_px += (width - self.prior.base_width_px).abs();
+        };
+        per_image(&left, &self.prior.left);
+        if let (Some(r), Some(cam_prior)) = (&right, &self.prior.right) {
+            per_image(r, cam_prior);
+        }
+        if let (Some(r), Some(d)) = (&right, self.prior.intercept_disparity_px) {
+            m.disparity_px = (left.left_intercept[0] - r.left_intercept[0] - d).abs()
+                + (left.right_intercept[0] - r.right_intercept[0] - d).abs();
+        }
+        Some(m)
+    }
+}
+
+/// One pair's residuals against the prior ([`PseudoLabeler::misfit`]), px, in the canonical
+/// frame. Each is 0 for keypoints the prior allows.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct PriorMisfit {
+    /// Sum over images and intercepts of the distance outside the intercept's canonical range.
+    pub intercept_range_px: f64,
+    /// Sum over images of `|canonical base width - prior's|`.
+    pub base_width_px: f64,
+    /// Sum over the two intercepts of `|canonical disparity - prior's|` (0 for a monocular pair).
+    pub disparity_px: f64,
+}
+
+impl PriorMisfit {
+    /// The three residuals summed.
+    pub fn total_px(&self) -> f64 {
+        self.intercept_range_px + self.base_width_px + self.disparity_px
+    }
 }
 
 #[cfg(test)]
@@ -801,6 +856,43 @@ mod tests {
                 "pose {i}: {ll:?} {rl:?} vs {l:?} {r:?}"
             );
         }
+        Ok(())
+    }
+
+    /// Exact pairs fit the prior exactly; an intercept moved in one image shows in the
+    /// disparity and base-width residuals by the amount it moved (to first order: the canonical
+    /// map is close to a translation near the canonical pose).
+    #[test]
+    fn misfit_is_zero_for_exact_pairs_and_grows_with_an_error() -> TestResult {
+        let sel = intercept_labeler()?;
+        let mut rng = ChaCha8Rng::seed_from_u64(23);
+        for i in 0..200 {
+            let pose = random_pose(&mut rng);
+            let (l, r) = exact(&pose)?;
+            let m = sel
+                .misfit(&select_pair(&sel, l, r, pose.roll))
+                .ok_or("exact pair not mapped")?;
+            assert!(m.total_px() < 1e-6, "pose {i}: {m:?}");
+        }
+        let pose = Pose::from_degrees(0.0, 0.0, 0.0, 0.0);
+        let (l, r) = exact(&pose)?;
+        let m = sel
+            .misfit(&select_pair(&sel, shift(&l, 30.0, 0.0), r, pose.roll))
+            .ok_or("not mapped")?;
+        assert!((m.disparity_px - 30.0).abs() < 1e-6, "{m:?}");
+        assert!((m.base_width_px - 30.0).abs() < 1e-6, "{m:?}");
+        assert!(m.intercept_range_px < 1e-6, "30 px stays in range: {m:?}");
+        let far = sel
+            .misfit(&select_pair(&sel, shift(&l, 300.0, 0.0), r, pose.roll))
+            .ok_or("not mapped")?;
+        assert!(far.intercept_range_px > 100.0, "{far:?}");
+        assert!(far.total_px() > m.total_px() + 500.0, "{far:?} vs {m:?}");
+        // A VP with no attitude: no fit at all.
+        let mut up = l;
+        up.vanishing_point[1] = 1e6;
+        let mut up_r = r;
+        up_r.vanishing_point[1] = 1e6;
+        assert_eq!(sel.misfit(&select_pair(&sel, up, up_r, 0.0)), None);
         Ok(())
     }
 

@@ -471,6 +471,44 @@ impl Ctx<'_> {
         }))
     }
 
+    /// Record the label-free prior fit of `step`'s predictions on the adapt pairs (once per
+    /// step); `predicted` when the caller already has them, else one prediction pass.
+    fn record_fit(
+        &self,
+        labeler: &PseudoLabeler,
+        decoder: &KeypointDecoder,
+        predicted: Option<&[DecodedKeypoints]>,
+        step: &str,
+        report: &mut AdaptReport,
+    ) -> Result<(), TrainError> {
+        if report.prior_fit.iter().any(|f| f.step == step) {
+            return Ok(());
+        }
+        let t = Instant::now();
+        let owned;
+        let predicted = match predicted {
+            Some(p) => p,
+            None => {
+                owned = predict_rows(
+                    decoder,
+                    &self.source.codec,
+                    &self.target.table,
+                    self.rows(),
+                    &self.infer,
+                )?;
+                &owned
+            }
+        };
+        report.prior_fit.push(stage2::prior_fit(
+            labeler,
+            &self.target.pairs,
+            predicted,
+            step,
+        ));
+        *report.timings.entry("prior_fit".into()).or_default() += t.elapsed().as_secs_f64();
+        Ok(())
+    }
+
     fn trained(&self, decoder: &KeypointDecoder, step: &str) -> TrainedModel {
         let mut meta = self.source.meta.clone();
         meta.provenance = serde_json::json!({
@@ -548,6 +586,9 @@ pub fn adapt_prepared(
         best: None,
         scores: Vec::new(),
     };
+    let labeler = PseudoLabeler::new(&target.dataset.rig, config.stage2.tolerances)
+        .map_err(|e| model_err(format!("target rig {}: {e}", opts.target.display())))?
+        .with_rule(config.stage2.selection);
     let mut decoder = source.decoder.clone();
     let mut best: Option<KeypointDecoder> = None;
     let mut report;
@@ -594,6 +635,7 @@ pub fn adapt_prepared(
             stopped: None,
             kept: None,
             eval: Vec::new(),
+            prior_fit: Vec::new(),
             timings: BTreeMap::new(),
         };
         if !target.stereo {
@@ -610,6 +652,7 @@ pub fn adapt_prepared(
             report.eval.push(p);
         }
         *report.timings.entry("eval".into()).or_default() += t.elapsed().as_secs_f64();
+        ctx.record_fit(&labeler, &decoder, None, "before", &mut report)?;
     }
     let mut steps_this_call = 0usize;
     let stop_now = |n: usize| opts.stop_after_steps.is_some_and(|s| n >= s);
@@ -644,6 +687,7 @@ pub fn adapt_prepared(
                 report.eval.push(p);
             }
             *report.timings.entry("eval".into()).or_default() += te.elapsed().as_secs_f64();
+            ctx.record_fit(&labeler, &decoder, None, "AdaBN", &mut report)?;
         }
         let t = Instant::now();
         let s1 = run_stage1(&ctx, &mut decoder, &pre_adabn, &mut report)?;
@@ -677,9 +721,6 @@ pub fn adapt_prepared(
     }
 
     // ---- Stage 2.
-    let labeler = PseudoLabeler::new(&target.dataset.rig, config.stage2.tolerances)
-        .map_err(|e| model_err(format!("target rig {}: {e}", opts.target.display())))?
-        .with_rule(config.stage2.selection);
     while !state.finished && state.iterations_done < config.stage2.iterations {
         let k = state.iterations_done + 1;
         let t = Instant::now();
@@ -689,6 +730,13 @@ pub fn adapt_prepared(
             &target.table,
             ctx.rows(),
             &ctx.infer,
+        )?;
+        ctx.record_fit(
+            &labeler,
+            &decoder,
+            Some(&predicted),
+            &state.last_step,
+            &mut report,
         )?;
         let selection = select(&ctx, &labeler, &predicted);
         if keeps_best(config) {
@@ -768,6 +816,7 @@ pub fn adapt_prepared(
         }
     }
     if report.kept.is_none() && config.method != Method::None {
+        ctx.record_fit(&labeler, &decoder, None, &state.last_step, &mut report)?;
         finish_keep(&ctx, &labeler, &mut state, &mut best, &decoder, &mut report)?;
     }
     Ok(report)

@@ -182,9 +182,39 @@ pub struct AdaptReport {
     pub kept: Option<KeptStep>,
     /// Evaluations on `--eval` (empty without it).
     pub eval: Vec<EvalPoint>,
+    /// The label-free fit of each step's predictions on the adapt pairs to the target's prior
+    /// (`before`, `AdaBN`, `stage 1`, `iteration k`), in order.
+    #[serde(default)]
+    pub prior_fit: Vec<StepFit>,
     /// Seconds: `encoding`, `stage1`, `stage2`, `eval`, `total`.
     pub timings: BTreeMap<String, f64>,
 }
+
+/// How well one step's predictions on the adapt pairs fit the target's geometric prior, without
+/// labels: the residuals of the pseudo-label test read as distances
+/// ([`adacrop_geometry::PseudoLabeler::misfit`]), px in the canonical frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StepFit {
+    /// The step whose weights predicted (`before`, `AdaBN`, `stage 1`, `iteration k`).
+    pub step: String,
+    /// Pairs measured.
+    pub pairs: usize,
+    /// Pairs whose predictions could not be brought to the canonical frame (no attitude from
+    /// the VP); they count as the worst fit.
+    pub unmapped: usize,
+    /// Median over the pairs of the summed residuals (range + base width + disparity); `null`
+    /// when half of the pairs or more are unmapped.
+    pub median_px: Option<f64>,
+    /// Mean over the pairs of the summed residuals, each capped at [`FIT_CAP_PX`] (an unmapped
+    /// pair counts as the cap).
+    pub mean_capped_px: f64,
+    /// Medians over the mapped pairs of each residual: intercept range, base width, disparity.
+    pub median_terms_px: [f64; 3],
+}
+
+/// The cap on one pair's summed residuals in [`StepFit::mean_capped_px`], px.
+pub const FIT_CAP_PX: f64 = 1000.0;
 
 /// The before/after table (markdown), like the paper's Table I: mean L1 per keypoint before,
 /// after each step, and the after/before ratio of the kept step (the last when none is

@@ -9,7 +9,7 @@ use adacrop_geometry::pseudo_label::LabelSource;
 use adacrop_geometry::{KeypointTriple, PseudoLabeler, StereoKeypoints};
 use adacrop_model::codec::DecodedKeypoints;
 
-use crate::adapt::report::LabelCounts;
+use crate::adapt::report::{FIT_CAP_PX, LabelCounts, StepFit};
 
 /// One adapt pair: its images' feature rows and the IMU roll.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -144,6 +144,66 @@ pub fn select_geometric(
     }
     finish_counts(&mut out);
     out
+}
+
+/// The label-free prior fit ([`StepFit`]) of predictions `predicted[row]` on the pairs: each
+/// pair through `labeler.select` and [`PseudoLabeler::misfit`].
+pub fn prior_fit(
+    labeler: &PseudoLabeler,
+    pairs: &[TargetPair],
+    predicted: &[DecodedKeypoints],
+    step: &str,
+) -> StepFit {
+    let mut totals = Vec::with_capacity(pairs.len());
+    let mut terms: [Vec<f64>; 3] = Default::default();
+    for pair in pairs {
+        let stereo = StereoKeypoints {
+            left: predicted[pair.left].keypoints,
+            right: pair.right.map(|r| predicted[r].keypoints),
+        };
+        let misfit = labeler.misfit(&labeler.select(&stereo, pair.roll));
+        match misfit {
+            Some(m) if m.total_px().is_finite() => {
+                totals.push(m.total_px());
+                for (t, v) in
+                    terms
+                        .iter_mut()
+                        .zip([m.intercept_range_px, m.base_width_px, m.disparity_px])
+                {
+                    t.push(v);
+                }
+            }
+            _ => totals.push(f64::INFINITY),
+        }
+    }
+    let unmapped = totals.iter().filter(|t| t.is_infinite()).count();
+    let mean_capped_px = if totals.is_empty() {
+        0.0
+    } else {
+        totals.iter().map(|t| t.min(FIT_CAP_PX)).sum::<f64>() / totals.len() as f64
+    };
+    StepFit {
+        step: step.to_string(),
+        pairs: pairs.len(),
+        unmapped,
+        median_px: median(&mut totals).filter(|m| m.is_finite()),
+        mean_capped_px,
+        median_terms_px: terms.map(|mut t| median(&mut t).unwrap_or(0.0)),
+    }
+}
+
+/// The median (mean of the two middle values for an even count); `None` when empty.
+fn median(values: &mut [f64]) -> Option<f64> {
+    if values.is_empty() {
+        return None;
+    }
+    values.sort_by(f64::total_cmp);
+    let n = values.len();
+    Some(if n % 2 == 1 {
+        values[n / 2]
+    } else {
+        0.5 * (values[n / 2 - 1] + values[n / 2])
+    })
 }
 
 /// Entropy-baseline pseudo-labels, per keypoint (FixMatch-style): each keypoint whose heatmap
@@ -320,6 +380,48 @@ mod tests {
             truth.push(Some(right));
         }
         Ok((poses, pairs, predicted, truth))
+    }
+
+    /// The prior fit of the three pairs: the intact one fits exactly, the spoilt ones by about
+    /// what was spoilt (the disparity and base-width residuals each see the shifted intercept),
+    /// and the summary is what the geometry crate's `misfit` gives per pair.
+    #[test]
+    fn prior_fit_summarises_the_geometry_crate_misfit() -> Result<(), String> {
+        let rig = Rig::default_rig();
+        let labeler = PseudoLabeler::new(&rig, PseudoLabelTolerances::default())
+            .map_err(|e| e.to_string())?;
+        let (_, pairs, predicted, _) = three_pairs(&rig)?;
+        let fit = prior_fit(&labeler, &pairs, &predicted, "before");
+        let totals: Vec<f64> = pairs
+            .iter()
+            .map(|p| {
+                let stereo = StereoKeypoints {
+                    left: predicted[p.left].keypoints,
+                    right: p.right.map(|r| predicted[r].keypoints),
+                };
+                labeler
+                    .misfit(&labeler.select(&stereo, p.roll))
+                    .map(|m| m.total_px())
+                    .ok_or("unmapped")
+            })
+            .collect::<Result<_, _>>()?;
+        assert!(totals[0] < 1e-6, "{totals:?}");
+        // Right image's left intercept 120 px off: the disparity and one base width each see
+        // it, scaled by the pose's homography (heading 4 deg, pitch 1 deg; 289 px measured).
+        assert!(totals[1] > 200.0 && totals[1] < 400.0, "{totals:?}");
+        assert!(totals[2] > totals[0], "{totals:?}");
+        assert_eq!(
+            (fit.step.as_str(), fit.pairs, fit.unmapped),
+            ("before", 3, 0)
+        );
+        let mut sorted = totals.clone();
+        sorted.sort_by(f64::total_cmp);
+        assert_eq!(fit.median_px, Some(sorted[1]));
+        let mean = totals.iter().map(|t| t.min(FIT_CAP_PX)).sum::<f64>() / 3.0;
+        assert!((fit.mean_capped_px - mean).abs() < 1e-9);
+        let exact = prior_fit(&labeler, &pairs[..1], &predicted, "x");
+        assert!(exact.mean_capped_px < 1e-6 && exact.median_terms_px.iter().all(|t| *t < 1e-6));
+        Ok(())
     }
 
     /// Three pairs from exact projections: intact, right image spoilt, both spoilt. The counts
