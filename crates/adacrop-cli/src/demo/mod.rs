@@ -350,6 +350,10 @@ pub fn run_demo(
                     .as_ref()
                     .and_then(|s| s.steps.last())
                     .map(|s| s.disparity_px),
+                border_reference: report
+                    .stage1
+                    .as_ref()
+                    .and_then(|s| report::border_choice(&s.border_candidates)),
                 iterations: report
                     .iterations
                     .iter()

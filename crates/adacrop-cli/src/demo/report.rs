@@ -2,7 +2,7 @@
 //! Table I per target, the stage-1 gate decisions, pseudo-labels accepted per iteration and the
 //! timing of every phase.
 
-use adacrop_train::adapt::{GateDecision, LabelCounts};
+use adacrop_train::adapt::{BorderCandidate, GateDecision, LabelCounts};
 use adacrop_train::metrics::KEYPOINT_LABELS;
 use serde::Serialize;
 
@@ -58,6 +58,10 @@ pub struct MethodResult {
     pub stage1: Option<String>,
     /// Stage-1 mean VP disparity of the last step's batch, px (when it ran).
     pub stage1_final_disparity_px: Option<f64>,
+    /// With `stage1.border_reference = best_fit`: the border reference stage 1 continued with
+    /// and each candidate's median prior misfit, e.g. `source (adapted 272.8 px, source 140.5
+    /// px)`.
+    pub border_reference: Option<String>,
     /// Pseudo-labels per stage-2 iteration.
     pub iterations: Vec<IterationDigest>,
     /// Why stage 2 stopped early, if it did.
@@ -255,14 +259,19 @@ pub fn markdown(r: &DemoReport) -> String {
     s.push_str(&median_table(r));
 
     s.push_str("## Stage-1 gate (source model's left/right VP disparity)\n\n");
-    s.push_str("| Target | Method | Pairs | Over threshold | Fraction | Threshold (px) | Mean disparity (px) | Decision | Stage 1 |\n");
-    s.push_str("|---|---|---:|---:|---:|---:|---:|---|---|\n");
+    s.push_str(
+        "Border reference: whose border points stage 1's tethers held, chosen by the median prior \
+         misfit of each candidate's stage-1 result (`stage1.border_reference = best_fit`).\n\n",
+    );
+    s.push_str("| Target | Method | Pairs | Over threshold | Fraction | Threshold (px) | Mean disparity (px) | Decision | Stage 1 | Border reference |\n");
+    s.push_str("|---|---|---:|---:|---:|---:|---:|---|---|---|\n");
     for t in &r.targets {
         for m in &t.methods {
             let status = m.stage1.clone().unwrap_or_else(|| "-".into());
+            let border = m.border_reference.as_deref().unwrap_or("-");
             match &m.gate {
                 Some(g) => s.push_str(&format!(
-                    "| {} | {} | {} | {} | {:.2} | {} | {:.2} | {} | {} |\n",
+                    "| {} | {} | {} | {} | {:.2} | {} | {:.2} | {} | {} | {} |\n",
                     t.domain,
                     m.method,
                     g.pairs,
@@ -271,11 +280,12 @@ pub fn markdown(r: &DemoReport) -> String {
                     g.threshold_px,
                     g.mean_disparity_px,
                     if g.adapt { "adapt" } else { "skip" },
-                    status
+                    status,
+                    border
                 )),
                 None => s.push_str(&format!(
-                    "| {} | {} | - | - | - | - | - | - | {} |\n",
-                    t.domain, m.method, status
+                    "| {} | {} | - | - | - | - | - | - | {} | {} |\n",
+                    t.domain, m.method, status, border
                 )),
             }
         }
@@ -428,6 +438,24 @@ pub fn summary_table(r: &DemoReport) -> String {
     s
 }
 
+/// The chosen border reference and every candidate's median prior misfit, e.g. `source
+/// (adapted 272.8 px, source 140.5 px)`; `None` without candidates (a single reference).
+pub fn border_choice(candidates: &[BorderCandidate]) -> Option<String> {
+    let chosen = candidates.iter().find(|c| c.chosen)?;
+    let each: Vec<String> = candidates
+        .iter()
+        .map(|c| {
+            let m = c.fit.as_ref().and_then(|f| f.median_px);
+            format!(
+                "{} {}",
+                c.border_reference,
+                m.map_or("unmeasured".into(), |m| format!("{m:.1} px"))
+            )
+        })
+        .collect();
+    Some(format!("{} ({})", chosen.border_reference, each.join(", ")))
+}
+
 #[cfg(test)]
 mod tests {
     use super::super::plan::{Plan, Preset};
@@ -450,6 +478,7 @@ mod tests {
                 gate: None,
                 stage1: Some("ran".into()),
                 stage1_final_disparity_px: Some(1.5),
+                border_reference: Some("source (adapted 272.8 px, source 140.5 px)".into()),
                 iterations: vec![IterationDigest {
                     iteration: 1,
                     counts: LabelCounts {
@@ -465,6 +494,37 @@ mod tests {
                 seconds: 1.0,
             }],
         }
+    }
+
+    #[test]
+    fn border_choice_names_the_chosen_candidate_and_every_fit() {
+        use adacrop_train::adapt::StepFit;
+        let fit = |m: Option<f64>| StepFit {
+            step: "stage 1".into(),
+            pairs: 4,
+            unmapped: 0,
+            median_px: m,
+            mean_capped_px: 0.0,
+            median_terms_px: [0.0; 3],
+        };
+        let c = |name: &str, m: Option<f64>, chosen: bool| BorderCandidate {
+            border_reference: name.into(),
+            fit: Some(fit(m)),
+            chosen,
+        };
+        assert_eq!(border_choice(&[]), None);
+        assert_eq!(
+            border_choice(&[
+                c("adapted", Some(272.81), false),
+                c("source", Some(140.5), true)
+            ])
+            .as_deref(),
+            Some("source (adapted 272.8 px, source 140.5 px)")
+        );
+        assert_eq!(
+            border_choice(&[c("adapted", None, true), c("source", None, false)]).as_deref(),
+            Some("adapted (adapted unmeasured, source unmeasured)")
+        );
     }
 
     #[test]
@@ -517,6 +577,10 @@ mod tests {
         );
         assert!(md.contains("| orchard | 5.0 / 10.0 / 15.0 | 3.0 / 6.0 / 9.3 |"));
         assert!(md.contains(" 5 / 9 (2/0/0, +1) |"), "pseudo-label counts");
+        assert!(
+            md.contains("| ran | source (adapted 272.8 px, source 140.5 px) |"),
+            "border reference column: {md}"
+        );
         assert!(md.contains("| synth | 1.2 |") || md.contains("| synth | 1.3 |"));
         assert!(md.contains("1 min 15 s"));
         let summary = summary_table(&report);

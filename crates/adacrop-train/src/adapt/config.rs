@@ -172,22 +172,38 @@ pub struct Stage1Config {
     /// references were computed with: on a 48-pair target the first step's tether was 34 px
     /// and the border tether 74 px before any weight had changed.
     pub batch_statistics: bool,
-    /// Which model's soft border points the border and intercept tethers hold: `adapted`
-    /// (default) the model stage 1 starts from (after AdaBN), `source` the source checkpoint's
-    /// (before AdaBN). Not in the paper; see `docs/adaptation.md` ("A lead for the late-green
-    /// intercepts") for where each helps.
+    /// Which model's soft border points the border and intercept tethers hold: `adapted` the
+    /// model stage 1 starts from (after AdaBN), `source` the source checkpoint's (before
+    /// AdaBN), or `best_fit` (default) both, keeping the stage-1 result that fits the prior
+    /// better. Not in the paper; see `docs/adaptation.md` ("Choosing the border reference by
+    /// the prior fit").
     pub border_reference: BorderReference,
 }
 
 /// The reference of stage 1's border and intercept tethers (`stage1.border_reference`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum BorderReference {
     /// The model stage 1 starts from (after AdaBN, where AdaBN runs).
-    #[default]
     Adapted,
     /// The source checkpoint, before AdaBN.
     Source,
+    /// Both: stage 1 runs once with each reference (from the same weights, same batches), and
+    /// the run continues with the result whose predictions on the adapt pairs fit the target's
+    /// geometric prior better (lower median misfit, [`adacrop_geometry::PseudoLabeler::misfit`];
+    /// `adapted` on a tie). Label-free; twice stage 1's time.
+    BestFit,
+}
+
+impl BorderReference {
+    /// The config name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Adapted => "adapted",
+            Self::Source => "source",
+            Self::BestFit => "best_fit",
+        }
+    }
 }
 
 impl Default for Stage1Config {
@@ -213,7 +229,7 @@ impl Default for Stage1Config {
             horizon_weight: 1.0,
             max_pitch_deg: 5.0,
             batch_statistics: false,
-            border_reference: BorderReference::Adapted,
+            border_reference: BorderReference::BestFit,
         }
     }
 }
@@ -491,21 +507,33 @@ mod tests {
         }
     }
 
-    /// `stage1.border_reference` reads both values and names the valid ones for a typo.
+    /// `stage1.border_reference` reads every value and names the valid ones for a typo.
     #[test]
     fn border_reference_parses() -> Result<(), ConfigError> {
-        let c = AdaptConfig::from_json(r#"{"stage1": {"border_reference": "source"}}"#, "t")?;
-        assert_eq!(c.stage1.border_reference, BorderReference::Source);
+        for r in [
+            BorderReference::Adapted,
+            BorderReference::Source,
+            BorderReference::BestFit,
+        ] {
+            let json = format!(r#"{{"stage1": {{"border_reference": "{}"}}}}"#, r.name());
+            assert_eq!(
+                AdaptConfig::from_json(&json, "t")?.stage1.border_reference,
+                r
+            );
+        }
         assert_eq!(
             AdaptConfig::default().stage1.border_reference,
-            BorderReference::Adapted
+            BorderReference::BestFit
         );
         let msg = AdaptConfig::from_json(r#"{"stage1": {"border_reference": "sorce"}}"#, "t")
             .err()
             .map(|e| e.to_string())
             .unwrap_or_default();
         assert!(
-            msg.contains("sorce") && msg.contains("adapted") && msg.contains("source"),
+            msg.contains("sorce")
+                && msg.contains("adapted")
+                && msg.contains("source")
+                && msg.contains("best_fit"),
             "{msg}"
         );
         Ok(())

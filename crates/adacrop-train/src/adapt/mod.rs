@@ -50,7 +50,10 @@ use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
 pub use config::{AdabnScope, AdaptConfig, BorderReference, KeepRule, Method};
-pub use report::{AdaptReport, EvalPoint, GateDecision, IterationReport, KeptStep, LabelCounts};
+pub use report::{
+    AdaptReport, BorderCandidate, EvalPoint, GateDecision, IterationReport, KeptStep, LabelCounts,
+    StepFit,
+};
 pub use stage2::{Sample, Selection, TargetPair};
 
 use crate::config::{ImageSelection, ScheduleConfig, ScheduleKind};
@@ -690,7 +693,7 @@ pub fn adapt_prepared(
             ctx.record_fit(&labeler, &decoder, None, "AdaBN", &mut report)?;
         }
         let t = Instant::now();
-        let s1 = run_stage1(&ctx, &mut decoder, &pre_adabn, &mut report)?;
+        let s1 = run_stage1(&ctx, &labeler, &mut decoder, &pre_adabn, &mut report)?;
         let mut s1 = s1;
         s1.seconds = t.elapsed().as_secs_f64();
         let ran = s1.status == "ran";
@@ -918,6 +921,7 @@ fn finish_keep(
 /// The gate and stage 1; `decoder` is updated when stage 1 runs.
 fn run_stage1(
     ctx: &Ctx<'_>,
+    labeler: &PseudoLabeler,
     decoder: &mut KeypointDecoder,
     pre_adabn: &KeypointDecoder,
     report: &mut AdaptReport,
@@ -931,6 +935,7 @@ fn run_stage1(
         after: None,
         vp_spread_px: [0.0; 2],
         vp_shift_px: 0.0,
+        border_candidates: Vec::new(),
         seconds: 0.0,
     };
     if !target.stereo {
@@ -1002,19 +1007,136 @@ fn run_stage1(
             .iter()
             .map(|p| predicted[p.left].keypoints.vanishing_point[0]),
     );
-    let mut source = soft_references(decoder, codec, &target.table, ctx.rows(), &ctx.infer)?;
-    if config.stage1.border_reference == BorderReference::Source {
-        let before_adabn =
-            soft_references(pre_adabn, codec, &target.table, ctx.rows(), &ctx.infer)?;
-        stage1::take_border_points(&mut source, &before_adabn);
+    let adapted = soft_references(decoder, codec, &target.table, ctx.rows(), &ctx.infer)?;
+    let candidates: &[BorderReference] = match config.stage1.border_reference {
+        BorderReference::BestFit => &[BorderReference::Adapted, BorderReference::Source],
+        BorderReference::Adapted => &[BorderReference::Adapted],
+        BorderReference::Source => &[BorderReference::Source],
+    };
+    let mut tried: Vec<(KeypointDecoder, Vec<Stage1Step>, BorderCandidate)> = Vec::new();
+    for &reference in candidates {
+        let mut references = adapted.clone();
+        if reference == BorderReference::Source {
+            let before_adabn =
+                soft_references(pre_adabn, codec, &target.table, ctx.rows(), &ctx.infer)?;
+            stage1::take_border_points(&mut references, &before_adabn);
+        }
+        let (model, steps) = train_stage1(ctx, decoder, &references, horizon_band, reference)?;
+        let fit = if candidates.len() > 1 {
+            let predicted = predict_rows(&model, codec, &target.table, ctx.rows(), &ctx.infer)?;
+            Some(stage2::prior_fit(
+                labeler,
+                &target.pairs,
+                &predicted,
+                &format!("stage 1 ({})", reference.name()),
+            ))
+        } else {
+            None
+        };
+        tried.push((
+            model,
+            steps,
+            BorderCandidate {
+                border_reference: reference.name().to_string(),
+                fit,
+                chosen: false,
+            },
+        ));
     }
+    // The lowest median misfit wins; the first candidate (`adapted`) on a tie or where no
+    // median could be measured.
+    let score = |c: &BorderCandidate| {
+        c.fit
+            .as_ref()
+            .and_then(|f| f.median_px)
+            .unwrap_or(f64::INFINITY)
+    };
+    let mut chosen = 0;
+    for (i, t) in tried.iter().enumerate().skip(1) {
+        if score(&t.2) < score(&tried[chosen].2) {
+            chosen = i;
+        }
+    }
+    tried[chosen].2.chosen = true;
+    if tried.len() > 1 {
+        let c = &tried[chosen].2;
+        report.notes.push(format!(
+            "stage 1: border reference {} chosen by the prior fit (median misfit {})",
+            c.border_reference,
+            tried
+                .iter()
+                .map(|t| format!(
+                    "{} {}",
+                    t.2.border_reference,
+                    t.2.fit
+                        .as_ref()
+                        .and_then(|f| f.median_px)
+                        .map_or("unmeasured".to_string(), |m| format!("{m:.1} px"))
+                ))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ));
+    }
+    let border_candidates: Vec<BorderCandidate> = if tried.len() > 1 {
+        tried.iter().map(|t| t.2.clone()).collect()
+    } else {
+        Vec::new()
+    };
+    let (model, steps, _) = tried.swap_remove(chosen);
+    *decoder = model;
+    let after_pred = predict_rows(decoder, codec, &target.table, ctx.rows(), &ctx.infer)?;
+    let after = stage1::gate(
+        &stereo_predictions(&target.pairs, &after_pred),
+        config.gate.vp_disparity_px,
+        config.gate.min_fraction,
+    );
+    let spread_after = std_u(
+        target
+            .pairs
+            .iter()
+            .map(|p| after_pred[p.left].keypoints.vanishing_point[0]),
+    );
+    let shift: Vec<f64> = target
+        .pairs
+        .iter()
+        .map(|p| {
+            stage1::distance(
+                predicted[p.left].keypoints.vanishing_point,
+                after_pred[p.left].keypoints.vanishing_point,
+            )
+        })
+        .filter(|d| d.is_finite())
+        .collect();
+    Ok(Stage1Report {
+        status: "ran".into(),
+        steps,
+        border_candidates,
+        after: Some(after),
+        vp_spread_px: [spread_before, spread_after],
+        vp_shift_px: shift.iter().sum::<f64>() / shift.len().max(1) as f64,
+        seconds: 0.0,
+    })
+}
+
+/// Stage 1's optimiser steps from `start` with the tethers' `references` (one per feature
+/// row); returns the trained model and the per-step log.
+fn train_stage1(
+    ctx: &Ctx<'_>,
+    start: &KeypointDecoder,
+    source: &[stage1::SoftReference],
+    horizon_band: [f64; 2],
+    reference: BorderReference,
+) -> Result<(KeypointDecoder, Vec<Stage1Step>), TrainError> {
+    let config = ctx.config;
+    let codec = &ctx.source.codec;
+    let target = ctx.target;
     let stereo: Vec<&TargetPair> = target.pairs.iter().filter(|p| p.right.is_some()).collect();
     let n = stereo.len();
     let batch = config.stage1.batch_pairs.min(n).max(1);
     let per_epoch = n.div_ceil(batch);
     let s1 = &config.stage1;
     let mut trainer = Trainer::new(
-        decoder
+        start
             .clone()
             .with_trainable(TrainableParts::from(s1.parts))
             .with_batch_statistics(s1.batch_statistics),
@@ -1023,9 +1145,10 @@ fn run_stage1(
         s1.steps,
     );
     let mut steps = Vec::with_capacity(s1.steps);
-    ctx.opts
-        .progress
-        .start(s1.steps as u64, "stage 1 (stereo VP)");
+    ctx.opts.progress.start(
+        s1.steps as u64,
+        &format!("stage 1 (stereo VP, border reference {})", reference.name()),
+    );
     for step in 0..s1.steps {
         let order = epoch_order(n, config.seed, step / per_epoch, false);
         let chunk: Vec<usize> = order
@@ -1095,38 +1218,7 @@ fn run_stage1(
         ctx.opts.progress.status(&format!("loss {loss:.3}"));
     }
     ctx.opts.progress.finish();
-    *decoder = trainer.into_model();
-    let after_pred = predict_rows(decoder, codec, &target.table, ctx.rows(), &ctx.infer)?;
-    let after = stage1::gate(
-        &stereo_predictions(&target.pairs, &after_pred),
-        config.gate.vp_disparity_px,
-        config.gate.min_fraction,
-    );
-    let spread_after = std_u(
-        target
-            .pairs
-            .iter()
-            .map(|p| after_pred[p.left].keypoints.vanishing_point[0]),
-    );
-    let shift: Vec<f64> = target
-        .pairs
-        .iter()
-        .map(|p| {
-            stage1::distance(
-                predicted[p.left].keypoints.vanishing_point,
-                after_pred[p.left].keypoints.vanishing_point,
-            )
-        })
-        .filter(|d| d.is_finite())
-        .collect();
-    Ok(Stage1Report {
-        status: "ran".into(),
-        steps,
-        after: Some(after),
-        vp_spread_px: [spread_before, spread_after],
-        vp_shift_px: shift.iter().sum::<f64>() / shift.len().max(1) as f64,
-        seconds: 0.0,
-    })
+    Ok((trainer.into_model(), steps))
 }
 
 /// One stage-2 fine-tuning pass over `samples`; returns the mean loss per epoch.

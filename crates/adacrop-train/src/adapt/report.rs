@@ -75,6 +75,10 @@ pub struct Stage1Report {
     pub vp_spread_px: [f64; 2],
     /// Mean distance (px) of the adapted left VPs from the source model's.
     pub vp_shift_px: f64,
+    /// With `stage1.border_reference = best_fit`: each tether reference stage 1 ran with, the
+    /// prior fit of its result and which one the run kept (empty otherwise).
+    #[serde(default)]
+    pub border_candidates: Vec<BorderCandidate>,
     /// Seconds.
     pub seconds: f64,
 }
@@ -211,6 +215,18 @@ pub struct StepFit {
     pub mean_capped_px: f64,
     /// Medians over the mapped pairs of each residual: intercept range, base width, disparity.
     pub median_terms_px: [f64; 3],
+}
+
+/// One stage-1 run of `stage1.border_reference = best_fit`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BorderCandidate {
+    /// The tethers' border reference (`adapted` or `source`).
+    pub border_reference: String,
+    /// The prior fit of the predictions after this stage-1 run.
+    pub fit: Option<StepFit>,
+    /// Whether the run continued with it (the lowest median misfit).
+    pub chosen: bool,
 }
 
 /// The cap on one pair's summed residuals in [`StepFit::mean_capped_px`], px.

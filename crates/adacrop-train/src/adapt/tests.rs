@@ -14,7 +14,7 @@ use adacrop_synth::{
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::{Distribution, Tensor};
 
-use super::config::{AdaptConfig, Method};
+use super::config::{AdaptConfig, BorderReference, Method};
 use super::report::AdaptReport;
 use super::{AdaptOptions, AdaptRun, adapt, stage1};
 use crate::config::{EncoderSection, ImageSelection, SourceTrainConfig};
@@ -181,6 +181,49 @@ fn adapt_end_to_end_on_a_tiny_target() -> R {
     let steps: Vec<&str> = r.eval.iter().map(|e| e.after.as_str()).collect();
     assert_eq!(steps, ["before", "AdaBN", "stage 1"]);
     assert!(AdaptRun::new(fx.root.join("s1")).table().is_file());
+    // The prior fit of every step, over every pair.
+    let fits: Vec<&str> = r.prior_fit.iter().map(|f| f.step.as_str()).collect();
+    assert_eq!(fits, ["before", "AdaBN", "stage 1"]);
+    assert!(r.prior_fit.iter().all(|f| f.pairs == r.pairs));
+
+    // `border_reference = best_fit` (the default) ran stage 1 with both references and chose
+    // the lower median misfit (`adapted` on a tie); running the chosen reference alone gives
+    // the same weights, byte for byte.
+    assert_eq!(c.stage1.border_reference, BorderReference::BestFit);
+    let names: Vec<&str> = s1
+        .border_candidates
+        .iter()
+        .map(|b| b.border_reference.as_str())
+        .collect();
+    assert_eq!(names, ["adapted", "source"]);
+    let median = |b: &super::report::BorderCandidate| {
+        b.fit
+            .as_ref()
+            .and_then(|f| f.median_px)
+            .unwrap_or(f64::INFINITY)
+    };
+    let (ma, ms) = (
+        median(&s1.border_candidates[0]),
+        median(&s1.border_candidates[1]),
+    );
+    let chosen = if ms < ma {
+        BorderReference::Source
+    } else {
+        BorderReference::Adapted
+    };
+    let flags: Vec<bool> = s1.border_candidates.iter().map(|b| b.chosen).collect();
+    assert_eq!(
+        flags,
+        [
+            chosen == BorderReference::Adapted,
+            chosen == BorderReference::Source
+        ]
+    );
+    c.stage1.border_reference = chosen;
+    let alone = fx.run(&c, "s1-alone", false, None)?;
+    assert!(alone.stage1.ok_or("stage 1")?.border_candidates.is_empty());
+    let w = |run: &str| std::fs::read(fx.root.join(run).join("checkpoint/decoder.safetensors"));
+    assert_eq!(w("s1")?, w("s1-alone")?);
 
     // The gate closed (threshold above every disparity): stage 1 is skipped and says why.
     let mut c = tiny_config(Method::Geometric);
