@@ -6,7 +6,9 @@
 //!
 //! Environment: `ADACROP_BENCH_REPS` (timed repetitions, default 3), `ADACROP_BENCH_TORCH=0`
 //! skips PyTorch, `ADACROP_BENCH_QUICK=1` runs batch 16 on 16x16 only (add
-//! `ADACROP_BENCH_PROFILE=1` for the per-layer profile).
+//! `ADACROP_BENCH_PROFILE=1` for the per-layer profile); `ADACROP_BENCH_GRID=HxW` and
+//! `ADACROP_BENCH_BATCH=N` restrict our rows to one token grid and batch size (PyTorch's run
+//! all of theirs).
 
 use std::collections::BTreeMap;
 use std::process::Command;
@@ -328,12 +330,29 @@ fn main() {
     println!(
         "decoder benchmark: burn 0.22.1 flex, {threads} threads, best of {reps} after 1 warm-up, ms/image"
     );
-    let grids: &[(usize, usize)] = if quick {
-        &[(16, 16)]
-    } else {
-        &[(16, 16), (16, 22), (8, 11)]
+    let grids: Vec<(usize, usize)> = match std::env::var("ADACROP_BENCH_GRID").ok() {
+        Some(g) => match g.split_once('x').map(|(a, b)| (a.parse(), b.parse())) {
+            Some((Ok(a), Ok(b))) => vec![(a, b)],
+            _ => {
+                eprintln!("ADACROP_BENCH_GRID must be HxW (token grid), got {g:?}");
+                std::process::exit(2);
+            }
+        },
+        None if quick => vec![(16, 16)],
+        None => vec![(16, 16), (16, 22), (8, 11)],
     };
-    let batches: &[usize] = if quick { &[16] } else { &[16, 64] };
+    let batches: Vec<usize> = match std::env::var("ADACROP_BENCH_BATCH").ok() {
+        Some(b) => match b.parse() {
+            Ok(b) if b > 0 => vec![b],
+            _ => {
+                eprintln!("ADACROP_BENCH_BATCH must be a positive integer, got {b:?}");
+                std::process::exit(2);
+            }
+        },
+        None if quick => vec![16],
+        None => vec![16, 64],
+    };
+    let (grids, batches) = (grids.as_slice(), batches.as_slice());
     let mut ours = BTreeMap::new();
     println!(
         "  {:<16} {:>9} {:>9} {:>9} {:>9} {:>9}",
