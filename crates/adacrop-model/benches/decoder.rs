@@ -8,7 +8,7 @@
 //! skips PyTorch, `ADACROP_BENCH_QUICK=1` runs batch 16 on 16x16 only (add
 //! `ADACROP_BENCH_PROFILE=1` for the per-layer profile); `ADACROP_BENCH_GRID=HxW` and
 //! `ADACROP_BENCH_BATCH=N` restrict our rows to one token grid and batch size (PyTorch's run
-//! all of theirs).
+//! all of theirs); `ADACROP_BENCH_AB=0` skips the A/B against burn's modules (for profiling).
 
 use std::collections::BTreeMap;
 use std::process::Command;
@@ -376,12 +376,15 @@ fn main() {
             ours.insert(format!("decoder_step_{key}"), per(step.total));
         }
     }
-    println!(
-        "\n  step with burn's Conv2d (generic backward) vs the decoder's conv3x3, alternating, \
-         best of {}, ms/image",
-        reps.max(5)
-    );
-    for &grid in grids {
+    let ab = !std::env::var("ADACROP_BENCH_AB").is_ok_and(|v| v == "0");
+    if ab {
+        println!(
+            "\n  step with burn's Conv2d (generic backward) vs the decoder's conv3x3, alternating, \
+             best of {}, ms/image",
+            reps.max(5)
+        );
+    }
+    for &grid in grids.iter().filter(|_| ab) {
         for &n in batches {
             let key = format!("{}x{}_b{n}", grid.0, grid.1);
             let (burn_conv, ours) = bench_step_ab(n, grid, reps.max(5));

@@ -741,7 +741,14 @@ pub fn adapt_prepared(
             &state.last_step,
             &mut report,
         )?;
-        let selection = select(&ctx, &labeler, &predicted);
+        let mut selection = select(&ctx, &labeler, &predicted);
+        let dropped = stage2::drop_unencodable(&mut selection, &source.codec);
+        if dropped > 0 {
+            report.notes.push(format!(
+                "stage 2 iteration {k}: {dropped} selected image(s) dropped: the codec cannot \
+                 encode their label (a row line that misses the image above the bottom row)"
+            ));
+        }
         if keeps_best(config) {
             score_step(
                 &ctx,

@@ -110,6 +110,11 @@ pub struct LabelCounts {
     pub rejected: usize,
     /// Rejected pairs per violated constraint (a pair may count under several).
     pub rejections: BTreeMap<String, usize>,
+    /// Selected images dropped because the codec cannot turn their label into target heatmaps
+    /// (a row line that misses the image above the bottom row, a VP below it); not counted in
+    /// `images`.
+    #[serde(default)]
+    pub unencodable: usize,
 }
 
 /// One stage-2 iteration.

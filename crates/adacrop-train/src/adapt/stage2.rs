@@ -7,7 +7,7 @@ use std::collections::BTreeSet;
 
 use adacrop_geometry::pseudo_label::LabelSource;
 use adacrop_geometry::{KeypointTriple, PseudoLabeler, StereoKeypoints};
-use adacrop_model::codec::DecodedKeypoints;
+use adacrop_model::codec::{DecodedKeypoints, HeatmapCodec};
 
 use crate::adapt::report::{FIT_CAP_PX, LabelCounts, StepFit};
 
@@ -58,6 +58,22 @@ fn finish_counts(out: &mut Selection) {
         .iter()
         .filter(|s| s.mask[1] != s.mask[2])
         .count();
+}
+
+/// Drop the samples whose label the codec cannot encode as target heatmaps (a decoded prediction
+/// can be such a triangle: a row line that leaves the image only beyond the VP, a VP below the
+/// bottom row). A horizontal flip maps the image rectangle onto itself, so a label that encodes
+/// encodes flipped too. Records the number in `counts.unencodable` and recounts the images and
+/// intercepts; returns it.
+pub fn drop_unencodable(selection: &mut Selection, codec: &HeatmapCodec) -> usize {
+    let before = selection.samples.len();
+    selection
+        .samples
+        .retain(|s| codec.target_points(&s.label).is_ok());
+    let dropped = before - selection.samples.len();
+    selection.counts.unencodable = dropped;
+    finish_counts(selection);
+    dropped
 }
 
 /// The pseudo-labels of one iteration.
@@ -421,6 +437,49 @@ mod tests {
         assert!((fit.mean_capped_px - mean).abs() < 1e-9);
         let exact = prior_fit(&labeler, &pairs[..1], &predicted, "x");
         assert!(exact.mean_capped_px < 1e-6 && exact.median_terms_px.iter().all(|t| *t < 1e-6));
+        Ok(())
+    }
+
+    /// A label the codec cannot encode (its left row line leaves the image only beyond the VP)
+    /// is dropped and counted; the encodable one stays, and the image counts follow.
+    #[test]
+    fn unencodable_labels_are_dropped_and_counted() -> Result<(), String> {
+        let codec = HeatmapCodec::new(adacrop_model::codec::HeatmapCodecConfig::new(
+            (320, 224),
+            (56, 80),
+        ))
+        .map_err(|e| e.to_string())?;
+        let good = plain_triple();
+        let mut bad = good;
+        // VP above the image's top-left corner, left intercept just left of the image: the
+        // segment between them never enters the image.
+        bad.vanishing_point = [-40.0, -30.0];
+        bad.left_intercept = [-2.9, 223.0];
+        assert!(codec.target_points(&good).is_ok());
+        assert!(codec.target_points(&bad).is_err());
+        let sample = |row, label| Sample {
+            row,
+            label,
+            mask: [true; 3],
+            pair: 0,
+        };
+        let mut sel = Selection {
+            samples: vec![sample(0, good), sample(1, bad)],
+            counts: LabelCounts::default(),
+        };
+        finish_counts(&mut sel);
+        assert_eq!((sel.counts.images, sel.counts.intercepts), (2, 4));
+        assert_eq!(drop_unencodable(&mut sel, &codec), 1);
+        assert_eq!(sel.samples.len(), 1);
+        assert_eq!(sel.samples[0].row, 0);
+        assert_eq!(
+            (
+                sel.counts.images,
+                sel.counts.intercepts,
+                sel.counts.unencodable
+            ),
+            (1, 2, 1)
+        );
         Ok(())
     }
 
