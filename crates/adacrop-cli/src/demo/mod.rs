@@ -15,7 +15,7 @@ use adacrop_data::{Progress, Split};
 use adacrop_geometry::Rig;
 use adacrop_model::backend::default_device;
 use adacrop_synth::{Domain, GenerateSpec, PoseRanges, RenderOptions, SplitPlan, Synthesizer};
-use adacrop_train::adapt::{AdaptOptions, Method, adapt};
+use adacrop_train::adapt::{AdaptOptions, Method, adapt, border_choice};
 use adacrop_train::evaluate::{Evaluation, evaluate_split};
 use adacrop_train::metrics::{KeypointMetrics, Metrics};
 use adacrop_train::model::TrainedModel;
@@ -353,7 +353,7 @@ pub fn run_demo(
                 border_reference: report
                     .stage1
                     .as_ref()
-                    .and_then(|s| report::border_choice(&s.border_candidates)),
+                    .and_then(|s| border_choice(&s.border_candidates)),
                 iterations: report
                     .iterations
                     .iter()

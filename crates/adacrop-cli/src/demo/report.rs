@@ -2,7 +2,7 @@
 //! Table I per target, the stage-1 gate decisions, pseudo-labels accepted per iteration and the
 //! timing of every phase.
 
-use adacrop_train::adapt::{BorderCandidate, GateDecision, LabelCounts};
+use adacrop_train::adapt::{GateDecision, LabelCounts};
 use adacrop_train::metrics::KEYPOINT_LABELS;
 use serde::Serialize;
 
@@ -438,24 +438,6 @@ pub fn summary_table(r: &DemoReport) -> String {
     s
 }
 
-/// The chosen border reference and every candidate's median prior misfit, e.g. `source
-/// (adapted 272.8 px, source 140.5 px)`; `None` without candidates (a single reference).
-pub fn border_choice(candidates: &[BorderCandidate]) -> Option<String> {
-    let chosen = candidates.iter().find(|c| c.chosen)?;
-    let each: Vec<String> = candidates
-        .iter()
-        .map(|c| {
-            let m = c.fit.as_ref().and_then(|f| f.median_px);
-            format!(
-                "{} {}",
-                c.border_reference,
-                m.map_or("unmeasured".into(), |m| format!("{m:.1} px"))
-            )
-        })
-        .collect();
-    Some(format!("{} ({})", chosen.border_reference, each.join(", ")))
-}
-
 #[cfg(test)]
 mod tests {
     use super::super::plan::{Plan, Preset};
@@ -494,37 +476,6 @@ mod tests {
                 seconds: 1.0,
             }],
         }
-    }
-
-    #[test]
-    fn border_choice_names_the_chosen_candidate_and_every_fit() {
-        use adacrop_train::adapt::StepFit;
-        let fit = |m: Option<f64>| StepFit {
-            step: "stage 1".into(),
-            pairs: 4,
-            unmapped: 0,
-            median_px: m,
-            mean_capped_px: 0.0,
-            median_terms_px: [0.0; 3],
-        };
-        let c = |name: &str, m: Option<f64>, chosen: bool| BorderCandidate {
-            border_reference: name.into(),
-            fit: Some(fit(m)),
-            chosen,
-        };
-        assert_eq!(border_choice(&[]), None);
-        assert_eq!(
-            border_choice(&[
-                c("adapted", Some(272.81), false),
-                c("source", Some(140.5), true)
-            ])
-            .as_deref(),
-            Some("source (adapted 272.8 px, source 140.5 px)")
-        );
-        assert_eq!(
-            border_choice(&[c("adapted", None, true), c("source", None, false)]).as_deref(),
-            Some("adapted (adapted unmeasured, source unmeasured)")
-        );
     }
 
     #[test]

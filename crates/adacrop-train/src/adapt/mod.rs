@@ -52,7 +52,7 @@ use serde::{Deserialize, Serialize};
 pub use config::{AdabnScope, AdaptConfig, BorderReference, KeepRule, Method};
 pub use report::{
     AdaptReport, BorderCandidate, EvalPoint, GateDecision, IterationReport, KeptStep, LabelCounts,
-    StepFit,
+    StepFit, border_choice,
 };
 pub use stage2::{Sample, Selection, TargetPair};
 
@@ -1065,30 +1065,16 @@ fn run_stage1(
         }
     }
     tried[chosen].2.chosen = true;
-    if tried.len() > 1 {
-        let c = &tried[chosen].2;
-        report.notes.push(format!(
-            "stage 1: border reference {} chosen by the prior fit (median misfit {})",
-            c.border_reference,
-            tried
-                .iter()
-                .map(|t| format!(
-                    "{} {}",
-                    t.2.border_reference,
-                    t.2.fit
-                        .as_ref()
-                        .and_then(|f| f.median_px)
-                        .map_or("unmeasured".to_string(), |m| format!("{m:.1} px"))
-                ))
-                .collect::<Vec<_>>()
-                .join(", ")
-        ));
-    }
     let border_candidates: Vec<BorderCandidate> = if tried.len() > 1 {
         tried.iter().map(|t| t.2.clone()).collect()
     } else {
         Vec::new()
     };
+    if let Some(choice) = report::border_choice(&border_candidates) {
+        report.notes.push(format!(
+            "stage 1: border reference chosen by the prior fit (median misfit): {choice}"
+        ));
+    }
     let (model, steps, _) = tried.swap_remove(chosen);
     *decoder = model;
     let after_pred = predict_rows(decoder, codec, &target.table, ctx.rows(), &ctx.infer)?;

@@ -234,6 +234,24 @@ pub struct BorderCandidate {
     pub chosen: bool,
 }
 
+/// The chosen border reference and every candidate's median prior misfit, e.g. `source
+/// (adapted 272.8 px, source 140.5 px)`; `None` without candidates (a single reference).
+pub fn border_choice(candidates: &[BorderCandidate]) -> Option<String> {
+    let chosen = candidates.iter().find(|c| c.chosen)?;
+    let each: Vec<String> = candidates
+        .iter()
+        .map(|c| {
+            let m = c.fit.as_ref().and_then(|f| f.median_px);
+            format!(
+                "{} {}",
+                c.border_reference,
+                m.map_or("unmeasured".into(), |m| format!("{m:.1} px"))
+            )
+        })
+        .collect();
+    Some(format!("{} ({})", chosen.border_reference, each.join(", ")))
+}
+
 /// The cap on one pair's summed residuals in [`StepFit::mean_capped_px`], px.
 pub const FIT_CAP_PX: f64 = 1000.0;
 
@@ -281,4 +299,39 @@ pub fn table_markdown(report: &AdaptReport) -> String {
         s.push_str("; after / before is of that step.\n");
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn border_choice_names_the_chosen_candidate_and_every_fit() {
+        let fit = |m: Option<f64>| StepFit {
+            step: "stage 1".into(),
+            pairs: 4,
+            unmapped: 0,
+            median_px: m,
+            mean_capped_px: 0.0,
+            median_terms_px: [0.0; 3],
+        };
+        let c = |name: &str, m: Option<f64>, chosen: bool| BorderCandidate {
+            border_reference: name.into(),
+            fit: Some(fit(m)),
+            chosen,
+        };
+        assert_eq!(border_choice(&[]), None);
+        assert_eq!(
+            border_choice(&[
+                c("adapted", Some(272.81), false),
+                c("source", Some(140.5), true)
+            ])
+            .as_deref(),
+            Some("source (adapted 272.8 px, source 140.5 px)")
+        );
+        assert_eq!(
+            border_choice(&[c("adapted", None, true), c("source", None, false)]).as_deref(),
+            Some("adapted (adapted unmeasured, source unmeasured)")
+        );
+    }
 }
