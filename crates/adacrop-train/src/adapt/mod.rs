@@ -1020,7 +1020,7 @@ fn run_stage1(
         BorderReference::Adapted => &[BorderReference::Adapted],
         BorderReference::Source => &[BorderReference::Source],
     };
-    let mut tried: Vec<(KeypointDecoder, Vec<Stage1Step>, BorderCandidate)> = Vec::new();
+    let mut tried: Vec<Stage1Run> = Vec::new();
     for &reference in candidates {
         let mut references = adapted.clone();
         if reference == BorderReference::Source {
@@ -1029,26 +1029,25 @@ fn run_stage1(
             stage1::take_border_points(&mut references, &before_adabn);
         }
         let (model, steps) = train_stage1(ctx, decoder, &references, horizon_band, reference)?;
-        let fit = if candidates.len() > 1 {
-            let predicted = predict_rows(&model, codec, &target.table, ctx.rows(), &ctx.infer)?;
-            Some(stage2::prior_fit(
+        let predicted = predict_rows(&model, codec, &target.table, ctx.rows(), &ctx.infer)?;
+        let fit = (candidates.len() > 1).then(|| {
+            stage2::prior_fit(
                 labeler,
                 &target.pairs,
                 &predicted,
                 &format!("stage 1 ({})", reference.name()),
-            ))
-        } else {
-            None
-        };
-        tried.push((
+            )
+        });
+        tried.push(Stage1Run {
             model,
             steps,
-            BorderCandidate {
+            predicted,
+            candidate: BorderCandidate {
                 border_reference: reference.name().to_string(),
                 fit,
                 chosen: false,
             },
-        ));
+        });
     }
     // The lowest median misfit wins; the first candidate (`adapted`) on a tie or where no
     // median could be measured.
@@ -1060,13 +1059,13 @@ fn run_stage1(
     };
     let mut chosen = 0;
     for (i, t) in tried.iter().enumerate().skip(1) {
-        if score(&t.2) < score(&tried[chosen].2) {
+        if score(&t.candidate) < score(&tried[chosen].candidate) {
             chosen = i;
         }
     }
-    tried[chosen].2.chosen = true;
+    tried[chosen].candidate.chosen = true;
     let border_candidates: Vec<BorderCandidate> = if tried.len() > 1 {
-        tried.iter().map(|t| t.2.clone()).collect()
+        tried.iter().map(|t| t.candidate.clone()).collect()
     } else {
         Vec::new()
     };
@@ -1075,9 +1074,13 @@ fn run_stage1(
             "stage 1: border reference chosen by the prior fit (median misfit): {choice}"
         ));
     }
-    let (model, steps, _) = tried.swap_remove(chosen);
+    let Stage1Run {
+        model,
+        steps,
+        predicted: after_pred,
+        ..
+    } = tried.swap_remove(chosen);
     *decoder = model;
-    let after_pred = predict_rows(decoder, codec, &target.table, ctx.rows(), &ctx.infer)?;
     let after = stage1::gate(
         &stereo_predictions(&target.pairs, &after_pred),
         config.gate.vp_disparity_px,
@@ -1109,6 +1112,15 @@ fn run_stage1(
         vp_shift_px: shift.iter().sum::<f64>() / shift.len().max(1) as f64,
         seconds: 0.0,
     })
+}
+
+/// One stage-1 run of a border-reference candidate: the trained model, its step log, its
+/// predictions on the adapt rows and its report entry.
+struct Stage1Run {
+    model: KeypointDecoder,
+    steps: Vec<Stage1Step>,
+    predicted: Vec<DecodedKeypoints>,
+    candidate: BorderCandidate,
 }
 
 /// Stage 1's optimiser steps from `start` with the tethers' `references` (one per feature
