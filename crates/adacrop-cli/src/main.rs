@@ -9,6 +9,12 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+/// mimalloc instead of glibc's malloc: training allocates and frees the same 10-35 MB buffers
+/// every step, which glibc gave back to the OS and faulted in again (11-15 % of the decoder's
+/// training step at batch 16; docs/model.md, "Decoder speed").
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 /// Self-supervised adaptation of under-canopy crop-row keypoint perception (AdaCropFollow).
 #[derive(Debug, Parser)]
 #[command(name = "adacrop", version, about, long_about = None)]

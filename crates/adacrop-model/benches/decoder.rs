@@ -10,6 +10,10 @@
 //! `ADACROP_BENCH_BATCH=N` restrict our rows to one token grid and batch size (PyTorch's run
 //! all of theirs); `ADACROP_BENCH_AB=0` skips the A/B against burn's modules (for profiling).
 
+/// The CLI's allocator (see `adacrop-cli`'s `main.rs`), so that the timings are the CLI's.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use std::collections::BTreeMap;
 use std::process::Command;
 use std::time::Instant;

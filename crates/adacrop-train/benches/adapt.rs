@@ -7,6 +7,10 @@
 //! its own in a temporary folder: a 3-epoch early-corn source on 60 frames and a 300-pair
 //! late-brown-corn target (this preparation is not timed).
 
+/// The CLI's allocator (see `adacrop-cli`'s `main.rs`), so that the timings are the CLI's.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 

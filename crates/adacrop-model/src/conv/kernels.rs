@@ -32,6 +32,14 @@
 //!   image, so along each axis `out[2i] = 3/4 x[i] + 1/4 x[max(i - 1, 0)]` and
 //!   `out[2i + 1] = 3/4 x[i] + 1/4 x[min(i + 1, n - 1)]`.
 //!
+//! - **Buffers**: the padded operands, the GEMM outputs and the weight gradient's partial sums
+//!   come from and go back to [`pool`] (their contents are unspecified: each is written before
+//!   it is read; a test runs every kernel on NaN-filled buffers); the copies move blocks of
+//!   [`CHANNEL_BLOCK`] channels. The up-sampled convolution's input gradient is taken through
+//!   the up-sampling's adjoint straight from the GEMMs' channels-last output
+//!   ([`upsample2_adjoint_positions`]). None of this changes a sum: the results are the same
+//!   bits as before these changes (checked on the demo's checkpoints).
+//!
 //! These are the textbook identities of convolution backpropagation; the tests compare every
 //! kernel with a direct loop over the definition.
 
@@ -41,9 +49,12 @@
 // bounds; the shapes are checked by assertions before.
 #![allow(unsafe_code)]
 
+use super::pool;
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
-/// A batch in the flat, zero-padded, channels-last layout of the module documentation.
+/// A batch in the flat, zero-padded, channels-last layout of the module documentation. Its
+/// buffer comes from and goes back to the [`pool`].
 pub(crate) struct Padded {
     data: Vec<f32>,
     n: usize,
@@ -52,32 +63,84 @@ pub(crate) struct Padded {
     w: usize,
 }
 
+impl Drop for Padded {
+    fn drop(&mut self) {
+        pool::give(std::mem::take(&mut self.data));
+    }
+}
+
+impl std::fmt::Debug for Padded {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Padded")
+            .field("n", &self.n)
+            .field("c", &self.c)
+            .field("h", &self.h)
+            .field("w", &self.w)
+            .finish_non_exhaustive()
+    }
+}
+
 /// How many fixed slices the weight gradient's reduction over positions is cut into.
 pub(crate) const REDUCTION_CHUNKS: usize = 8;
 
+/// Channels per block of the layout copies: the copies move blocks of this many channels, so
+/// that the channels-last side is written (or read) in runs of whole cache lines.
+const CHANNEL_BLOCK: usize = 16;
+
 impl Padded {
+    /// A padded batch of `n` images `[c, h, w]` whose guard rows and padding ring are zero and
+    /// whose interior is unspecified, and the interior rows to fill, per image: the closure
+    /// gets each image's `(h + 2)(w + 2) c` floats and fills pixels `1..=w` of rows `1..=h`.
+    fn filled(
+        n: usize,
+        c: usize,
+        h: usize,
+        w: usize,
+        fill: impl Fn(usize, &mut [f32]) + Sync,
+    ) -> Self {
+        let row = w + 2;
+        let guard = row + 1;
+        let image = (h + 2) * row * c;
+        let mut data = pool::take(2 * guard * c + n * image);
+        let (head, rest) = data.split_at_mut(guard * c);
+        let (images, tail) = rest.split_at_mut(n * image);
+        head.fill(0.0);
+        tail.fill(0.0);
+        images
+            .par_chunks_mut(image)
+            .enumerate()
+            .for_each(|(i, img)| {
+                img[..row * c].fill(0.0);
+                img[(h + 1) * row * c..].fill(0.0);
+                for y in 1..=h {
+                    let r = &mut img[y * row * c..(y + 1) * row * c];
+                    r[..c].fill(0.0);
+                    r[(w + 1) * c..].fill(0.0);
+                }
+                fill(i, img);
+            });
+        Self { data, n, c, h, w }
+    }
+
     /// Copies `x` (`[n, c, h, w]`, contiguous) into the padded layout.
     pub(crate) fn from_nchw(x: &[f32], n: usize, c: usize, h: usize, w: usize) -> Self {
         assert_eq!(x.len(), n * c * h * w, "input length and shape disagree");
         let row = w + 2;
-        let guard = row + 1;
-        let image = (h + 2) * row * c;
-        let mut data = vec![0.0f32; (2 * guard) * c + n * image];
-        data[guard * c..guard * c + n * image]
-            .par_chunks_mut(image)
-            .zip(x.par_chunks(c * h * w))
-            .for_each(|(dst, src)| {
-                for y in 0..h {
-                    let out_row = &mut dst[(y + 1) * row * c..(y + 2) * row * c];
-                    for ci in 0..c {
-                        let in_row = &src[(ci * h + y) * w..(ci * h + y + 1) * w];
-                        for (xx, &v) in in_row.iter().enumerate() {
-                            out_row[(xx + 1) * c + ci] = v;
+        Self::filled(n, c, h, w, |i, dst| {
+            let src = &x[i * c * h * w..(i + 1) * c * h * w];
+            for y in 0..h {
+                let out_row = &mut dst[(y + 1) * row * c..(y + 2) * row * c];
+                for c0 in (0..c).step_by(CHANNEL_BLOCK) {
+                    let cb = CHANNEL_BLOCK.min(c - c0);
+                    for xx in 0..w {
+                        let px = &mut out_row[(xx + 1) * c + c0..(xx + 1) * c + c0 + cb];
+                        for (j, o) in px.iter_mut().enumerate() {
+                            *o = src[((c0 + j) * h + y) * w + xx];
                         }
                     }
                 }
-            });
-        Self { data, n, c, h, w }
+            }
+        })
     }
 
     /// Copies the bilinear x2 up-sampling of `x` (`[n, c, h, w]`, contiguous), an
@@ -86,36 +149,31 @@ impl Padded {
         assert_eq!(x.len(), n * c * h * w, "input length and shape disagree");
         let (h2, w2) = (2 * h, 2 * w);
         let row = w2 + 2;
-        let guard = row + 1;
-        let image = (h2 + 2) * row * c;
-        let mut data = vec![0.0f32; (2 * guard) * c + n * image];
-        let cols = taps2(w);
-        data[guard * c..guard * c + n * image]
-            .par_chunks_mut(image)
-            .zip(x.par_chunks(c * h * w))
-            .for_each(|(dst, src)| {
-                let mut line = vec![0.0f32; w];
-                for (yy, &(y0, y1)) in taps2(h).iter().enumerate() {
-                    let out_row = &mut dst[(yy + 1) * row * c..(yy + 2) * row * c];
-                    for ci in 0..c {
-                        let plane = &src[ci * h * w..(ci + 1) * h * w];
+        let (rows, cols) = (taps2(h), taps2(w));
+        Self::filled(n, c, h2, w2, |i, dst| {
+            let src = &x[i * c * h * w..(i + 1) * c * h * w];
+            // The vertical pass of one block of channels, `[cb, w]`.
+            let mut lines = vec![0.0f32; CHANNEL_BLOCK * w];
+            for (yy, &(y0, y1)) in rows.iter().enumerate() {
+                let out_row = &mut dst[(yy + 1) * row * c..(yy + 2) * row * c];
+                for c0 in (0..c).step_by(CHANNEL_BLOCK) {
+                    let cb = CHANNEL_BLOCK.min(c - c0);
+                    for (j, line) in lines.chunks_mut(w).take(cb).enumerate() {
+                        let plane = &src[(c0 + j) * h * w..(c0 + j + 1) * h * w];
                         let (r0, r1) = (&plane[y0 * w..(y0 + 1) * w], &plane[y1 * w..(y1 + 1) * w]);
                         for ((l, &a), &b) in line.iter_mut().zip(r0).zip(r1) {
                             *l = 0.75 * a + 0.25 * b;
                         }
-                        for (xx, &(x0, x1)) in cols.iter().enumerate() {
-                            out_row[(xx + 1) * c + ci] = 0.75 * line[x0] + 0.25 * line[x1];
+                    }
+                    for (xx, &(x0, x1)) in cols.iter().enumerate() {
+                        let px = &mut out_row[(xx + 1) * c + c0..(xx + 1) * c + c0 + cb];
+                        for (j, o) in px.iter_mut().enumerate() {
+                            *o = 0.75 * lines[j * w + x0] + 0.25 * lines[j * w + x1];
                         }
                     }
                 }
-            });
-        Self {
-            data,
-            n,
-            c,
-            h: h2,
-            w: w2,
-        }
+            }
+        })
     }
 
     fn row(&self) -> usize {
@@ -157,8 +215,62 @@ fn taps2(len: usize) -> Vec<(usize, usize)> {
         .collect()
 }
 
+/// The adjoint of the bilinear x2 up-sampling, reading the gradient of the up-sampled batch
+/// where [`forward_positions`] leaves it: `d` is `[P, c]` at the padded positions of an
+/// `[n, c, 2h, 2w]` batch (only the interior is read); the result is `[n, c, h, w]`. The same
+/// sums as [`upsample2_adjoint`], in the same order for every element (so the same bits),
+/// vectorised over the channels and without the copy of `d` to `[n, c, 2h, 2w]`.
+pub(crate) fn upsample2_adjoint_positions(
+    d: &[f32],
+    n: usize,
+    c: usize,
+    h: usize,
+    w: usize,
+) -> Vec<f32> {
+    let row = 2 * w + 2;
+    let image = (2 * h + 2) * row * c;
+    assert_eq!(d.len(), n * image, "gradient length and shape disagree");
+    let (rows, cols) = (taps2(h), taps2(w));
+    let mut out = vec![0.0f32; n * c * h * w];
+    out.par_chunks_mut(c * h * w)
+        .zip(d.par_chunks(image))
+        .for_each(|(dst, src)| {
+            // The input gradient channels-last, [h, w, c], and one row of it, [w, c].
+            let mut acc = vec![0.0f32; h * w * c];
+            let mut line = vec![0.0f32; w * c];
+            for (yy, &(y0, y1)) in rows.iter().enumerate() {
+                // Columns first: the output row's 2w pixels onto w.
+                line.fill(0.0);
+                let in_row = &src[(yy + 1) * row * c..(yy + 2) * row * c];
+                for (xo, &(x0, x1)) in cols.iter().enumerate() {
+                    let v = &in_row[(xo + 1) * c..(xo + 2) * c];
+                    for (l, &g) in line[x0 * c..(x0 + 1) * c].iter_mut().zip(v) {
+                        *l += 0.75 * g;
+                    }
+                    for (l, &g) in line[x1 * c..(x1 + 1) * c].iter_mut().zip(v) {
+                        *l += 0.25 * g;
+                    }
+                }
+                for (a, &l) in acc[y0 * w * c..(y0 + 1) * w * c].iter_mut().zip(&line) {
+                    *a += 0.75 * l;
+                }
+                for (a, &l) in acc[y1 * w * c..(y1 + 1) * w * c].iter_mut().zip(&line) {
+                    *a += 0.25 * l;
+                }
+            }
+            for (p, px) in acc.chunks(c).enumerate() {
+                for (ci, &v) in px.iter().enumerate() {
+                    dst[ci * h * w + p] = v;
+                }
+            }
+        });
+    out
+}
+
 /// The adjoint of the bilinear x2 up-sampling: `d` (`[n, c, 2h, 2w]`, the gradient of the
-/// up-sampled batch) summed back onto the `[n, c, h, w]` input.
+/// up-sampled batch) summed back onto the `[n, c, h, w]` input (the reference of
+/// [`upsample2_adjoint_positions`]).
+#[cfg(test)]
 pub(crate) fn upsample2_adjoint(d: &[f32], n: usize, c: usize, h: usize, w: usize) -> Vec<f32> {
     assert_eq!(
         d.len(),
@@ -198,7 +310,17 @@ fn parallelism(m: usize, n: usize, k: usize) -> gemm::Parallelism {
 
 /// The forward convolution of `x` with `weight` (`[cout, cin, 3, 3]`), as `[n, cout, h, w]`.
 pub(crate) fn forward(x: &Padded, weight: &[f32], cout: usize) -> Vec<f32> {
-    let (n, cin, h, w) = (x.n, x.c, x.h, x.w);
+    let y = forward_positions(x, weight, cout);
+    let out = interior_nchw(&y, x.n, cout, x.h, x.w);
+    pool::give(y);
+    out
+}
+
+/// The forward convolution at every padded position of `x`: `[P, cout]` row-major (the
+/// positions of the padded layout without its guard rows; the values on the padding ring are
+/// not the convolution's and are to be ignored), in a buffer from the [`pool`].
+pub(crate) fn forward_positions(x: &Padded, weight: &[f32], cout: usize) -> Vec<f32> {
+    let cin = x.c;
     assert_eq!(
         weight.len(),
         cout * cin * 9,
@@ -218,7 +340,8 @@ pub(crate) fn forward(x: &Padded, weight: &[f32], cout: usize) -> Vec<f32> {
             }
         }
     }
-    let mut y = vec![0.0f32; p * cout];
+    // Unspecified contents are fine: the first GEMM (`read_dst` false) overwrites `y`.
+    let mut y = pool::take(p * cout);
     for a in 0..3 {
         // SAFETY: the lhs reads rows `a (W + 2) + p' .. + 3` (in units of cin) for p' < P, whose
         // last element is at (P + 2 G) cin - 1 = data.len() - 1; the rhs is `taps[a]`
@@ -247,22 +370,45 @@ pub(crate) fn forward(x: &Padded, weight: &[f32], cout: usize) -> Vec<f32> {
             );
         }
     }
-    // The interior pixels, back to [n, cout, h, w].
+    y
+}
+
+/// Returns a buffer of [`forward_positions`] to the [`pool`].
+pub(crate) fn give_back(buffer: Vec<f32>) {
+    pool::give(buffer);
+}
+
+/// The interior pixels of `y` (`[P, c]` at the padded positions of an `[n, c, h, w]` batch),
+/// as `[n, c, h, w]`.
+fn interior_nchw(y: &[f32], n: usize, c: usize, h: usize, w: usize) -> Vec<f32> {
     let row = w + 2;
-    let mut out = vec![0.0f32; n * cout * h * w];
-    out.par_chunks_mut(cout * h * w)
-        .zip(y.par_chunks(((h + 2) * row) * cout))
+    let len = n * c * h * w;
+    assert_eq!(
+        y.len(),
+        n * (h + 2) * row * c,
+        "positions and shape disagree"
+    );
+    let mut out: Vec<f32> = Vec::with_capacity(len);
+    out.spare_capacity_mut()[..len]
+        .par_chunks_mut(c * h * w)
+        .zip(y.par_chunks((h + 2) * row * c))
         .for_each(|(dst, src)| {
             for yy in 0..h {
-                let in_row = &src[(yy + 1) * row * cout..(yy + 2) * row * cout];
-                for co in 0..cout {
-                    let out_row = &mut dst[(co * h + yy) * w..(co * h + yy + 1) * w];
-                    for (xx, o) in out_row.iter_mut().enumerate() {
-                        *o = in_row[(xx + 1) * cout + co];
+                let in_row = &src[(yy + 1) * row * c..(yy + 2) * row * c];
+                for c0 in (0..c).step_by(CHANNEL_BLOCK) {
+                    let cb = CHANNEL_BLOCK.min(c - c0);
+                    for xx in 0..w {
+                        let px = &in_row[(xx + 1) * c + c0..(xx + 1) * c + c0 + cb];
+                        for (j, &v) in px.iter().enumerate() {
+                            dst[((c0 + j) * h + yy) * w + xx] = MaybeUninit::new(v);
+                        }
                     }
                 }
             }
         });
+    // SAFETY: the loop above wrote every element of `out[..len]`: each image's chunk of
+    // `c h w` values at every (channel, row, column).
+    unsafe { out.set_len(len) };
     out
 }
 
@@ -300,10 +446,11 @@ pub(crate) fn weight_grad(x: &Padded, grad: &Padded) -> Vec<f32> {
         .map(|s| {
             let start = (s * chunk).min(p);
             let len = chunk.min(p - start);
-            let mut dst = vec![0.0f32; 3 * k * cout];
             if len == 0 {
-                return dst;
+                return vec![0.0f32; 3 * k * cout];
             }
+            // Unspecified contents are fine: each GEMM (`read_dst` false) overwrites its part.
+            let mut dst = pool::take(3 * k * cout);
             for a in 0..3 {
                 // SAFETY: lhs element (i, q) is x.data[(a (W + 2) + start + q) cin + i] with
                 // i < 3 cin, q < len: within data as in `forward`. rhs element (q, co) is
@@ -337,10 +484,11 @@ pub(crate) fn weight_grad(x: &Padded, grad: &Padded) -> Vec<f32> {
         })
         .collect();
     let mut sum = vec![0.0f32; 3 * k * cout];
-    for part in &partials {
-        for (s, v) in sum.iter_mut().zip(part) {
+    for part in partials {
+        for (s, v) in sum.iter_mut().zip(&part) {
             *s += v;
         }
+        pool::give(part);
     }
     // sum[a][(b cin + ci) cout + co] -> dW[co, ci, a, b].
     let mut out = vec![0.0f32; cout * cin * 9];
@@ -576,6 +724,64 @@ mod tests {
                     "pixel {j}, output {o}: {got} vs {want}"
                 );
             }
+        }
+    }
+
+    /// The fused adjoint reads the GEMMs' padded, channels-last output and gives the same
+    /// bits as the adjoint of the `[n, c, 2h, 2w]` copy.
+    #[test]
+    fn upsampling_adjoint_from_positions_is_bit_identical() {
+        let [n, c, h, w] = SHAPE;
+        let d = fill(n * c * 4 * h * w, 17);
+        let padded = Padded::from_nchw(&d, n, c, 2 * h, 2 * w);
+        let start = padded.guard() * c;
+        let positions = &padded.data[start..start + padded.positions() * c];
+        assert_eq!(
+            upsample2_adjoint_positions(positions, n, c, h, w),
+            upsample2_adjoint(&d, n, c, h, w)
+        );
+    }
+
+    /// Floats the padded layout of an `[n, c, h, w]` batch takes.
+    fn padded_len([n, c, h, w]: [usize; 4]) -> usize {
+        2 * (w + 3) * c + n * (h + 2) * (w + 2) * c
+    }
+
+    /// With the pool full of NaN buffers of exactly the sizes the kernels ask for, every
+    /// kernel still gives the definition's values: no kernel reads a value it did not write.
+    #[test]
+    fn kernels_do_not_read_stale_pool_buffers() {
+        let [n, c, h, w] = SHAPE;
+        let up_shape = [n, c, 2 * h, 2 * w];
+        let x = fill(n * c * h * w, 18);
+        let weight = fill(COUT * c * 9, 19);
+        let positions = |[n, _, h, w]: [usize; 4]| n * (h + 2) * (w + 2);
+        for _ in 0..2 {
+            pool::poison(&[
+                padded_len(SHAPE),
+                padded_len(up_shape),
+                positions(SHAPE) * COUT,
+                positions(up_shape) * COUT,
+                9 * c * COUT,
+            ]);
+            let padded = Padded::from_nchw(&x, n, c, h, w);
+            assert_close(
+                &forward(&padded, &weight, COUT),
+                &direct(&x, SHAPE, &weight, COUT),
+                1e-5,
+            );
+            let up = upsample_direct(&x, SHAPE);
+            assert_close(
+                &forward(&Padded::from_nchw_upsampled(&x, n, c, h, w), &weight, COUT),
+                &direct(&up, up_shape, &weight, COUT),
+                1e-5,
+            );
+            let g = fill(n * COUT * h * w, 20);
+            let fresh = weight_grad(&padded, &Padded::from_nchw(&g, n, COUT, h, w));
+            assert!(fresh.iter().all(|v| v.is_finite()));
+            // The same weight gradient as with the buffers of the previous iteration.
+            let again = weight_grad(&padded, &Padded::from_nchw(&g, n, COUT, h, w));
+            assert_eq!(fresh, again);
         }
     }
 

@@ -44,6 +44,7 @@ use crate::flex_raw::{flex_f32, flex_tensor};
 use std::borrow::Cow;
 
 mod kernels;
+mod pool;
 
 /// A 3x3 convolution with stride 1, zero padding 1 and no bias, differentiated by the formulas
 /// in the module documentation.
@@ -199,11 +200,15 @@ fn flex_grads(
     let g = kernels::Padded::from_nchw(&gs, n, cout, scale * h, scale * w);
     let dx = need.input.then(|| {
         let adjoint = kernels::adjoint(&ws, cout, cin);
-        let d = kernels::forward(&g, &adjoint, cin);
         let d = if upsample {
-            kernels::upsample2_adjoint(&d, n, cin, h, w)
-        } else {
+            // The gradient of the up-sampled batch goes through the up-sampling's adjoint
+            // straight from the GEMMs' channels-last output.
+            let up = kernels::forward_positions(&g, &adjoint, cin);
+            let d = kernels::upsample2_adjoint_positions(&up, n, cin, h, w);
+            kernels::give_back(up);
             d
+        } else {
+            kernels::forward(&g, &adjoint, cin)
         };
         flex_tensor(d, &[n, cin, h, w], &x)
     });
