@@ -42,6 +42,7 @@ use burn::tensor::{Shape, Slice, Tensor};
 
 use crate::flex_raw::{flex_f32, flex_tensor};
 use std::borrow::Cow;
+use std::sync::Arc;
 
 mod kernels;
 mod pool;
@@ -95,30 +96,34 @@ impl Conv3x3Backend for Flex {
 #[cfg(feature = "wgpu")]
 impl Conv3x3Backend for burn::backend::Cube {}
 
-/// The gradients of [`Conv3x3Backend::conv3x3`] with respect to its input and its weight, each
-/// computed only when asked for. The default is the generic formulas ([`input_grad`],
-/// [`weight_grad`]); flex runs the kernels of [`kernels`].
+/// The backward pass of [`Conv3x3Backend::conv3x3`] and [`Conv3x3Backend::up_conv3x3`]: the
+/// forward keeps what the backward will need ([`Conv3x3Grads::Saved`]), and the backward
+/// computes the gradients with respect to the input and the weight, each only when asked for.
+/// On other backends (wgpu) they are the generic formulas ([`input_grad`], [`weight_grad`]);
+/// flex runs the kernels of [`kernels`] and keeps the forward's padded (up-sampled) input for
+/// the weight gradient rather than building it again.
 pub trait Conv3x3Grads: Backend {
-    /// `(dX, dW)` for the output gradient `grad` of `conv3x3(x, weight)`.
-    fn conv3x3_grads(
-        x: FloatTensor<Self>,
-        weight: FloatTensor<Self>,
-        grad: FloatTensor<Self>,
-        need: Needed,
-    ) -> Grads<Self> {
-        generic_grads::<Self>(x, weight, grad, need, false)
-    }
+    /// What the backward step keeps of the forward.
+    type Saved: Clone + Send + std::fmt::Debug + 'static;
 
-    /// `(dX, dW)` for the output gradient `grad` of `up_conv3x3(x, weight)`: the convolution's
-    /// gradients at the up-sampled size, the input's taken back through the up-sampling.
-    fn up_conv3x3_grads(
+    /// The forward (of `up_conv3x3` with `upsample`, else of `conv3x3`) and what its backward
+    /// needs; `weight_grad`: whether the weight's gradient will be asked for.
+    fn conv3x3_saving(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
+        upsample: bool,
+        weight_grad: bool,
+    ) -> (FloatTensor<Self>, Self::Saved);
+
+    /// `(dX, dW)` for the output gradient `grad` of the forward that `saved` comes from (for
+    /// `up_conv3x3`, the convolution's gradients at the up-sampled size, the input's taken back
+    /// through the up-sampling).
+    fn conv3x3_grads(
+        saved: Self::Saved,
         grad: FloatTensor<Self>,
         need: Needed,
-    ) -> Grads<Self> {
-        generic_grads::<Self>(x, weight, grad, need, true)
-    }
+        upsample: bool,
+    ) -> Grads<Self>;
 }
 
 /// Which of the input and weight gradients a backward step needs.
@@ -163,72 +168,153 @@ fn generic_grads<B: Backend>(
     (dx, dw)
 }
 
-impl Conv3x3Grads for Flex {
-    fn conv3x3_grads(
-        x: FloatTensor<Self>,
-        weight: FloatTensor<Self>,
-        grad: FloatTensor<Self>,
-        need: Needed,
-    ) -> Grads<Self> {
-        flex_grads(x, weight, grad, need, false)
-    }
-
-    fn up_conv3x3_grads(
-        x: FloatTensor<Self>,
-        weight: FloatTensor<Self>,
-        grad: FloatTensor<Self>,
-        need: Needed,
-    ) -> Grads<Self> {
-        flex_grads(x, weight, grad, need, true)
+/// The forward of [`Conv3x3Backend::conv3x3`] (`upsample` false) or
+/// [`Conv3x3Backend::up_conv3x3`] on any backend.
+fn forward_of<B: Conv3x3Backend>(
+    x: FloatTensor<B>,
+    weight: FloatTensor<B>,
+    upsample: bool,
+) -> FloatTensor<B> {
+    if upsample {
+        B::up_conv3x3(x, weight)
+    } else {
+        B::conv3x3(x, weight)
     }
 }
 
-/// The flex kernels' gradients of `conv3x3` (`upsample: false`) and `up_conv3x3` (`true`).
-fn flex_grads(
-    x: FloatTensor<Flex>,
+/// What flex's backward keeps of a convolution's forward.
+#[derive(Debug, Clone)]
+pub struct FlexSaved {
     weight: FloatTensor<Flex>,
-    grad: FloatTensor<Flex>,
-    need: Needed,
-    upsample: bool,
-) -> Grads<Flex> {
-    let (Some((xs, [n, cin, h, w])), Some((ws, [cout, _, _, _])), Some((gs, _))) =
-        (flex4(&x), flex4(&weight), flex4(&grad))
-    else {
-        return generic_grads::<Flex>(x, weight, grad, need, upsample);
-    };
-    let scale = if upsample { 2 } else { 1 };
-    let g = kernels::Padded::from_nchw(&gs, n, cout, scale * h, scale * w);
-    let dx = need.input.then(|| {
-        let adjoint = kernels::adjoint(&ws, cout, cin);
-        let d = if upsample {
-            // The gradient of the up-sampled batch goes through the up-sampling's adjoint
-            // straight from the GEMMs' channels-last output.
-            let up = kernels::forward_positions(&g, &adjoint, cin);
-            let d = kernels::upsample2_adjoint_positions(&up, n, cin, h, w);
-            kernels::give_back(up);
-            d
-        } else {
-            kernels::forward(&g, &adjoint, cin)
+    input: FlexInput,
+}
+
+/// The part of [`FlexSaved`] that stands for the input.
+#[derive(Debug, Clone)]
+enum FlexInput {
+    /// The padded (for `up_conv3x3`, up-sampled) input that the forward's GEMMs read, and the
+    /// input's `[N, Cin, H, W]`: kept when the weight's gradient will be asked for.
+    Padded(Arc<kernels::Padded>, [usize; 4]),
+    /// Only the input's `[N, Cin, H, W]` (the input gradient needs no more).
+    Shape([usize; 4]),
+    /// The input itself, for the generic path (an input the kernels do not take).
+    Tensor(FloatTensor<Flex>),
+}
+
+impl Conv3x3Grads for Flex {
+    type Saved = FlexSaved;
+
+    fn conv3x3_saving(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        upsample: bool,
+        weight_grad: bool,
+    ) -> (FloatTensor<Self>, FlexSaved) {
+        let fast = match (flex4(&x), flex4(&weight)) {
+            (Some((xs, dims @ [n, cin, h, w])), Some((ws, [cout, wcin, 3, 3]))) if wcin == cin => {
+                let (padded, scale) = if upsample {
+                    (kernels::Padded::from_nchw_upsampled(&xs, n, cin, h, w), 2)
+                } else {
+                    (kernels::Padded::from_nchw(&xs, n, cin, h, w), 1)
+                };
+                let out = flex_tensor(
+                    kernels::forward(&padded, &ws, cout),
+                    &[n, cout, scale * h, scale * w],
+                    &x,
+                );
+                let input = if weight_grad {
+                    FlexInput::Padded(Arc::new(padded), dims)
+                } else {
+                    FlexInput::Shape(dims)
+                };
+                Some((out, input))
+            }
+            _ => None,
         };
-        flex_tensor(d, &[n, cin, h, w], &x)
-    });
-    let dw = need.weight.then(|| {
-        let padded = if upsample {
-            kernels::Padded::from_nchw_upsampled(&xs, n, cin, h, w)
-        } else {
-            kernels::Padded::from_nchw(&xs, n, cin, h, w)
+        match fast {
+            Some((out, input)) => (out, FlexSaved { weight, input }),
+            None => (
+                forward_of::<Self>(x.clone(), weight.clone(), upsample),
+                FlexSaved {
+                    weight,
+                    input: FlexInput::Tensor(x),
+                },
+            ),
+        }
+    }
+
+    fn conv3x3_grads(
+        saved: FlexSaved,
+        grad: FloatTensor<Self>,
+        need: Needed,
+        upsample: bool,
+    ) -> Grads<Self> {
+        let FlexSaved { weight, input } = saved;
+        let (padded, [n, cin, h, w]) = match input {
+            FlexInput::Tensor(x) => return generic_grads::<Flex>(x, weight, grad, need, upsample),
+            FlexInput::Padded(padded, dims) => (Some(padded), dims),
+            FlexInput::Shape(dims) => (None, dims),
         };
-        flex_tensor(
-            kernels::weight_grad(&padded, &g),
-            &[cout, cin, 3, 3],
-            &weight,
-        )
-    });
-    (dx, dw)
+        // The forward took the kernels' path, so the weight and the output (and with it its
+        // gradient) are non-empty f32 tensors of these shapes.
+        let (Some((ws, [cout, _, _, _])), Some((gs, _))) = (flex4(&weight), flex4(&grad)) else {
+            unreachable!("a conv3x3 on flex's kernels has an f32 weight and gradient")
+        };
+        let scale = if upsample { 2 } else { 1 };
+        let g = kernels::Padded::from_nchw(&gs, n, cout, scale * h, scale * w);
+        let dx = need.input.then(|| {
+            let adjoint = kernels::adjoint(&ws, cout, cin);
+            let d = if upsample {
+                // The gradient of the up-sampled batch goes through the up-sampling's adjoint
+                // straight from the GEMMs' channels-last output.
+                let up = kernels::forward_positions(&g, &adjoint, cin);
+                let d = kernels::upsample2_adjoint_positions(&up, n, cin, h, w);
+                kernels::give_back(up);
+                d
+            } else {
+                kernels::forward(&g, &adjoint, cin)
+            };
+            flex_tensor(d, &[n, cin, h, w], &weight)
+        });
+        let dw = need.weight.then(|| {
+            let padded = padded.unwrap_or_else(|| {
+                unreachable!("the forward keeps the padded input when the weight is tracked")
+            });
+            flex_tensor(
+                kernels::weight_grad(&padded, &g),
+                &[cout, cin, 3, 3],
+                &weight,
+            )
+        });
+        (dx, dw)
+    }
 }
 
 #[cfg(feature = "wgpu")]
-impl Conv3x3Grads for burn::backend::Cube {}
+impl Conv3x3Grads for burn::backend::Cube {
+    type Saved = (FloatTensor<Self>, FloatTensor<Self>);
+
+    fn conv3x3_saving(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        upsample: bool,
+        _weight_grad: bool,
+    ) -> (FloatTensor<Self>, Self::Saved) {
+        (
+            forward_of::<Self>(x.clone(), weight.clone(), upsample),
+            (x, weight),
+        )
+    }
+
+    fn conv3x3_grads(
+        (x, weight): Self::Saved,
+        grad: FloatTensor<Self>,
+        need: Needed,
+        upsample: bool,
+    ) -> Grads<Self> {
+        generic_grads::<Self>(x, weight, grad, need, upsample)
+    }
+}
 
 /// [`flex_f32`] for a non-empty rank-4 tensor: its values and `[N, C, H, W]` (`None` sends an
 /// empty or other tensor to the backend's generic path).
@@ -334,7 +420,7 @@ struct Conv3x3Backward {
 }
 
 impl<B: Backend + Conv3x3Grads> Backward<B, 2> for Conv3x3Backward {
-    type State = (FloatTensor<B>, FloatTensor<B>);
+    type State = B::Saved;
 
     fn backward(
         self,
@@ -344,16 +430,11 @@ impl<B: Backend + Conv3x3Grads> Backward<B, 2> for Conv3x3Backward {
     ) {
         let [node_x, node_weight] = ops.parents;
         let grad = grads.consume::<B>(&ops.node);
-        let (x, weight) = ops.state;
         let need = Needed {
             input: node_x.is_some(),
             weight: node_weight.is_some(),
         };
-        let (dx, dw) = if self.upsample {
-            B::up_conv3x3_grads(x, weight, grad, need)
-        } else {
-            B::conv3x3_grads(x, weight, grad, need)
-        };
+        let (dx, dw) = B::conv3x3_grads(ops.state, grad, need, self.upsample);
         if let (Some(node), Some(dx)) = (node_x, dx) {
             grads.register::<B>(node.id, dx);
         }
@@ -363,32 +444,34 @@ impl<B: Backend + Conv3x3Grads> Backward<B, 2> for Conv3x3Backward {
     }
 }
 
-/// The autodiff forward of both ops: the inner backend's forward, with `(x, weight)` kept for
-/// the backward step when either is tracked.
+/// The autodiff forward of both ops: the inner backend's forward, keeping what the backward
+/// step needs when either operand is tracked.
 fn tracked_conv<B: Backend + Conv3x3Backend + Conv3x3Grads, C: CheckpointStrategy>(
     x: FloatTensor<Autodiff<B, C>>,
     weight: FloatTensor<Autodiff<B, C>>,
     upsample: bool,
 ) -> FloatTensor<Autodiff<B, C>> {
-    let inner = |x: FloatTensor<B>, w: FloatTensor<B>| {
-        if upsample {
-            B::up_conv3x3(x, w)
-        } else {
-            B::conv3x3(x, w)
-        }
-    };
+    // The backward step asks for the weight's gradient exactly when the weight is tracked.
+    let weight_grad = weight.is_tracked();
     match (Conv3x3Backward { upsample })
         .prepare::<C>([x.node(), weight.node()])
         .compute_bound()
         .stateful()
     {
         OpsKind::Tracked(prep) => {
-            let xp = x.primitive().clone();
-            let wp = weight.primitive().clone();
-            let output = inner(xp.clone(), wp.clone());
-            prep.finish((xp, wp), output)
+            let (output, saved) = B::conv3x3_saving(
+                x.primitive().clone(),
+                weight.primitive().clone(),
+                upsample,
+                weight_grad,
+            );
+            prep.finish(saved, output)
         }
-        OpsKind::UnTracked(prep) => prep.finish(inner(x.into_primitive(), weight.into_primitive())),
+        OpsKind::UnTracked(prep) => prep.finish(forward_of::<B>(
+            x.into_primitive(),
+            weight.into_primitive(),
+            upsample,
+        )),
     }
 }
 
