@@ -34,8 +34,8 @@
 //!
 //! - **Buffers**: the padded operands, the GEMM outputs and the weight gradient's partial sums
 //!   come from and go back to [`pool`] (their contents are unspecified: each is written before
-//!   it is read; a test runs every kernel on NaN-filled buffers); the copies move blocks of
-//!   [`CHANNEL_BLOCK`] channels. The up-sampled convolution's input gradient is taken through
+//!   it is read; a test runs every kernel on NaN-filled buffers); the layout copies are block
+//!   transposes ([`transpose`], 4x4 SSE tiles on x86_64). The up-sampled convolution's input gradient is taken through
 //!   the up-sampling's adjoint straight from the GEMMs' channels-last output
 //!   ([`upsample2_adjoint_positions`]). None of this changes a sum: the results are the same
 //!   bits as before these changes (checked on the demo's checkpoints).
@@ -83,9 +83,111 @@ impl std::fmt::Debug for Padded {
 /// How many fixed slices the weight gradient's reduction over positions is cut into.
 pub(crate) const REDUCTION_CHUNKS: usize = 8;
 
-/// Channels per block of the layout copies: the copies move blocks of this many channels, so
-/// that the channels-last side is written (or read) in runs of whole cache lines.
+/// Channels per block of the up-sampling copy (its two passes work on this many channels).
 const CHANNEL_BLOCK: usize = 16;
+
+/// Transposes a `rows x cols` block: `dst[i * dst_stride + j] = src[j * src_stride + i]` for
+/// `j < rows`, `i < cols` — the layout copies between channels-first and channels-last.
+fn transpose(
+    src: &[f32],
+    src_stride: usize,
+    dst: &mut [MaybeUninit<f32>],
+    dst_stride: usize,
+    rows: usize,
+    cols: usize,
+) {
+    if rows == 0 || cols == 0 {
+        return;
+    }
+    assert!(
+        (rows - 1) * src_stride + cols <= src.len() && (cols - 1) * dst_stride + rows <= dst.len(),
+        "transpose block out of bounds"
+    );
+    // SAFETY: the assertion bounds every index the kernel reads and writes (see its contract).
+    unsafe {
+        transpose_raw(
+            src.as_ptr(),
+            src_stride,
+            dst.as_mut_ptr().cast::<f32>(),
+            dst_stride,
+            rows,
+            cols,
+        )
+    }
+}
+
+/// [`transpose`] into an initialised slice.
+fn transpose_init(
+    src: &[f32],
+    src_stride: usize,
+    dst: &mut [f32],
+    dst_stride: usize,
+    rows: usize,
+    cols: usize,
+) {
+    // SAFETY: `MaybeUninit<f32>` has the layout of `f32`, and `transpose` only writes
+    // initialised values, so `dst` stays initialised.
+    let dst = unsafe { &mut *(std::ptr::from_mut(dst) as *mut [MaybeUninit<f32>]) };
+    transpose(src, src_stride, dst, dst_stride, rows, cols);
+}
+
+/// The kernel of [`transpose`]: 4x4 tiles with SSE shuffles on x86_64 (SSE is part of its
+/// baseline), element by element for the edges and on other targets.
+///
+/// # Safety
+///
+/// `src + j * src_stride + i` must be readable and `dst + i * dst_stride + j` writable for every
+/// `j < rows`, `i < cols`.
+unsafe fn transpose_raw(
+    src: *const f32,
+    src_stride: usize,
+    dst: *mut f32,
+    dst_stride: usize,
+    rows: usize,
+    cols: usize,
+) {
+    #[cfg(target_arch = "x86_64")]
+    let (rows4, cols4) = (rows / 4 * 4, cols / 4 * 4);
+    #[cfg(not(target_arch = "x86_64"))]
+    let (rows4, cols4) = (0, 0);
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{
+            _mm_loadu_ps, _mm_movehl_ps, _mm_movelh_ps, _mm_storeu_ps, _mm_unpackhi_ps,
+            _mm_unpacklo_ps,
+        };
+        for j in (0..rows4).step_by(4) {
+            for i in (0..cols4).step_by(4) {
+                // SAFETY: rows j..j + 4 and columns i..i + 4 are inside the block.
+                unsafe {
+                    let s = src.add(j * src_stride + i);
+                    let r0 = _mm_loadu_ps(s);
+                    let r1 = _mm_loadu_ps(s.add(src_stride));
+                    let r2 = _mm_loadu_ps(s.add(2 * src_stride));
+                    let r3 = _mm_loadu_ps(s.add(3 * src_stride));
+                    // (r0_0 r1_0 r0_1 r1_1), (r2_0 r3_0 r2_1 r3_1), and the same of lanes 2, 3.
+                    let lo01 = _mm_unpacklo_ps(r0, r1);
+                    let lo23 = _mm_unpacklo_ps(r2, r3);
+                    let hi01 = _mm_unpackhi_ps(r0, r1);
+                    let hi23 = _mm_unpackhi_ps(r2, r3);
+                    let d = dst.add(i * dst_stride + j);
+                    _mm_storeu_ps(d, _mm_movelh_ps(lo01, lo23));
+                    _mm_storeu_ps(d.add(dst_stride), _mm_movehl_ps(lo23, lo01));
+                    _mm_storeu_ps(d.add(2 * dst_stride), _mm_movelh_ps(hi01, hi23));
+                    _mm_storeu_ps(d.add(3 * dst_stride), _mm_movehl_ps(hi23, hi01));
+                }
+            }
+        }
+    }
+    // The edges: columns cols4.. of the first rows4 rows, then every column of the rest.
+    for j in 0..rows {
+        let from = if j < rows4 { cols4 } else { 0 };
+        for i in from..cols {
+            // SAFETY: j < rows, i < cols.
+            unsafe { *dst.add(i * dst_stride + j) = *src.add(j * src_stride + i) };
+        }
+    }
+}
 
 impl Padded {
     /// A padded batch of `n` images `[c, h, w]` whose guard rows and padding ring are zero and
@@ -129,16 +231,9 @@ impl Padded {
         Self::filled(n, c, h, w, |i, dst| {
             let src = &x[i * c * h * w..(i + 1) * c * h * w];
             for y in 0..h {
-                let out_row = &mut dst[(y + 1) * row * c..(y + 2) * row * c];
-                for c0 in (0..c).step_by(CHANNEL_BLOCK) {
-                    let cb = CHANNEL_BLOCK.min(c - c0);
-                    for xx in 0..w {
-                        let px = &mut out_row[(xx + 1) * c + c0..(xx + 1) * c + c0 + cb];
-                        for (j, o) in px.iter_mut().enumerate() {
-                            *o = src[((c0 + j) * h + y) * w + xx];
-                        }
-                    }
-                }
+                // Row y of every channel ([c, w], stride h w) -> pixels 1..=w of padded row y + 1.
+                let out_row = &mut dst[(y + 1) * row * c + c..(y + 2) * row * c];
+                transpose_init(&src[y * w..], h * w, out_row, c, c, w);
             }
         })
     }
@@ -152,25 +247,30 @@ impl Padded {
         let (rows, cols) = (taps2(h), taps2(w));
         Self::filled(n, c, h2, w2, |i, dst| {
             let src = &x[i * c * h * w..(i + 1) * c * h * w];
-            // The vertical pass of one block of channels, `[cb, w]`.
+            // The vertical pass of one block of channels, `[cb, w]`, and the horizontal pass
+            // after it, `[cb, 2w]`, which is then transposed into the padded row.
             let mut lines = vec![0.0f32; CHANNEL_BLOCK * w];
+            let mut wide = vec![0.0f32; CHANNEL_BLOCK * w2];
             for (yy, &(y0, y1)) in rows.iter().enumerate() {
-                let out_row = &mut dst[(yy + 1) * row * c..(yy + 2) * row * c];
+                let out_row = &mut dst[(yy + 1) * row * c + c..(yy + 2) * row * c];
                 for c0 in (0..c).step_by(CHANNEL_BLOCK) {
                     let cb = CHANNEL_BLOCK.min(c - c0);
-                    for (j, line) in lines.chunks_mut(w).take(cb).enumerate() {
+                    for (j, (line, out)) in lines
+                        .chunks_mut(w)
+                        .zip(wide.chunks_mut(w2))
+                        .take(cb)
+                        .enumerate()
+                    {
                         let plane = &src[(c0 + j) * h * w..(c0 + j + 1) * h * w];
                         let (r0, r1) = (&plane[y0 * w..(y0 + 1) * w], &plane[y1 * w..(y1 + 1) * w]);
                         for ((l, &a), &b) in line.iter_mut().zip(r0).zip(r1) {
                             *l = 0.75 * a + 0.25 * b;
                         }
-                    }
-                    for (xx, &(x0, x1)) in cols.iter().enumerate() {
-                        let px = &mut out_row[(xx + 1) * c + c0..(xx + 1) * c + c0 + cb];
-                        for (j, o) in px.iter_mut().enumerate() {
-                            *o = 0.75 * lines[j * w + x0] + 0.25 * lines[j * w + x1];
+                        for (o, &(x0, x1)) in out.iter_mut().zip(&cols) {
+                            *o = 0.75 * line[x0] + 0.25 * line[x1];
                         }
                     }
+                    transpose_init(&wide, w2, &mut out_row[c0..], c, cb, w2);
                 }
             }
         })
@@ -258,11 +358,7 @@ pub(crate) fn upsample2_adjoint_positions(
                     *a += 0.25 * l;
                 }
             }
-            for (p, px) in acc.chunks(c).enumerate() {
-                for (ci, &v) in px.iter().enumerate() {
-                    dst[ci * h * w + p] = v;
-                }
-            }
+            transpose_init(&acc, c, dst, h * w, h * w, c);
         });
     out
 }
@@ -394,16 +490,9 @@ fn interior_nchw(y: &[f32], n: usize, c: usize, h: usize, w: usize) -> Vec<f32> 
         .zip(y.par_chunks((h + 2) * row * c))
         .for_each(|(dst, src)| {
             for yy in 0..h {
-                let in_row = &src[(yy + 1) * row * c..(yy + 2) * row * c];
-                for c0 in (0..c).step_by(CHANNEL_BLOCK) {
-                    let cb = CHANNEL_BLOCK.min(c - c0);
-                    for xx in 0..w {
-                        let px = &in_row[(xx + 1) * c + c0..(xx + 1) * c + c0 + cb];
-                        for (j, &v) in px.iter().enumerate() {
-                            dst[((c0 + j) * h + yy) * w + xx] = MaybeUninit::new(v);
-                        }
-                    }
-                }
+                // Pixels 1..=w of padded row yy + 1 ([w, c]) -> row yy of every channel.
+                let in_row = &src[(yy + 1) * row * c + c..(yy + 2) * row * c];
+                transpose(in_row, c, &mut dst[yy * w..], h * w, w, c);
             }
         });
     // SAFETY: the loop above wrote every element of `out[..len]`: each image's chunk of
@@ -723,6 +812,30 @@ mod tests {
                     (got - want).abs() < 1e-6,
                     "pixel {j}, output {o}: {got} vs {want}"
                 );
+            }
+        }
+    }
+
+    /// The block transpose against its definition, for every block size up to 9x10 (whole
+    /// 4x4 tiles, edges, both) with strides wider than the block.
+    #[test]
+    fn transpose_matches_the_definition() {
+        for rows in 0..10 {
+            for cols in 0..11 {
+                let (src_stride, dst_stride) = (cols + 3, rows + 2);
+                let src = fill(rows.max(1) * src_stride, (rows * 16 + cols) as u64);
+                let mut dst = vec![f32::NAN; cols.max(1) * dst_stride];
+                transpose_init(&src, src_stride, &mut dst, dst_stride, rows, cols);
+                for i in 0..cols {
+                    for j in 0..dst_stride {
+                        let got = dst[i * dst_stride + j];
+                        if j < rows {
+                            assert_eq!(got, src[j * src_stride + i], "{rows}x{cols} ({j}, {i})");
+                        } else {
+                            assert!(got.is_nan(), "{rows}x{cols}: wrote outside the block");
+                        }
+                    }
+                }
             }
         }
     }
