@@ -412,17 +412,24 @@ pub(crate) fn forward(x: &Padded, weight: &[f32], cout: usize) -> Vec<f32> {
     out
 }
 
-/// The forward convolution at every padded position of `x`: `[P, cout]` row-major (the
-/// positions of the padded layout without its guard rows; the values on the padding ring are
-/// not the convolution's and are to be ignored), in a buffer from the [`pool`].
+/// The forward convolution at the padded positions of `x`: `[P, cout]` row-major (the
+/// positions of the padded layout without its guard rows), in a buffer from the [`pool`]. Only
+/// the span of each image from its first interior pixel to its last is computed; the other
+/// positions (padding ring) hold unspecified values, to be ignored.
+///
+/// Per image, the three tap-row GEMMs accumulate into that image's span (`(H - 1)(W + 2) + W`
+/// rows), which stays in cache between them; with at least two images per thread the images
+/// run in parallel, each GEMM on one thread, and otherwise each GEMM uses the thread pool. Every
+/// output element is the same sum in the same order either way (the `gemm` crate's blocking of
+/// the reduction depends on its length only), so the result does not depend on the thread
+/// count or the batch size.
 pub(crate) fn forward_positions(x: &Padded, weight: &[f32], cout: usize) -> Vec<f32> {
-    let cin = x.c;
+    let (n, cin, h, w) = (x.n, x.c, x.h, x.w);
     assert_eq!(
         weight.len(),
         cout * cin * 9,
         "weight length and shape disagree"
     );
-    let p = x.positions();
     let k = 3 * cin;
     // W_a[b cin + ci, co] = W[co, ci, a, b].
     let mut taps = vec![0.0f32; 3 * k * cout];
@@ -436,35 +443,61 @@ pub(crate) fn forward_positions(x: &Padded, weight: &[f32], cout: usize) -> Vec<
             }
         }
     }
-    // Unspecified contents are fine: the first GEMM (`read_dst` false) overwrites `y`.
-    let mut y = pool::take(p * cout);
-    for a in 0..3 {
-        // SAFETY: the lhs reads rows `a (W + 2) + p' .. + 3` (in units of cin) for p' < P, whose
-        // last element is at (P + 2 G) cin - 1 = data.len() - 1; the rhs is `taps[a]`
-        // ([k, cout] row-major) and dst is `y` ([P, cout] row-major), both sized exactly.
-        unsafe {
-            gemm::gemm(
-                p,
-                cout,
-                k,
-                y.as_mut_ptr(),
-                1,
-                cout as isize,
-                a > 0,
-                x.tap_row_ptr(a),
-                1,
-                cin as isize,
-                taps.as_ptr().add(a * k * cout),
-                1,
-                cout as isize,
-                1.0,
-                1.0,
-                false,
-                false,
-                false,
-                parallelism(p, cout, k),
-            );
+    let row = w + 2;
+    let image = (h + 2) * row;
+    // Image i's span: positions first + i image .. + span.
+    let (first, span) = (row + 1, (h - 1) * row + w);
+    // Unspecified contents are fine: the first GEMM (`read_dst` false) overwrites each span.
+    let mut y = pool::take(x.positions() * cout);
+    let images_in_parallel = n >= 2 * rayon::current_num_threads();
+    let parallel = if images_in_parallel {
+        gemm::Parallelism::None
+    } else {
+        parallelism(span, cout, k)
+    };
+    let run = |i: usize, dst: &mut [f32]| {
+        let start = i * image + first;
+        assert!(dst.len() >= span * cout, "span of the output too short");
+        for a in 0..3 {
+            // SAFETY: the lhs reads rows `a (W + 2) + start + p' .. + 3` (in units of cin) for
+            // p' < span, whose last element is at most (P + 2 G) cin - 1 = data.len() - 1 (as
+            // for a GEMM over all P positions); the rhs is `taps[a]` ([k, cout] row-major); dst
+            // is `span` rows of `cout` inside `dst` (asserted above).
+            unsafe {
+                gemm::gemm(
+                    span,
+                    cout,
+                    k,
+                    dst.as_mut_ptr(),
+                    1,
+                    cout as isize,
+                    a > 0,
+                    x.tap_row_ptr(a).add(start * cin),
+                    1,
+                    cin as isize,
+                    taps.as_ptr().add(a * k * cout),
+                    1,
+                    cout as isize,
+                    1.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    parallel,
+                );
+            }
         }
+    };
+    // Image i's output rows start at (i image + first) cout; the chunks below begin there.
+    let spans = y[first * cout..].chunks_mut(image * cout);
+    if images_in_parallel {
+        spans
+            .collect::<Vec<_>>()
+            .into_par_iter()
+            .enumerate()
+            .for_each(|(i, dst)| run(i, dst));
+    } else {
+        spans.enumerate().for_each(|(i, dst)| run(i, dst));
     }
     y
 }
@@ -921,6 +954,31 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// The forward gives the same bits with the images in parallel (one thread: 3 images >= 2
+    /// per thread) and with each GEMM on the thread pool (3 threads), and for one image alone.
+    #[test]
+    fn forward_does_not_depend_on_the_thread_count_or_the_batch() {
+        let [n, c, h, w] = SHAPE;
+        let x = fill(n * c * h * w, 21);
+        let weight = fill(COUT * c * 9, 22);
+        let padded = Padded::from_nchw(&x, n, c, h, w);
+        let with_threads = |threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .expect("thread pool")
+                .install(|| forward(&padded, &weight, COUT))
+        };
+        let one = with_threads(1);
+        assert_eq!(one, with_threads(3));
+        let per_image = c * h * w;
+        let last = Padded::from_nchw(&x[(n - 1) * per_image..], 1, c, h, w);
+        assert_eq!(
+            &one[(n - 1) * COUT * h * w..],
+            &forward(&last, &weight, COUT)[..]
+        );
     }
 
     /// The same inputs give bit-identical weight gradients under one and several threads.
