@@ -66,16 +66,9 @@ pub trait Conv3x3Backend: Backend {
 
 impl Conv3x3Backend for Flex {
     fn up_conv3x3(x: FloatTensor<Self>, weight: FloatTensor<Self>) -> FloatTensor<Self> {
-        match (flex4(&x), flex4(&weight)) {
-            (Some((xs, [n, cin, h, w])), Some((ws, [cout, wcin, 3, 3]))) if wcin == cin => {
-                let padded = kernels::Padded::from_nchw_upsampled(&xs, n, cin, h, w);
-                flex_tensor(
-                    kernels::forward(&padded, &ws, cout),
-                    &[n, cout, 2 * h, 2 * w],
-                    &x,
-                )
-            }
-            _ => {
+        match flex_forward(&x, &weight, true) {
+            Some((out, _, _)) => out,
+            None => {
                 let up = upsample2_backend::<Self>(x);
                 Self::conv3x3(up, weight)
             }
@@ -83,14 +76,39 @@ impl Conv3x3Backend for Flex {
     }
 
     fn conv3x3(x: FloatTensor<Self>, weight: FloatTensor<Self>) -> FloatTensor<Self> {
-        match (flex4(&x), flex4(&weight)) {
-            (Some((xs, [n, cin, h, w])), Some((ws, [cout, wcin, 3, 3]))) if wcin == cin => {
-                let padded = kernels::Padded::from_nchw(&xs, n, cin, h, w);
-                flex_tensor(kernels::forward(&padded, &ws, cout), &[n, cout, h, w], &x)
-            }
-            _ => Self::conv2d(x, weight, None, same_padding()),
+        match flex_forward(&x, &weight, false) {
+            Some((out, _, _)) => out,
+            None => Self::conv2d(x, weight, None, same_padding()),
         }
     }
+}
+
+/// The kernels' forward on flex (`upsample`: of `up_conv3x3`): the output, the padded input its
+/// GEMMs read and the input's `[N, Cin, H, W]`; `None` for operands the kernels do not take
+/// (empty, not f32, mismatched channels), which go to the backend's own ops.
+fn flex_forward(
+    x: &FloatTensor<Flex>,
+    weight: &FloatTensor<Flex>,
+    upsample: bool,
+) -> Option<(FloatTensor<Flex>, kernels::Padded, [usize; 4])> {
+    let ((xs, dims @ [n, cin, h, w]), (ws, [cout, wcin, 3, 3])) = (flex4(x)?, flex4(weight)?)
+    else {
+        return None;
+    };
+    if wcin != cin {
+        return None;
+    }
+    let (padded, scale) = if upsample {
+        (kernels::Padded::from_nchw_upsampled(&xs, n, cin, h, w), 2)
+    } else {
+        (kernels::Padded::from_nchw(&xs, n, cin, h, w), 1)
+    };
+    let out = flex_tensor(
+        kernels::forward(&padded, &ws, cout),
+        &[n, cout, scale * h, scale * w],
+        x,
+    );
+    Some((out, padded, dims))
 }
 
 #[cfg(feature = "wgpu")]
@@ -210,27 +228,14 @@ impl Conv3x3Grads for Flex {
         upsample: bool,
         weight_grad: bool,
     ) -> (FloatTensor<Self>, FlexSaved) {
-        let fast = match (flex4(&x), flex4(&weight)) {
-            (Some((xs, dims @ [n, cin, h, w])), Some((ws, [cout, wcin, 3, 3]))) if wcin == cin => {
-                let (padded, scale) = if upsample {
-                    (kernels::Padded::from_nchw_upsampled(&xs, n, cin, h, w), 2)
-                } else {
-                    (kernels::Padded::from_nchw(&xs, n, cin, h, w), 1)
-                };
-                let out = flex_tensor(
-                    kernels::forward(&padded, &ws, cout),
-                    &[n, cout, scale * h, scale * w],
-                    &x,
-                );
-                let input = if weight_grad {
-                    FlexInput::Padded(Arc::new(padded), dims)
-                } else {
-                    FlexInput::Shape(dims)
-                };
-                Some((out, input))
-            }
-            _ => None,
-        };
+        let fast = flex_forward(&x, &weight, upsample).map(|(out, padded, dims)| {
+            let input = if weight_grad {
+                FlexInput::Padded(Arc::new(padded), dims)
+            } else {
+                FlexInput::Shape(dims)
+            };
+            (out, input)
+        });
         match fast {
             Some((out, input)) => (out, FlexSaved { weight, input }),
             None => (
