@@ -8,7 +8,7 @@
 //! skips PyTorch, `ADACROP_BENCH_QUICK=1` runs batch 16 on 16x16 only (add
 //! `ADACROP_BENCH_PROFILE=1` for the per-layer profile); `ADACROP_BENCH_GRID=HxW` and
 //! `ADACROP_BENCH_BATCH=N` restrict our rows to one token grid and batch size (PyTorch's run
-//! all of theirs); `ADACROP_BENCH_AB=0` skips the A/B against burn's modules (for profiling).
+//! all of theirs; the per-layer profile takes that grid's layer sizes); `ADACROP_BENCH_AB=0` skips the A/B against burn's modules (for profiling).
 
 /// The CLI's allocator (see `adacrop-cli`'s `main.rs`), so that the timings are the CLI's.
 #[global_allocator]
@@ -175,8 +175,9 @@ fn bench_step_ab(n: usize, grid: (usize, usize), reps: usize) -> (f64, f64) {
     })
 }
 
-/// Forward and forward+backward time of each layer kind in isolation (batch 16, grid 16x16).
-fn profile_layers(reps: usize) {
+/// Forward and forward+backward time of each layer kind in isolation, at batch 16 and the sizes
+/// of the decoder on a `gh x gw` token grid (block 1 at twice it, block 2 at four times).
+fn profile_layers(reps: usize, (gh, gw): (usize, usize)) {
     use burn::nn::conv::Conv2dConfig;
     use burn::nn::{BatchNormConfig, PaddingConfig2d};
     use burn::tensor::module::interpolate;
@@ -192,7 +193,9 @@ fn profile_layers(reps: usize) {
                 .with_output_size([2 * h, 2 * w]),
         )
     };
-    println!("\nper-layer profile, batch {n}, grid 16x16 (ms/image: forward | forward+backward)");
+    println!(
+        "\nper-layer profile, batch {n}, grid {gh}x{gw} (ms/image: forward | forward+backward)"
+    );
     let rand = |shape: [usize; 4]| {
         Tensor::<4>::random(shape, Distribution::Normal(0.0, 1.0), &device).require_grad()
     };
@@ -204,30 +207,31 @@ fn profile_layers(reps: usize) {
         );
     };
     {
-        let x = rand([n, 384, 16, 16]);
+        let x = rand([n, 384, gh, gw]);
         let fwd = time(reps, || sync(&up(x.clone())));
         let both = time(reps, || {
             let _ = up(x.clone()).sum().backward();
         });
-        report("bilinear x2 384ch 16x16", fwd, both);
+        report(&format!("bilinear x2 384ch {gh}x{gw}"), fwd, both);
     }
     // Each convolution through burn's `Conv2d` module (burn's generic backward) and through
     // `adacrop_model::conv::conv3x3` (the decoder's op, handwritten backward); "w-grad only"
     // leaves the input untracked, as for block 1's first convolution (frozen features).
-    for (cin, cout, hw) in [(384, 128, 32), (128, 128, 32), (128, 64, 64), (64, 64, 64)] {
+    let (b1, b2) = ((2 * gh, 2 * gw), (4 * gh, 4 * gw));
+    for (cin, cout, (hh, ww)) in [(384, 128, b1), (128, 128, b1), (128, 64, b2), (64, 64, b2)] {
         let conv = Conv2dConfig::new([cin, cout], [3, 3])
             .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
             .with_bias(false)
             .init(&device);
         let w = conv.weight.val();
-        let x = Tensor::<4>::random([n, cin, hw, hw], Distribution::Normal(0.0, 1.0), &device);
+        let x = Tensor::<4>::random([n, cin, hh, ww], Distribution::Normal(0.0, 1.0), &device);
         let xt = x.clone().require_grad();
         let fwd = time(reps, || sync(&conv.forward(x.clone())));
         let both = time(reps, || {
             let _ = conv.forward(xt.clone()).sum().backward();
         });
         report(
-            &format!("burn conv3x3 {cin}->{cout} at {hw}x{hw}"),
+            &format!("burn conv3x3 {cin}->{cout} at {hh}x{ww}"),
             fwd,
             both,
         );
@@ -240,7 +244,7 @@ fn profile_layers(reps: usize) {
             let _ = conv3x3(xt.clone(), w.clone()).sum().backward();
         });
         report(
-            &format!("ours conv3x3 {cin}->{cout} at {hw}x{hw}"),
+            &format!("ours conv3x3 {cin}->{cout} at {hh}x{ww}"),
             fwd,
             both,
         );
@@ -249,12 +253,12 @@ fn profile_layers(reps: usize) {
         });
         report("  w-grad only", f64::NAN, both);
     }
-    // The GEMM a 3x3 convolution 384->128 at 32x32 reduces to (one of its nine kernel taps
+    // The GEMM a 3x3 convolution 384->128 at block 1's size reduces to (one of its nine kernel taps
     // over the zero-padded batch): what flex's matrix multiply reaches on that shape bounds
     // what any convolution written on it could.
     {
         let plain = default_device();
-        let (m, k, c) = (n * 34 * 34, 384, 128);
+        let (m, k, c) = (n * (b1.0 + 2) * (b1.1 + 2), 384, 128);
         let a = Tensor::<2>::random([m, k], Distribution::Normal(0.0, 1.0), &plain);
         let b = Tensor::<2>::random([k, c], Distribution::Normal(0.0, 1.0), &plain);
         let s = time(reps, || sync(&a.clone().matmul(b.clone())));
@@ -264,19 +268,19 @@ fn profile_layers(reps: usize) {
             2.0 * (m * k * c) as f64 / s / 1e9
         );
     }
-    for (c, hw) in [(128, 32), (64, 64)] {
+    for (c, (h, w)) in [(128, b1), (64, b2)] {
         let bn = BatchNormConfig::new(c).init(&device);
-        let x = rand([n, c, hw, hw]);
+        let x = rand([n, c, h, w]);
         let fwd = time(reps, || sync(&bn.forward(x.clone())));
         let both = time(reps, || {
             let _ = bn.forward(x.clone()).sum().backward();
         });
-        report(&format!("batch norm (train) {c}ch {hw}x{hw}"), fwd, both);
+        report(&format!("batch norm (train) {c}ch {h}x{w}"), fwd, both);
         let fwd = time(reps, || sync(&burn::tensor::activation::relu(x.clone())));
         let both = time(reps, || {
             let _ = burn::tensor::activation::relu(x.clone()).sum().backward();
         });
-        report(&format!("relu {c}ch {hw}x{hw}"), fwd, both);
+        report(&format!("relu {c}ch {h}x{w}"), fwd, both);
     }
 }
 
@@ -401,7 +405,8 @@ fn main() {
         }
     }
     if !quick || std::env::var("ADACROP_BENCH_PROFILE").is_ok_and(|v| v == "1") {
-        profile_layers(reps);
+        // The first grid asked for (16x16 by default).
+        profile_layers(reps, grids[0]);
     }
     println!("\nPyTorch (benches/decoder_torch.py), same machine, same run:");
     let Some(torch) = torch_results(quick) else {
