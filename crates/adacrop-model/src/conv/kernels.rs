@@ -14,8 +14,9 @@
 //!
 //! - **Forward**: `Y[p, :] = sum_a X_a[p, :] W_a`, three `[P, 3 Cin] x [3 Cin, Cout]` GEMMs
 //!   accumulated into one `[P, Cout]` buffer (`W_a[b Cin + ci, co] = W[co, ci, a, b]`); the
-//!   interior pixels of `Y` are then copied out as `[N, Cout, H, W]` (the padding ring of `Y`
-//!   is computed and discarded: 6-13 % more rows at the decoder's 64x64 and 32x32 grids).
+//!   interior pixels of `Y` are then copied out as `[N, Cout, H, W]`. The GEMMs run per image
+//!   over the span from its first interior pixel to its last, so of the padding ring only the
+//!   left and right columns between those are computed (and discarded).
 //! - **Input gradient**: the forward with the adjoint kernel (channel axes swapped, taps
 //!   rotated by 180 degrees): `dX = conv(dY, W')`, `W'[ci, co, a, b] = W[co, ci, 2 - a, 2 - b]`.
 //! - **Weight gradient**: `dW_a = X_a^T G` with `G` the padded, channels-last output gradient
@@ -35,10 +36,10 @@
 //! - **Buffers**: the padded operands, the GEMM outputs and the weight gradient's partial sums
 //!   come from and go back to [`pool`] (their contents are unspecified: each is written before
 //!   it is read; a test runs every kernel on NaN-filled buffers); the layout copies are block
-//!   transposes ([`transpose`], 4x4 SSE tiles on x86_64). The up-sampled convolution's input gradient is taken through
-//!   the up-sampling's adjoint straight from the GEMMs' channels-last output
-//!   ([`upsample2_adjoint_positions`]). None of this changes a sum: the results are the same
-//!   bits as before these changes (checked on the demo's checkpoints).
+//!   transposes ([`transpose`], 4x4 SSE tiles on x86_64). The up-sampled convolution's input
+//!   gradient is taken through the up-sampling's adjoint straight from the GEMMs'
+//!   channels-last output ([`upsample2_adjoint_positions`]). None of this changes a sum: the
+//!   results are the same bits as before these changes (checked on the demo's checkpoints).
 //!
 //! These are the textbook identities of convolution backpropagation; the tests compare every
 //! kernel with a direct loop over the definition.
