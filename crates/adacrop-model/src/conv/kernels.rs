@@ -503,11 +503,6 @@ pub(crate) fn forward_positions(x: &Padded, weight: &[f32], cout: usize) -> Vec<
     y
 }
 
-/// Returns a buffer of [`forward_positions`] to the [`pool`].
-pub(crate) fn give_back(buffer: Vec<f32>) {
-    pool::give(buffer);
-}
-
 /// The interior pixels of `y` (`[P, c]` at the padded positions of an `[n, c, h, w]` batch),
 /// as `[n, c, h, w]`.
 fn interior_nchw(y: &[f32], n: usize, c: usize, h: usize, w: usize) -> Vec<f32> {

@@ -274,7 +274,7 @@ impl Conv3x3Grads for Flex {
                 // straight from the GEMMs' channels-last output.
                 let up = kernels::forward_positions(&g, &adjoint, cin);
                 let d = kernels::upsample2_adjoint_positions(&up, n, cin, h, w);
-                kernels::give_back(up);
+                pool::give(up);
                 d
             } else {
                 kernels::forward(&g, &adjoint, cin)
