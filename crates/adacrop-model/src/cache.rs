@@ -24,7 +24,7 @@
 //! Reads are streamed: an entry is read from its shard on demand (seek + read of exactly its
 //! bytes); nothing but the index is held in memory.
 
-use std::collections::{BTreeMap, HashSet};
+use std::collections::{BTreeMap, HashMap, HashSet};
 use std::fs::File;
 use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
@@ -43,6 +43,9 @@ use crate::preprocess::{PreprocessError, preprocess_items};
 
 /// Format tag of `index.json`.
 pub const INDEX_FORMAT: &str = "adacrop-feature-cache/1";
+/// How old a temporary file must be before [`FeatureCache::open`] removes it as left over by a
+/// killed run (a younger one may be another process's write in progress).
+const STALE_TEMPORARY: std::time::Duration = std::time::Duration::from_secs(600);
 /// Name of the default cache folder inside a dataset.
 pub const DEFAULT_CACHE_DIR: &str = ".adacrop-cache";
 
@@ -75,6 +78,20 @@ pub enum CacheError {
         expected: Box<EncoderId>,
         /// The id stored there.
         found: Box<EncoderId>,
+    },
+    /// `index.json` is of another format version or storage dtype than the folder it is in.
+    #[error("{path}: index of format {found_format:?} with dtype {found_dtype}, expected {expected_format:?} with dtype {expected_dtype}")]
+    WrongIndex {
+        /// The index file.
+        path: PathBuf,
+        /// Its format tag.
+        found_format: String,
+        /// The format tag this version reads.
+        expected_format: String,
+        /// Its storage dtype.
+        found_dtype: String,
+        /// The folder's storage dtype.
+        expected_dtype: String,
     },
     /// The key is not in the cache.
     #[error("no cached features for image {content_hash} (flipped: {flipped})")]
@@ -360,6 +377,45 @@ fn shard_number(name: &str) -> Option<u64> {
         .ok()
 }
 
+/// The tensors a shard's safetensors header lists, as `name -> (offset in the file, bytes)`,
+/// reading only the header.
+fn shard_header(path: &Path) -> Result<HashMap<String, (u64, u64)>, CacheError> {
+    let bad = |message: String| CacheError::Safetensors {
+        path: path.to_path_buf(),
+        message,
+    };
+    let mut file = File::open(path).map_err(io_err(path))?;
+    let mut len = [0u8; 8];
+    file.read_exact(&mut len).map_err(io_err(path))?;
+    let header_len = u64::from_le_bytes(len);
+    let file_len = file.metadata().map_err(io_err(path))?.len();
+    if header_len > file_len.saturating_sub(8) {
+        return Err(bad(format!("header of {header_len} bytes in a {file_len}-byte file")));
+    }
+    let mut header = vec![0u8; header_len as usize];
+    file.read_exact(&mut header).map_err(io_err(path))?;
+    let header: serde_json::Map<String, serde_json::Value> =
+        serde_json::from_slice(&header).map_err(|e| bad(e.to_string()))?;
+    let data_start = 8 + header_len;
+    let mut tensors = HashMap::new();
+    for (name, info) in header {
+        if name == "__metadata__" {
+            continue;
+        }
+        let offsets = info
+            .get("data_offsets")
+            .and_then(|o| o.as_array())
+            .and_then(|o| Some((o.first()?.as_u64()?, o.get(1)?.as_u64()?)));
+        match offsets {
+            Some((start, end)) if start <= end => {
+                tensors.insert(name, (data_start + start, end - start));
+            }
+            _ => return Err(bad(format!("tensor `{name}` has no valid data_offsets"))),
+        }
+    }
+    Ok(tensors)
+}
+
 /// Parse a shard's safetensors header into index entries (tensors whose name is a feature key).
 fn shard_entries(
     path: &Path,
@@ -428,7 +484,16 @@ impl FeatureCache {
         let index_path = dir.join("index.json");
         let mut index = match read_json::<CacheIndex>(&index_path)? {
             Some(index) => {
-                if &index.encoder != id || index.dtype != dtype || index.format != INDEX_FORMAT {
+                if index.format != INDEX_FORMAT || index.dtype != dtype {
+                    return Err(CacheError::WrongIndex {
+                        path: index_path,
+                        found_format: index.format,
+                        expected_format: INDEX_FORMAT.to_string(),
+                        found_dtype: index.dtype.as_str().to_string(),
+                        expected_dtype: dtype.as_str().to_string(),
+                    });
+                }
+                if &index.encoder != id {
                     return Err(CacheError::IdMismatch {
                         path: index_path,
                         expected: Box::new(id.clone()),
@@ -446,25 +511,39 @@ impl FeatureCache {
             },
         };
         let mut changed = false;
-        // Stray temporaries of a killed write, and the shards on disk.
+        // Stray temporaries of a killed write (old ones only: a recent one may belong to a
+        // writer in another process), and the shards on disk. An empty shard file is a name
+        // another writer has reserved and not yet filled (see `write_shard`): left alone.
         let mut shards = BTreeMap::new();
         for entry in std::fs::read_dir(&dir).map_err(io_err(&dir))? {
             let entry = entry.map_err(io_err(&dir))?;
             let name = entry.file_name().to_string_lossy().into_owned();
+            let meta = entry.metadata().map_err(io_err(&entry.path()))?;
             if name.starts_with('.') && name.contains(".tmp-") {
-                let path = entry.path();
-                std::fs::remove_file(&path).map_err(io_err(&path))?;
-            } else if shard_number(&name).is_some() {
-                let len = entry.metadata().map_err(io_err(&entry.path()))?.len();
-                shards.insert(name, len);
+                let age = meta.modified().ok().and_then(|t| t.elapsed().ok());
+                if age.is_none_or(|a| a >= STALE_TEMPORARY) {
+                    let path = entry.path();
+                    std::fs::remove_file(&path).map_err(io_err(&path))?;
+                }
+            } else if shard_number(&name).is_some() && meta.len() > 0 {
+                shards.insert(name, meta.len());
             }
         }
-        // Entries whose shard is missing or too short.
+        // Entries whose shard is missing, too short, or does not hold that tensor at that
+        // place (its header is checked: one entry can never read another's bytes).
         let before = index.entries.len();
+        let mut headers: HashMap<String, Option<HashMap<String, (u64, u64)>>> = HashMap::new();
         index.entries.retain(|_, e| {
-            shards
-                .get(&e.shard)
-                .is_some_and(|&len| e.offset + e.nbytes <= len)
+            let Some(&len) = shards.get(&e.shard) else {
+                return false;
+            };
+            let header = headers
+                .entry(e.shard.clone())
+                .or_insert_with(|| shard_header(&dir.join(&e.shard)).ok());
+            e.offset + e.nbytes <= len
+                && header
+                    .as_ref()
+                    .is_some_and(|h| h.get(&e.tensor) == Some(&(e.offset, e.nbytes)))
         });
         changed |= index.entries.len() != before;
         // Complete shards the index does not list (written, then killed before the index).
@@ -629,17 +708,53 @@ impl FeatureCache {
             .map(|(k, v)| (k.tensor_name(), self.dtype.encode(v)))
             .collect();
         let mut index = self.lock();
-        let next = std::fs::read_dir(&self.dir)
+        let mut next = std::fs::read_dir(&self.dir)
             .map_err(io_err(&self.dir))?
             .filter_map(|e| e.ok())
             .filter_map(|e| shard_number(&e.file_name().to_string_lossy()))
             .max()
             .unwrap_or(0)
             + 1;
-        let shard = format!("shard-{next:06}.safetensors");
-        let path = self.dir.join(&shard);
+        // Reserve the name by creating the file exclusively, so that a writer in another
+        // process can never pick the same one; the complete shard then replaces the empty
+        // file by an atomic rename.
+        let (shard, path) = loop {
+            let shard = format!("shard-{next:06}.safetensors");
+            let path = self.dir.join(&shard);
+            match std::fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .open(&path)
+            {
+                Ok(_) => break (shard, path),
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => next += 1,
+                Err(e) => return Err(io_err(&path)(e)),
+            }
+        };
+        let entries = match self.serialise_shard(&blobs, shape, &shard, &path) {
+            Ok(entries) => entries,
+            Err(e) => {
+                // Give the reserved name back (the shard was not written).
+                let _ = std::fs::remove_file(&path);
+                return Err(e);
+            }
+        };
+        for (name, entry) in entries {
+            index.entries.insert(name, entry);
+        }
+        write_json(&self.dir.join("index.json"), &*index)
+    }
+
+    /// Serialise `blobs` atomically into the reserved shard file `path`; its index entries.
+    fn serialise_shard(
+        &self,
+        blobs: &[(String, Vec<u8>)],
+        shape: [usize; 3],
+        shard: &str,
+        path: &Path,
+    ) -> Result<Vec<(String, IndexEntry)>, CacheError> {
         let st_err = |e: safetensors::SafeTensorError| CacheError::Safetensors {
-            path: path.clone(),
+            path: path.to_path_buf(),
             message: e.to_string(),
         };
         let views: Vec<(String, TensorView<'_>)> = blobs
@@ -650,16 +765,14 @@ impl FeatureCache {
             })
             .collect::<Result<_, _>>()
             .map_err(st_err)?;
-        let mut info = std::collections::HashMap::new();
-        info.insert("format".to_string(), INDEX_FORMAT.to_string());
-        info.insert("encoder".to_string(), self.id.slug());
+        // One metadata key only: the library writes its metadata map in the map's (random)
+        // order, so a second key would make the bytes of equal shards differ from run to run.
+        // (The encoder is the folder's `encoder.json`.)
+        let info = HashMap::from([("format".to_string(), INDEX_FORMAT.to_string())]);
         let bytes = safetensors::tensor::serialize(views, Some(info)).map_err(st_err)?;
-        let entries = entries_from_bytes(&bytes, &path, &shard, self.dtype)?;
-        write_atomic(&path, &bytes).map_err(io_err(&path))?;
-        for (name, entry) in entries {
-            index.entries.insert(name, entry);
-        }
-        write_json(&self.dir.join("index.json"), &*index)
+        let entries = entries_from_bytes(&bytes, path, shard, self.dtype)?;
+        write_atomic(path, &bytes).map_err(io_err(path))?;
+        Ok(entries)
     }
 
     /// Record dataset frame ids → image hashes in the index (merged with what is there).

@@ -175,14 +175,22 @@ fn an_interrupted_run_resumes_and_equals_a_clean_run() -> Result<(), Box<dyn std
     std::fs::write(&index_path, serde_json::to_string(&index)?)?;
     // (2) shard 2 lost (e.g. the disk copy was interrupted) while the index still lists it;
     std::fs::remove_file(fdir.join(&shards[1]))?;
-    // (3) killed mid-write of the next shard: a torn temporary file.
-    std::fs::write(fdir.join(".shard-000004.safetensors.tmp-4242"), b"torn")?;
+    // (3) killed mid-write of the next shard an hour ago: a torn temporary file; and a
+    // temporary of a write in progress in another process, which must be left alone.
+    let torn = fdir.join(".shard-000004.safetensors.tmp-4242");
+    std::fs::write(&torn, b"torn")?;
+    let an_hour_ago = std::time::SystemTime::now() - std::time::Duration::from_secs(3600);
+    std::fs::File::options()
+        .write(true)
+        .open(&torn)?
+        .set_modified(an_hour_ago)?;
+    let in_progress = fdir.join(".shard-000009.safetensors.tmp-4343");
+    std::fs::write(&in_progress, b"being written")?;
 
     let reopened = FeatureCache::open(dir.path(), &enc.id(), CacheDtype::F16)?;
-    assert!(
-        !fdir.join(".shard-000004.safetensors.tmp-4242").exists(),
-        "stray temporary not removed"
-    );
+    assert!(!torn.exists(), "stray temporary not removed");
+    assert!(in_progress.exists(), "another writer's temporary removed");
+    std::fs::remove_file(&in_progress)?;
     // Shard 1 (listed) and shard 3 (adopted) survive; shard 2's entries are recomputed.
     assert_eq!(reopened.len(), 4);
     assert!(reopened.contains(&all[4].0) && reopened.contains(&all[5].0));
@@ -193,6 +201,93 @@ fn an_interrupted_run_resumes_and_equals_a_clean_run() -> Result<(), Box<dyn std
     let again = FeatureCache::open(dir.path(), &enc.id(), CacheDtype::F16)?;
     assert_eq!(again.fill(&enc, &all, 2, &NoProgress)?, 0);
     assert_eq!(read_all(&again, &all), reference);
+    Ok(())
+}
+
+/// An index entry that points into a shard whose header holds another tensor there (what two
+/// writers that once picked the same shard name could leave) is dropped on open, not served.
+#[test]
+fn an_entry_that_disagrees_with_its_shard_header_is_dropped()
+-> Result<(), Box<dyn std::error::Error>> {
+    let enc = encoder();
+    let all = items(2, false);
+    let dir = tempfile::tempdir()?;
+    let cache = FeatureCache::open(dir.path(), &enc.id(), CacheDtype::F16)?;
+    cache.fill(&enc, &all, 1, &NoProgress)?;
+    let reference = read_all(&cache, &all);
+    let fdir = cache.dir().to_path_buf();
+    drop(cache);
+    // Entry 0 now names entry 1's shard (same shape, so the same offset and length).
+    let index_path = fdir.join("index.json");
+    let mut index: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&index_path)?)?;
+    let name0 = format!("{}.orig", all[0].0.content_hash);
+    let name1 = format!("{}.orig", all[1].0.content_hash);
+    let shard1 = index["entries"][&name1]["shard"].clone();
+    assert_ne!(index["entries"][&name0]["shard"], shard1);
+    index["entries"][&name0]["shard"] = shard1;
+    std::fs::write(&index_path, serde_json::to_string(&index)?)?;
+
+    let reopened = FeatureCache::open(dir.path(), &enc.id(), CacheDtype::F16)?;
+    // Dropped, then adopted back from its own shard (which the index no longer listed).
+    assert_eq!(reopened.len(), 2);
+    assert_eq!(read_all(&reopened, &all), reference);
+    assert_eq!(reopened.fill(&enc, &all, 1, &NoProgress)?, 0);
+    Ok(())
+}
+
+/// Two writers filling one folder at once (two processes, here two threads with a cache each)
+/// never share a shard name: every entry reads back its own image's features.
+#[test]
+fn concurrent_writers_never_share_a_shard() -> Result<(), Box<dyn std::error::Error>> {
+    let enc = encoder();
+    let all = items(8, true);
+    let clean_dir = tempfile::tempdir()?;
+    let clean = FeatureCache::open(clean_dir.path(), &enc.id(), CacheDtype::F16)?;
+    clean.fill(&enc, &all, 1, &NoProgress)?;
+    let reference = read_all(&clean, &all);
+
+    let dir = tempfile::tempdir()?;
+    let (first, second) = all.split_at(all.len() / 2);
+    std::thread::scope(|scope| -> Result<(), CacheError> {
+        let writers: Vec<_> = [first, second]
+            .into_iter()
+            .map(|part| {
+                let (enc, root) = (&enc, dir.path());
+                scope.spawn(move || -> Result<usize, CacheError> {
+                    let cache = FeatureCache::open(root, &enc.id(), CacheDtype::F16)?;
+                    cache.fill(enc, part, 1, &NoProgress)
+                })
+            })
+            .collect();
+        for writer in writers {
+            let computed = writer.join().expect("writer thread panicked")?;
+            assert_eq!(computed, all.len() / 2);
+        }
+        Ok(())
+    })?;
+    let reopened = FeatureCache::open(dir.path(), &enc.id(), CacheDtype::F16)?;
+    assert_eq!(reopened.len(), all.len());
+    assert_eq!(shard_names(reopened.dir()).len(), all.len());
+    assert_eq!(read_all(&reopened, &all), reference);
+    Ok(())
+}
+
+/// The same features give the same shard bytes (no map-order dependence in the header).
+#[test]
+fn equal_shards_are_equal_bytes() -> Result<(), Box<dyn std::error::Error>> {
+    let enc = encoder();
+    let all = items(2, true);
+    let mut shards = Vec::new();
+    for _ in 0..2 {
+        let dir = tempfile::tempdir()?;
+        let cache = FeatureCache::open(dir.path(), &enc.id(), CacheDtype::F16)?;
+        cache.fill(&enc, &all, 4, &NoProgress)?;
+        let names = shard_names(cache.dir());
+        assert_eq!(names.len(), 1);
+        shards.push(std::fs::read(cache.dir().join(&names[0]))?);
+    }
+    assert_eq!(shards[0], shards[1]);
     Ok(())
 }
 
@@ -225,6 +320,17 @@ fn another_encoder_id_never_sees_stale_features() -> Result<(), Box<dyn std::err
     assert!(matches!(
         FeatureCache::open(dir.path(), &two, CacheDtype::F16),
         Err(CacheError::IdMismatch { .. })
+    ));
+    // An index of another format version is named as such, not as another encoder.
+    let index_path = cache.dir().join("index.json");
+    let text = std::fs::read_to_string(&index_path)?;
+    std::fs::write(
+        &index_path,
+        text.replace("adacrop-feature-cache/1", "adacrop-feature-cache/2"),
+    )?;
+    assert!(matches!(
+        FeatureCache::open(dir.path(), &enc.id(), CacheDtype::F16),
+        Err(CacheError::WrongIndex { .. })
     ));
     // Another name: another folder.
     let mut named = enc.id();
