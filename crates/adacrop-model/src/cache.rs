@@ -80,7 +80,9 @@ pub enum CacheError {
         found: Box<EncoderId>,
     },
     /// `index.json` is of another format version or storage dtype than the folder it is in.
-    #[error("{path}: index of format {found_format:?} with dtype {found_dtype}, expected {expected_format:?} with dtype {expected_dtype}")]
+    #[error(
+        "{path}: index of format {found_format:?} with dtype {found_dtype}, expected {expected_format:?} with dtype {expected_dtype}"
+    )]
     WrongIndex {
         /// The index file.
         path: PathBuf,
@@ -390,7 +392,9 @@ fn shard_header(path: &Path) -> Result<HashMap<String, (u64, u64)>, CacheError> 
     let header_len = u64::from_le_bytes(len);
     let file_len = file.metadata().map_err(io_err(path))?.len();
     if header_len > file_len.saturating_sub(8) {
-        return Err(bad(format!("header of {header_len} bytes in a {file_len}-byte file")));
+        return Err(bad(format!(
+            "header of {header_len} bytes in a {file_len}-byte file"
+        )));
     }
     let mut header = vec![0u8; header_len as usize];
     file.read_exact(&mut header).map_err(io_err(path))?;

@@ -190,6 +190,35 @@ fn encoder_id_carries_sha256_of_the_weight_file_and_input_size() -> TestResult {
     Ok(())
 }
 
+/// The id changes with the architecture read from config.json, not only with the weight file:
+/// the head count is invisible in the weights' shapes.
+#[test]
+fn encoder_id_changes_with_the_config_s_architecture() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let weights = dir.path().join("model.safetensors");
+    std::fs::copy(fixtures().join(PLAIN), &weights)?;
+    let config = std::fs::read_to_string(fixtures().join("dinov2_tiny_d32_l2_h2.config.json"))?;
+    let config_path = dir.path().join("config.json");
+    let load = |text: &str| -> Result<Dinov2Encoder, Box<dyn std::error::Error>> {
+        std::fs::write(&config_path, text)?;
+        Ok(Dinov2Encoder::load_any(
+            &weights,
+            Some(&config_path),
+            None,
+            &default_device(),
+        )?)
+    };
+    let two_heads = load(&config)?;
+    let four = config.replace("\"num_attention_heads\": 2", "\"num_attention_heads\": 4");
+    assert_ne!(four, config);
+    let four_heads = load(&four)?;
+    assert_eq!(four_heads.arch().heads, 4);
+    assert_ne!(two_heads.id().weights_hash, four_heads.id().weights_hash);
+    // The same file and config again: the same id.
+    assert_eq!(load(&config)?.id(), two_heads.id());
+    Ok(())
+}
+
 /// Copy a fixture with tensors dropped / added, into a temp dir (with its config).
 fn edited_fixture(
     dir: &tempfile::TempDir,
@@ -218,6 +247,20 @@ fn edited_fixture(
         dir.path().join("config.json"),
     )?;
     Ok(out)
+}
+
+/// A checkpoint whose MLP weight is not a matrix is a typed error, not a panic.
+#[test]
+fn an_mlp_weight_of_the_wrong_rank_is_an_error() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let key = "encoder.layer.0.mlp.fc1.weight";
+    let path = edited_fixture(&dir, key, Some(key))?;
+    let config = adacrop_model::encoder::dinov2::config_path_for(&path);
+    match Dinov2Encoder::load_any(&path, config.as_deref(), None, &default_device()) {
+        Err(Dinov2Error::Unsupported(message)) => assert!(message.contains(key), "{message}"),
+        other => panic!("expected Unsupported, got {:?}", other.map(|e| e.id())),
+    }
+    Ok(())
 }
 
 #[test]

@@ -18,8 +18,9 @@ pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 pub struct EncoderId {
     /// Encoder name, e.g. `builtin` or `dinov2-small`.
     pub name: String,
-    /// Hash of the weights (hex SHA-256 of the weight file), or `none` for weight-free encoders
-    /// (then it also identifies the version of the feature recipe).
+    /// For DINOv2, the hex SHA-256 of the weight file's SHA-256 and the resolved architecture
+    /// (`Dinov2Arch::fingerprint`); for the weight-free `builtin`, the version of its feature
+    /// recipe (`builtin::BUILTIN_VERSION`).
     pub weights_hash: String,
     /// Input height in pixels (multiple of [`PATCH`]).
     pub input_height: usize,
@@ -28,7 +29,7 @@ pub struct EncoderId {
 }
 
 impl EncoderId {
-    /// A filesystem-safe one-line rendering, e.g. `builtin-none-224x308`.
+    /// A filesystem-safe one-line rendering, e.g. `builtin-recipe-v2-224x308`.
     pub fn slug(&self) -> String {
         let hash: String = self.weights_hash.chars().take(16).collect();
         format!(
@@ -108,7 +109,7 @@ pub enum EncoderError {
     },
     /// A DINOv2 encoder was asked for without weights (none can be downloaded).
     #[error(
-        "encoder `{0}` needs --weights PATH (a facebook/dinov2-* model.safetensors or a torch-hub .pth)"
+        "encoder `{0}` needs weights (`--weights PATH`, or `encoder.weights` in a training config): a facebook/dinov2-* model.safetensors or a torch-hub .pth"
     )]
     MissingWeights(String),
     /// Weights were given for the weight-free built-in encoder.

@@ -48,6 +48,28 @@ pub struct Dinov2Arch {
 }
 
 impl Dinov2Arch {
+    /// Everything of the architecture that can change the network's output, as one line:
+    /// hashed into the encoder id together with the weight file (so that, e.g., another head
+    /// count in `config.json`, which the weight shapes cannot tell, is another id).
+    pub fn fingerprint(&self) -> String {
+        format!(
+            "dim={} depth={} heads={} mlp_hidden={} mlp={:?} registers={} patch={} pos_grid={} \
+             layer_scale={} qkv_bias={} layer_norm_eps={:e} interpolation={:?}",
+            self.dim,
+            self.depth,
+            self.heads,
+            self.mlp_hidden,
+            self.mlp,
+            self.registers,
+            self.patch,
+            self.pos_grid,
+            self.layer_scale,
+            self.qkv_bias,
+            self.layer_norm_eps,
+            self.interpolation
+        )
+    }
+
     /// The usual name of a checkpoint with this architecture (`dinov2-small-reg`, ...), or
     /// `dinov2-d{dim}` for a non-standard width.
     pub fn family_name(&self) -> String {

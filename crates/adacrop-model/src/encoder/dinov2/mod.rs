@@ -262,8 +262,19 @@ impl Dinov2Encoder {
                 patch,
             });
         }
+        if patch != crate::encoder::PATCH {
+            return Err(Dinov2Error::Unsupported(format!(
+                "patch size {patch} (the feature cache, checkpoints and decoder take stride-{} \
+                 token grids)",
+                crate::encoder::PATCH
+            )));
+        }
         let params = weights::take_params(raw, format, &arch)?;
-        let weights_hash = weights::sha256_file(weights)?;
+        // The weight file's SHA-256 and the architecture read from config.json (or inferred):
+        // either changing gives another id.
+        let weights_hash = crate::hash::sha256_hex(
+            format!("{}\n{}", weights::sha256_file(weights)?, arch.fingerprint()).as_bytes(),
+        );
         let name = arch.family_name();
         let vit = vit::Vit::new(arch, params, device)?;
         let pos = vit.pos_embed((height / patch, width / patch));

@@ -420,10 +420,20 @@ pub(crate) fn shape_facts(
         .filter_map(|rest| rest.split('.').next()?.parse::<usize>().ok())
         .max()
         .map_or(0, |m| m + 1);
-    let mlp = if let Some(s) = shape("mlp.fc1.weight", Some(0)) {
-        Some((MlpKind::Gelu, s[0]))
+    let matrix_rows = |ours: &str| -> Result<Option<usize>, Dinov2Error> {
+        match shape(ours, Some(0)) {
+            Some(s) if s.len() == 2 => Ok(Some(s[0])),
+            Some(s) => Err(Dinov2Error::Unsupported(format!(
+                "`{}` has shape {s:?}, expected a matrix",
+                format.file_key(ours, Some(0))
+            ))),
+            None => Ok(None),
+        }
+    };
+    let mlp = if let Some(rows) = matrix_rows("mlp.fc1.weight")? {
+        Some((MlpKind::Gelu, rows))
     } else {
-        shape("mlp.w12.weight", Some(0)).map(|s| (MlpKind::SwiGlu, s[0] / 2))
+        matrix_rows("mlp.w12.weight")?.map(|rows| (MlpKind::SwiGlu, rows / 2))
     };
     Ok(ShapeFacts {
         dim,
