@@ -249,7 +249,10 @@ fn walk_shards(root: &Path) -> usize {
             let p = e.path();
             if p.is_dir() {
                 stack.push(p);
-            } else if e.file_name().to_string_lossy().starts_with("shard-") {
+            } else if e.file_name().to_string_lossy().starts_with("shard-")
+                && e.metadata().is_ok_and(|m| m.len() > 0)
+            {
+                // Written shards only (an empty one is a name reserved for a shard in progress).
                 n += 1;
             }
         }

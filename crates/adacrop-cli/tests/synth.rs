@@ -149,7 +149,7 @@ fn bad_input_fails_with_a_clear_message() -> TestResult {
     let bad_domain = dir.path().join("bad.json");
     std::fs::write(&bad_domain, r#"{"name": "bad"}"#)?;
     let bad_domain_s = bad_domain.to_str().ok_or("path")?;
-    let cases: [(&[&str], &str); 5] = [
+    let cases: [(&[&str], &str); 6] = [
         (
             &[
                 "synth",
@@ -200,7 +200,21 @@ fn bad_input_fails_with_a_clear_message() -> TestResult {
                 "--out",
                 out_s,
             ],
-            "at least 1",
+            "0 is not in 1..=10000000",
+        ),
+        (
+            &[
+                "synth",
+                "--domain",
+                "early-corn",
+                "--frames",
+                "2",
+                "--max-offset-m",
+                "5",
+                "--out",
+                out_s,
+            ],
+            "beyond the physical bound",
         ),
         (
             &[

@@ -106,6 +106,19 @@ pub enum FrameProblem {
         /// `rig.camera.height - 1`.
         bottom: f64,
     },
+    /// A vanishing point on or below the bottom row: the row lines would meet below the
+    /// intercepts (a camera that sees the rows converge must look along them, not down).
+    #[error(
+        "{field} has v = {v}, on or below the bottom image row v = {bottom}: the vanishing point lies above the intercepts"
+    )]
+    VanishingPointBelowBottomRow {
+        /// The dotted field name, e.g. `keypoints.left.vanishing_point`.
+        field: String,
+        /// The v found.
+        v: f64,
+        /// `rig.camera.height - 1`.
+        bottom: f64,
+    },
     /// An image file does not exist or cannot be opened.
     #[error("{side} image {path} cannot be opened: {source}")]
     MissingImage {

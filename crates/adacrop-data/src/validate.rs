@@ -149,6 +149,13 @@ fn check_triple(prefix: &str, triple: &KeypointTriple, bottom: f64) -> Result<()
             finite(&format!("{prefix}.{name}[{axis}]"), *value)?;
         }
     }
+    if triple.vanishing_point[1] >= bottom {
+        return Err(FrameProblem::VanishingPointBelowBottomRow {
+            field: format!("{prefix}.vanishing_point"),
+            v: triple.vanishing_point[1],
+            bottom,
+        });
+    }
     for (name, point) in [
         ("left_intercept", triple.left_intercept),
         ("right_intercept", triple.right_intercept),

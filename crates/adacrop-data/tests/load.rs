@@ -451,6 +451,24 @@ fn intercept_off_the_bottom_row() -> TestResult {
 }
 
 #[test]
+fn vanishing_point_below_the_bottom_row() -> TestResult {
+    let (e, msg) = load_err(
+        |v| frame(v, 0)["keypoints"]["left"]["vanishing_point"] = json!([8.0, 11.0]),
+        no_files,
+    )?;
+    assert!(matches!(e, DataError::Frame { .. }), "{e:?}");
+    assert_names(
+        &msg,
+        &[
+            "frame 0 (id \"f0\")",
+            "keypoints.left.vanishing_point",
+            "v = 11",
+        ],
+    );
+    Ok(())
+}
+
+#[test]
 fn empty_and_malformed_files() -> TestResult {
     let (_, msg) = load_err(|v| v["frames"] = json!([]), no_files)?;
     assert_names(&msg, &["no frames"]);

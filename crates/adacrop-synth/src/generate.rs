@@ -282,7 +282,11 @@ impl SplitPlan {
 
     /// The split of each of `frames` frames.
     pub fn assign(&self, frames: usize) -> Result<Vec<Split>, SynthError> {
-        let total: usize = self.blocks.iter().map(|(_, n)| n).sum();
+        // Saturating: a sum past usize::MAX is more than any frame count anyway.
+        let total = self
+            .blocks
+            .iter()
+            .fold(0usize, |sum, (_, n)| sum.saturating_add(*n));
         if total > frames {
             let spec: Vec<String> = self
                 .blocks
@@ -357,7 +361,29 @@ pub fn generate(
         return Err(SynthError::Request("--frames must be at least 1".into()));
     }
     let splits = spec.splits.assign(spec.frames)?;
+    let physical = synth.rig.field.max_lateral_offset_m();
+    if let Some(m) = spec.poses.max_offset_m {
+        if !(m <= physical) {
+            return Err(SynthError::Request(format!(
+                "--max-offset-m {m} is beyond the physical bound {physical:.3} m of this rig \
+                 (row spacing / 2 - robot width / 2, where a wheel touches a row)"
+            )));
+        }
+    }
     let stereo = synth.rig.camera.is_stereo();
+    // A dataset.json already there describes the images about to be replaced: remove it first,
+    // so that a run killed while rendering leaves no dataset whose labels are not its images'.
+    let manifest = out.join("dataset.json");
+    match std::fs::remove_file(&manifest) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Err(source) => {
+            return Err(SynthError::Io {
+                path: manifest,
+                source,
+            });
+        }
+    }
     for sub in ["left", "right"].iter().take(if stereo { 2 } else { 1 }) {
         let dir = out.join(sub);
         std::fs::create_dir_all(&dir).map_err(|source| SynthError::Io { path: dir, source })?;

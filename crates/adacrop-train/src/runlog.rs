@@ -4,6 +4,7 @@
 //! ```text
 //! runs/NAME/
 //!   config.json        the resolved SourceTrainConfig
+//!   inputs.json        RunInputs: SHA-256 of the dataset.json trained on (checked by --resume)
 //!   encoder.json       the EncoderId the decoder was trained on
 //!   checkpoint/        the best-validation checkpoint (adacrop-model's versioned format)
 //!   log.json           TrainLog, rewritten after every epoch
@@ -42,6 +43,10 @@ impl RunFolder {
     /// `config.json`.
     pub fn config(&self) -> PathBuf {
         self.root.join("config.json")
+    }
+    /// `inputs.json` ([`RunInputs`]).
+    pub fn inputs(&self) -> PathBuf {
+        self.root.join("inputs.json")
     }
     /// `encoder.json`.
     pub fn encoder(&self) -> PathBuf {
@@ -146,6 +151,47 @@ pub struct ResumeState {
     pub epochs_done: usize,
     /// Optimiser steps taken.
     pub steps_done: usize,
+}
+
+/// What a run was started on, by content: SHA-256 of each input (`dataset.json` of the data, the
+/// source checkpoint's weights, ...), by role. Written when a run starts; `--resume` refuses
+/// inputs that differ (a run folder without one, from an older version, is not checked).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RunInputs(pub std::collections::BTreeMap<String, String>);
+
+impl RunInputs {
+    /// Record `self` at `path` for a fresh run; on `resume`, check it against the record there.
+    pub fn record_or_check(&self, path: &Path, resume: bool) -> Result<(), TrainError> {
+        if !resume {
+            return write_json(path, self);
+        }
+        if !path.is_file() {
+            return Ok(());
+        }
+        let stored: RunInputs = read_json(path)?;
+        let differing: Vec<&str> = self
+            .0
+            .iter()
+            .filter(|(role, hash)| stored.0.get(*role).is_some_and(|h| h != *hash))
+            .map(|(role, _)| role.as_str())
+            .collect();
+        if differing.is_empty() {
+            Ok(())
+        } else {
+            Err(TrainError::RunFolder(format!(
+                "{}: the run was started on another {} (the SHA-256 recorded there differs); \
+                 --resume continues a run on the inputs it started with (or start a new run)",
+                path.display(),
+                differing.join(" and another ")
+            )))
+        }
+    }
+}
+
+/// Hex SHA-256 of `dir/dataset.json`: a dataset's identity for [`RunInputs`].
+pub fn dataset_sha256(dir: &Path) -> Result<String, TrainError> {
+    let path = dir.join("dataset.json");
+    adacrop_model::hash::sha256_file(&path).map_err(|e| TrainError::io(&path, e))
 }
 
 /// Write `value` as pretty JSON atomically.

@@ -27,7 +27,8 @@ use crate::loss::weighted_heatmap_mse;
 use crate::metrics::ErrorAccumulator;
 use crate::model::TrainedModel;
 use crate::runlog::{
-    EpochRecord, ResumeState, RunFolder, STATE_FORMAT, TrainLog, read_json, write_bytes, write_json,
+    EpochRecord, ResumeState, RunFolder, RunInputs, STATE_FORMAT, TrainLog, dataset_sha256,
+    read_json, write_bytes, write_json,
 };
 use crate::trainer::{Trainer, seeded};
 
@@ -118,7 +119,15 @@ pub fn train_source(
             run.root.display()
         )));
     }
+    let inputs = RunInputs(
+        [(
+            "dataset (--data)".to_string(),
+            dataset_sha256(opts.data_dir)?,
+        )]
+        .into(),
+    );
     run.create()?;
+    inputs.record_or_check(&run.inputs(), opts.resume)?;
     write_json(&run.config(), config)?;
 
     let dataset = Dataset::load(opts.data_dir)?;
@@ -166,6 +175,7 @@ pub fn train_source(
     };
     let codec =
         HeatmapCodec::new(codec_config.clone()).map_err(|e| TrainError::Model(e.to_string()))?;
+    check_labels(&codec, &dataset, &train_refs, config.flip, camera.width)?;
     let decoder =
         seeded(&device, config.seed, || decoder_config.init(&device)).for_phase(TrainPhase::Source);
 
@@ -301,6 +311,35 @@ pub fn train_source(
         on_epoch(&run, &log);
     }
     Ok(log)
+}
+
+/// Every training label (and its mirror image, with flip augmentation) must be one the codec
+/// can encode (e.g. a vanishing point above the bottom row, row lines that cross the image):
+/// checked before the first epoch, so that a bad label is reported with its frame, not as a
+/// failed batch.
+fn check_labels(
+    codec: &HeatmapCodec,
+    dataset: &Dataset,
+    refs: &[ImageRef],
+    flip: bool,
+    width: u32,
+) -> Result<(), TrainError> {
+    for r in refs {
+        let Some(kp) = r.keypoints else { continue };
+        let mirrored = flip.then(|| flip_triple_horizontal(&kp, width));
+        for (label, note) in [
+            (Some(kp), ""),
+            (mirrored, " (mirrored for flip augmentation)"),
+        ] {
+            if let Some(Err(e)) = label.map(|l| codec.target_points(&l)) {
+                return Err(TrainError::Model(format!(
+                    "frame `{}`, {} image{note}: its label cannot be a training target: {e}",
+                    dataset.frames[r.frame].id, r.side
+                )));
+            }
+        }
+    }
+    Ok(())
 }
 
 fn status_line(loss: f64, last: Option<&EpochRecord>) -> String {

@@ -174,6 +174,42 @@ fn run_folder_misuse_is_refused() -> R {
         .err()
         .ok_or("expected an error")?;
     assert!(err.to_string().contains("differs"), "{err}");
+    // Resume on another dataset.
+    let other_data = f.root.join("other-data");
+    tiny_dataset(&other_data, 6, 99)?;
+    let err = train(&config, &other_data, &out, true, None)
+        .err()
+        .ok_or("expected an error")?;
+    assert!(err.to_string().contains("another dataset"), "{err}");
+    Ok(())
+}
+
+/// A label the validator accepts but the codec cannot encode (a row line that never crosses
+/// the image above the bottom row) is reported with its frame before training starts.
+#[test]
+fn an_unencodable_label_names_its_frame() -> R {
+    let f = fixture()?;
+    let data = f.root.join("bad-label");
+    copy_dir(&f.data, &data)?;
+    let manifest = data.join("dataset.json");
+    let mut dataset: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&manifest)?)?;
+    let frame = dataset["frames"]
+        .as_array_mut()
+        .and_then(|frames| frames.iter_mut().find(|fr| fr["split"] == "train"))
+        .ok_or("no train frame")?;
+    let id = frame["id"].as_str().ok_or("frame id")?.to_string();
+    frame["keypoints"]["left"]["vanishing_point"] = serde_json::json!([160.0, -50.0]);
+    frame["keypoints"]["left"]["left_intercept"] = serde_json::json!([-1.0e6, 223.0]);
+    std::fs::write(&manifest, serde_json::to_string(&dataset)?)?;
+    let err = train(&tiny_config(1), &data, &f.root.join("r-bad"), false, None)
+        .err()
+        .ok_or("expected an error")?;
+    let text = err.to_string();
+    assert!(
+        text.contains(&format!("frame `{id}`")) && text.contains("left image"),
+        "{text}"
+    );
     Ok(())
 }
 

@@ -171,6 +171,7 @@ pub fn write_overlays(
     predictions: &[ImagePrediction],
 ) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let mut used = std::collections::HashSet::new();
     for p in predictions {
         let image = adacrop_data::read_rgb(&base.join(&p.image))?;
         let origin = (OVERLAY_PAD as i32, OVERLAY_PAD as i32);
@@ -184,7 +185,15 @@ pub fn write_overlays(
             }
             None => predicted,
         };
-        let name = format!("{}_{}.png", sanitize(&p.frame_id), p.side);
+        // Frame ids are unique in a dataset, but loose `--images` are named by their file stem,
+        // which two folders can share: number the repeats instead of overwriting.
+        let stem = format!("{}_{}", sanitize(&p.frame_id), p.side);
+        let mut name = format!("{stem}.png");
+        let mut repeat = 1;
+        while !used.insert(name.clone()) {
+            repeat += 1;
+            name = format!("{stem}-{repeat}.png");
+        }
         adacrop_data::write_png_atomic(&dir.join(name), &canvas)?;
     }
     Ok(())
@@ -193,7 +202,7 @@ pub fn write_overlays(
 fn sanitize(id: &str) -> String {
     id.chars()
         .map(|c| {
-            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '.' {
                 c
             } else {
                 '_'

@@ -29,14 +29,16 @@ pub struct Args {
     /// Output folder: `<out>/<dataset folder name>/<frame id>.png` and `<out>/contact_sheet.png`.
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
-    /// Grey border around each image, pixels, so that intercepts just outside it are visible.
-    #[arg(long, default_value_t = 32)]
+    /// Grey border around each image, pixels, so that intercepts just outside it are visible
+    /// (at most 4096).
+    #[arg(long, default_value_t = 32, value_parser = clap::value_parser!(u32).range(0..=4096))]
     pub pad: u32,
     /// Frames per contact-sheet row (the first ones of the range).
     #[arg(long, default_value_t = 4)]
     pub sheet_columns: usize,
-    /// Width of a contact-sheet tile, pixels (the left image is resized to it, aspect kept).
-    #[arg(long, default_value_t = 160)]
+    /// Width of a contact-sheet tile, pixels (the left image is resized to it, aspect kept;
+    /// 8 to 4096).
+    #[arg(long, default_value_t = 160, value_parser = clap::value_parser!(u32).range(8..=4096))]
     pub tile_width: u32,
     /// Compress the PNGs harder (slower; for pictures committed to docs).
     #[arg(long)]

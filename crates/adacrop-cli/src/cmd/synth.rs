@@ -15,8 +15,8 @@ pub struct Args {
     /// debug-markers) or a path to a domain .json file.
     #[arg(long)]
     pub domain: String,
-    /// Number of frames to render.
-    #[arg(long)]
+    /// Number of frames to render (1 to 10,000,000).
+    #[arg(long, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=10_000_000))]
     pub frames: usize,
     /// Dataset seed (same seed, domain and rig = byte-identical output).
     #[arg(long, default_value_t = 0)]
@@ -28,10 +28,12 @@ pub struct Args {
     /// (default: all frames are `train`).
     #[arg(long)]
     pub splits: Option<String>,
-    /// Output folder (created; existing files with the same names are replaced).
+    /// Output folder (created; existing files with the same names are replaced, and an existing
+    /// dataset.json is removed before rendering starts).
     #[arg(long)]
     pub out: PathBuf,
-    /// Largest |lateral offset|, metres (default: the physical bound s/2 - robot_width/2).
+    /// Largest |lateral offset|, metres (default, and at most: the physical bound
+    /// s/2 - robot_width/2, where a wheel touches a row; larger values are refused).
     #[arg(long)]
     pub max_offset_m: Option<f64>,
     /// Largest |heading|, degrees.

@@ -130,7 +130,9 @@ fn print_summary(run: &RunFolder, log: &TrainLog) {
                 "best epoch {best}: val mean L1 VP {vp:.2} px, left {l:.2} px, right {r:.2} px ({} images)",
                 log.val_images
             ),
-            None => println!("checkpoint from epoch {best} (no val split)"),
+            None => {
+                println!("checkpoint from epoch {best} (no labelled `val` images to select by)")
+            }
         },
         _ => println!("no checkpoint selected"),
     }

@@ -61,7 +61,7 @@ use crate::error::TrainError;
 use crate::features::{FeatureTable, ImageRef, load_images, split_images};
 use crate::loss::weighted_heatmap_mse;
 use crate::model::TrainedModel;
-use crate::runlog::{read_json, write_json};
+use crate::runlog::{RunInputs, dataset_sha256, read_json, write_json};
 use crate::source::{INFERENCE_BATCH, epoch_order, validate};
 use crate::trainer::Trainer;
 use report::{REPORT_FORMAT, Stage1Report, Stage1Step, table_markdown};
@@ -80,6 +80,11 @@ impl AdaptRun {
     /// The run folder at `root` (nothing is created).
     pub fn new(root: impl Into<PathBuf>) -> Self {
         Self { root: root.into() }
+    }
+    /// `inputs.json` ([`RunInputs`]: SHA-256 of the source weights, the target's and the
+    /// evaluation set's `dataset.json`; checked by `--resume`).
+    pub fn inputs(&self) -> PathBuf {
+        self.root.join("inputs.json")
     }
     /// `config.json`.
     pub fn config(&self) -> PathBuf {
@@ -595,6 +600,20 @@ pub fn adapt_prepared(
     let mut decoder = source.decoder.clone();
     let mut best: Option<KeypointDecoder> = None;
     let mut report;
+    let mut inputs = vec![
+        (
+            "source checkpoint (--checkpoint)".to_string(),
+            source.meta.weights_sha256.clone(),
+        ),
+        (
+            "target (--target)".to_string(),
+            dataset_sha256(opts.target)?,
+        ),
+    ];
+    if let Some(eval) = opts.eval {
+        inputs.push(("evaluation set (--eval)".to_string(), dataset_sha256(eval)?));
+    }
+    let inputs = RunInputs(inputs.into_iter().collect());
     if opts.resume {
         if !run.progress().is_file() {
             return Err(TrainError::RunFolder(format!(
@@ -609,6 +628,7 @@ pub fn adapt_prepared(
                 run.root.display()
             )));
         }
+        inputs.record_or_check(&run.inputs(), true)?;
         state = read_json(&run.progress())?;
         report = read_json(&run.report())?;
         decoder = TrainedModel::load(&run.state_model(), &ctx.device)?.decoder;
@@ -624,6 +644,7 @@ pub fn adapt_prepared(
         }
         std::fs::create_dir_all(&run.root).map_err(|e| TrainError::io(&run.root, e))?;
         write_json(&run.config(), config)?;
+        inputs.record_or_check(&run.inputs(), false)?;
         report = AdaptReport {
             format: REPORT_FORMAT.to_string(),
             method: config.method.name().to_string(),

@@ -275,6 +275,26 @@ fn adapt_end_to_end_on_a_tiny_target() -> R {
     assert_eq!(state.iterations_done, 1);
     // A fresh start on the same folder is refused.
     assert!(fx.run(&c, "killed", false, None).is_err());
+    // So is a resume on another target (recorded by content in inputs.json).
+    let other_target = fx.root.join("tgt-other");
+    synth(&other_target, "late-brown-corn", 9, 5, "adapt=6,val=3")?;
+    let err = adapt(
+        &c,
+        &AdaptOptions {
+            checkpoint: &fx.source(),
+            target: &other_target,
+            out: &fx.root.join("killed"),
+            eval: Some(&fx.target()),
+            resume: true,
+            diagnose_labels: false,
+            progress: &NoProgress,
+            stop_after_steps: None,
+        },
+        &mut |_, _| {},
+    )
+    .err()
+    .ok_or("a resume on another target was accepted")?;
+    assert!(err.to_string().contains("another target"), "{err}");
     let resumed = fx.run(&c, "killed", true, None)?;
     assert_eq!(resumed.iterations.len(), 2);
     let a = std::fs::read(fx.root.join("full/checkpoint/decoder.safetensors"))?;
