@@ -49,6 +49,18 @@ pub enum GeometryError {
         /// `sin(tilt) + t cos(tilt)` with `t = (v_bottom - cy) / fy`; must be positive.
         denominator: f64,
     },
+    /// In a posed view the bottom image row lies at or above the vanishing point, i.e. at or
+    /// above the horizon along the rows: the row lines' intercepts there are not on the ground
+    /// in front of the camera (e.g. a camera pitched far up).
+    #[error(
+        "the bottom image row v = {bottom_v} is not below the vanishing point (v = {vp_v:.3}): it does not see the ground along the rows"
+    )]
+    BottomRowAboveVanishingPoint {
+        /// The vanishing point's v.
+        vp_v: f64,
+        /// The bottom row's v.
+        bottom_v: f64,
+    },
     /// A camera's optical centre is at or below the ground, so the ground is not below it.
     #[error("the {what} optical centre is not above the ground (height {height_m:.4} m)")]
     CameraNotAboveGround {

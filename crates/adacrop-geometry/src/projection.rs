@@ -93,6 +93,15 @@ impl CameraView {
         let y = Vector3::new(0.0, 1.0, 0.0);
         let vp = self.vanishing_point(&y)?;
         let v_bottom = self.intrinsics.bottom_row_v();
+        // The ground in front of the camera is below the VP along each row line: the bottom
+        // row must be too, or its "intercepts" are points of the rows' extension behind the
+        // horizon (they come out swapped).
+        if !(vp[1] < v_bottom) {
+            return Err(GeometryError::BottomRowAboveVanishingPoint {
+                vp_v: vp[1],
+                bottom_v: v_bottom,
+            });
+        }
         let half = 0.5 * row_spacing_m;
         let left_line = self.image_line(&Vector3::new(-half, 0.0, 0.0), &y);
         let right_line = self.image_line(&Vector3::new(half, 0.0, 0.0), &y);
@@ -202,6 +211,14 @@ mod tests {
         assert!(matches!(
             across.keypoints(0.76),
             Err(GeometryError::VanishingPointBehindCamera { .. })
+        ));
+        // Pitched 40 degrees up: the VP falls below the bottom row, which then sees no ground
+        // along the rows (before this check the intercepts came out swapped).
+        let up = CameraView::new(&rig, &Pose::from_degrees(0.0, 0.0, 40.0, 0.0), Camera::Left);
+        assert!(matches!(
+            up.keypoints(0.76),
+            Err(GeometryError::BottomRowAboveVanishingPoint { vp_v, bottom_v })
+                if vp_v > bottom_v
         ));
         // A horizontal image line never meets the bottom row.
         let horizontal = Vector3::new(0.0, 1.0, -100.0);

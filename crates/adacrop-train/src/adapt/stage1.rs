@@ -1,7 +1,8 @@
 //! Stage 1: the gate on the source model's stereo VP disparity (and its optional horizon test,
 //! `gate.horizon_fraction`), and the stereo vanishing-point loss (left vs right soft-argmax VP,
-//! zero for a point at infinity in a rectified pair) with the guards against the trivial minimum
-//! (VP tether, VP sharpness) and the border-point tether.
+//! zero for a point at infinity in a rectified pair) with five guard terms: against the trivial
+//! minimum (VP tether, VP sharpness, horizon) and against damage to the intercepts (border-point
+//! and intercept tethers).
 
 use adacrop_geometry::{Keypoint, KeypointTriple};
 use adacrop_model::codec::HeatmapCodec;
@@ -125,7 +126,8 @@ pub fn horizon_band(fy: f64, cy: f64, tilt_down_deg: f64, max_pitch_deg: f64) ->
 
 /// The terms of the stage-1 loss of one batch.
 pub struct Stage1Loss {
-    /// `disparity + w_t * tether + w_s * sharpness + w_b * border_tether + w_h * horizon`, `[1]`.
+    /// `disparity + w_t * tether + w_s * sharpness + w_b * border_tether + w_i *
+    /// intercept_tether + w_h * horizon`, `[1]`.
     pub total: Tensor<1>,
     /// Mean over pairs of the L1 distance (px) between the left and right soft-argmax VPs.
     pub disparity: Tensor<1>,
@@ -174,9 +176,10 @@ pub fn soft_intercepts(points: Tensor<3>, bottom_row: f64, max_extension: f64) -
 /// The stage-1 loss of a batch of `B` pairs: one forward pass over the `2B` images (left images
 /// first), so batch norms see both views.
 ///
-/// Besides the stereo disparity of the soft-argmax VPs, three guards against the trivial
-/// minimum (both images agreeing on a wrong point) and against damage to the intercepts, each
-/// against the source model's soft predictions of the same image:
+/// Besides the stereo disparity of the soft-argmax VPs, five guard terms against the trivial
+/// minimum (both images agreeing on a wrong point) and against damage to the intercepts; the
+/// first four compare with the reference model's soft predictions of the same image (the model
+/// after AdaBN, or for the border and intercept tethers the `stage1.border_reference` one):
 /// - the VP tether: `0.5 * (|VP_L - VP_L,src|_1 + |VP_R - VP_R,src|_1)` per pair;
 /// - sharpness: the rise of the VP softmax entropy above the source's (a network that flattens
 ///   its VP heatmap moves both soft-argmax points to the map centre and so lowers the
@@ -439,7 +442,8 @@ mod tests {
         let canonical = 112.0 - 177.0 * 5f64.to_radians().tan();
         assert!((canonical - 96.51).abs() < 0.01);
         assert!(lo < canonical && canonical < hi);
-        // Pitch down 5 deg puts the VP on the principal row; the band is fy tan(10 deg) = 31.2 px.
+        // Pitch +5 deg (nose up, cancelling the 5 deg tilt) puts the VP on the principal row;
+        // the band is fy tan(10 deg) = 31.2 px.
         assert!((hi - 112.0).abs() < 1e-9, "{hi}");
         assert!(
             (hi - lo - 177.0 * 10f64.to_radians().tan()).abs() < 1e-9,
