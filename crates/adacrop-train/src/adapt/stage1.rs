@@ -206,9 +206,24 @@ pub fn stage1_loss(
     source_right: &[SoftReference],
     weights: Stage1Weights,
 ) -> Stage1Loss {
-    let [b, _, _, _] = left.dims();
-    let device = left.device();
     let (points, entropy) = soft_predictions(decoder, codec, Tensor::cat(vec![left, right], 0));
+    stage1_terms(points, entropy, codec, source_left, source_right, weights)
+}
+
+/// The terms of [`stage1_loss`] from the soft predictions of the `2B` images (left images
+/// first): `points` `[2B, 3, 2]` (soft-argmax VP and border points, px), `entropy` `[2B, 3]`
+/// (their softmax entropies, nats).
+pub fn stage1_terms(
+    points: Tensor<3>,
+    entropy: Tensor<2>,
+    codec: &HeatmapCodec,
+    source_left: &[SoftReference],
+    source_right: &[SoftReference],
+    weights: Stage1Weights,
+) -> Stage1Loss {
+    let [n2, _, _] = points.dims();
+    let b = n2 / 2;
+    let device = points.device();
     let refs: Vec<&SoftReference> = source_left.iter().chain(source_right).collect();
     let n = refs.len();
     let ref_points: Vec<f32> = refs
@@ -297,6 +312,87 @@ mod tests {
             [[10.0, 11.0], [202.0, 203.0], [204.0, 205.0]]
         );
         assert_eq!(refs[1].entropy, [10.0; 3]);
+    }
+
+    /// Each term of the stage-1 loss, and the total, on hand-built soft predictions of one pair
+    /// (border points on the bottom row, so that each intercept is its border point's u).
+    #[test]
+    fn stage1_terms_have_their_documented_values() -> Result<(), Box<dyn std::error::Error>> {
+        use adacrop_model::codec::HeatmapCodecConfig;
+        let device = adacrop_model::backend::default_device();
+        let codec = HeatmapCodec::new(HeatmapCodecConfig::new((320, 224), (64, 88)))?;
+        let points = |rows: [[f32; 2]; 6]| {
+            let flat: Vec<f32> = rows.iter().flatten().copied().collect();
+            Tensor::<3>::from_data(TensorData::new(flat, [2, 3, 2]), &device)
+        };
+        // Left image: VP (100, 90); right: VP (104, 93).
+        let predicted = points([
+            [100.0, 90.0],
+            [10.0, 223.0],
+            [300.0, 223.0],
+            [104.0, 93.0],
+            [20.0, 223.0],
+            [290.0, 223.0],
+        ]);
+        let entropy = Tensor::<2>::from_data(
+            TensorData::new(vec![2.0f32, 0.0, 0.0, 1.0, 0.0, 0.0], [2, 3]),
+            &device,
+        );
+        let reference = |vp: [f32; 2], l: f32, r: f32, h: f32| SoftReference {
+            points: [vp, [l, 223.0], [r, 223.0]],
+            entropy: [h, 0.0, 0.0],
+        };
+        let left = [reference([100.0, 95.0], 12.0, 297.0, 1.5)];
+        let right = [reference([110.0, 93.0], 20.0, 294.0, 1.2)];
+        let weights = Stage1Weights {
+            tether: 0.5,
+            sharpness: 10.0,
+            border_tether: 0.5,
+            intercept_tether: 0.5,
+            horizon: 1.0,
+            horizon_band: [95.0, 100.0],
+        };
+        let value = |t: &Tensor<1>| t.clone().into_scalar::<f32>();
+        let loss = stage1_terms(predicted, entropy.clone(), &codec, &left, &right, weights);
+        // |100 - 104| + |90 - 93|.
+        assert!((value(&loss.disparity) - 7.0).abs() < 1e-4);
+        // Mean over the two images of |VP - VP_ref|_1: (0 + 5 + 6 + 0) / 2.
+        assert!((value(&loss.tether) - 5.5).abs() < 1e-4);
+        // Entropy rises only above the reference: max(0, 2 - 1.5), max(0, 1 - 1.2).
+        assert!((value(&loss.sharpness) - 0.25).abs() < 1e-4);
+        // Border points: (2 + 3) and (0 + 4) px.
+        assert!((value(&loss.border_tether) - 4.5).abs() < 1e-4);
+        assert!((value(&loss.intercept_tether) - 4.5).abs() < 1e-4);
+        // Both VP rows lie above the band [95, 100]: by 5 and 2 px.
+        assert!((value(&loss.horizon) - 3.5).abs() < 1e-4);
+        let total = 7.0 + 0.5 * 5.5 + 10.0 * 0.25 + 0.5 * 4.5 + 0.5 * 4.5 + 3.5;
+        assert!((value(&loss.total) - total).abs() < 1e-3);
+        assert!((value(&loss.pair_disparity) - 5.0).abs() < 1e-4);
+
+        // VPs inside the band, on their references: no horizon, tether or disparity cost.
+        let inside = points([
+            [100.0, 97.0],
+            [12.0, 223.0],
+            [297.0, 223.0],
+            [100.0, 97.0],
+            [20.0, 223.0],
+            [294.0, 223.0],
+        ]);
+        let on_refs = [reference([100.0, 97.0], 12.0, 297.0, 2.0)];
+        let on_refs_right = [reference([100.0, 97.0], 20.0, 294.0, 1.0)];
+        let loss = stage1_terms(inside, entropy, &codec, &on_refs, &on_refs_right, weights);
+        for term in [
+            &loss.disparity,
+            &loss.tether,
+            &loss.sharpness,
+            &loss.border_tether,
+            &loss.intercept_tether,
+            &loss.horizon,
+            &loss.total,
+        ] {
+            assert!(value(term).abs() < 1e-4, "{}", value(term));
+        }
+        Ok(())
     }
 
     fn triple(vp: Keypoint) -> KeypointTriple {
