@@ -31,7 +31,12 @@ enum Command {
     Synth(cmd::synth::Args),
     /// Draw labelled keypoints and row lines on dataset images, plus a contact sheet.
     Show(cmd::show::Args),
-    /// Fill the frozen-encoder feature cache of a dataset.
+    /// Fill the frozen-encoder feature cache of a dataset
+    ///
+    /// train-source, adapt, eval and predict fill what they need themselves (f16, with the
+    /// flipped images, at their encoder's input size: 112x154 in the shipped configs); pass
+    /// that --input-size here to pre-fill their entries. Set ADACROP_CACHE_DIR to keep every
+    /// dataset's cache in one folder, e.g. for datasets on read-only storage.
     Cache(cmd::cache::Args),
     /// Print per-module parameter counts and what each training phase updates.
     Inspect(cmd::inspect::Args),

@@ -259,3 +259,28 @@ fn walk_shards(root: &Path) -> usize {
     }
     n
 }
+
+/// `ADACROP_CACHE_DIR` moves the default cache out of the dataset folder (the library's
+/// default root, which train-source, adapt, eval and predict use too).
+#[test]
+fn the_cache_dir_variable_moves_the_default_cache() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let data = dir.path().join("data");
+    write_dataset(&data)?;
+    let shared = dir.path().join("shared-cache");
+    let d = data.to_string_lossy().into_owned();
+    let run = || {
+        Command::new(env!("CARGO_BIN_EXE_adacrop"))
+            .args(["cache", "--data", &d, "--input-size", "56x84"])
+            .env("ADACROP_CACHE_DIR", &shared)
+            .output()
+    };
+    assert_eq!(counts(&run()?)?, (12, 0));
+    assert!(
+        !data.join(".adacrop-cache").exists(),
+        "cache written into the dataset"
+    );
+    assert!(walk_shards(&shared) >= 1, "no shard in $ADACROP_CACHE_DIR");
+    assert_eq!(counts(&run()?)?, (0, 12));
+    Ok(())
+}

@@ -343,9 +343,17 @@ pub struct FeatureCache {
     index: Mutex<CacheIndex>,
 }
 
-/// `<dataset>/.adacrop-cache`.
+/// The environment variable that moves every dataset's default cache into one folder.
+pub const CACHE_DIR_ENV: &str = "ADACROP_CACHE_DIR";
+
+/// The cache root of a dataset: `$ADACROP_CACHE_DIR` when that is set and not empty (one cache
+/// shared by every dataset, e.g. for datasets on read-only storage: entries are keyed by image
+/// content, so datasets can share it), else `<dataset>/.adacrop-cache`.
 pub fn default_cache_root(dataset_dir: &Path) -> PathBuf {
-    dataset_dir.join(DEFAULT_CACHE_DIR)
+    match std::env::var_os(CACHE_DIR_ENV) {
+        Some(dir) if !dir.is_empty() => PathBuf::from(dir),
+        _ => dataset_dir.join(DEFAULT_CACHE_DIR),
+    }
 }
 
 fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Option<T>, CacheError> {

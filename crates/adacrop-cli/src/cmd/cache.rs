@@ -76,7 +76,8 @@ pub struct Args {
     /// Do not cache the features of horizontally flipped images (flip augmentation needs them).
     #[arg(long)]
     pub no_flip: bool,
-    /// Cache root (default: `<data>/.adacrop-cache`).
+    /// Cache root (default: `$ADACROP_CACHE_DIR` if set, else `<data>/.adacrop-cache`, the
+    /// folder `train-source`, `adapt`, `eval` and `predict` read and fill).
     #[arg(long)]
     pub cache_dir: Option<PathBuf>,
     /// Store f32 instead of f16.
