@@ -111,6 +111,17 @@ pub fn run(root: &Path, opts: &SeedsOptions) -> anyhow::Result<()> {
             .with_context(|| format!("reading {}", report.display()))?;
         let value: Value =
             serde_json::from_str(&text).with_context(|| format!("parsing {}", report.display()))?;
+        // A report left in the folder by another sweep (another preset, or copied from another
+        // seed) must not be averaged in.
+        let want_preset = if opts.quick { "quick" } else { "default" };
+        let (preset, report_seed) = (&value["plan"]["preset"], &value["plan"]["seed"]);
+        if preset.as_str() != Some(want_preset) || report_seed.as_u64() != Some(seed) {
+            bail!(
+                "{} is of preset {preset} and seed {report_seed}, not of preset {want_preset:?} and \
+                 seed {seed}: remove it or choose another --out",
+                report.display()
+            );
+        }
         reports.push((seed, value));
     }
     let summary = summarize(&reports)?;

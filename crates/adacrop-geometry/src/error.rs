@@ -61,6 +61,18 @@ pub enum GeometryError {
         /// The bottom row's v.
         bottom_v: f64,
     },
+    /// A row line crosses the bottom image row only beyond the horizon: the ray through that
+    /// pixel points at or above the horizontal, so the "intercept" is no ground point of the
+    /// row (far outside the image, with a rolled or turned camera and widely spaced rows).
+    #[error(
+        "the {what} crosses the bottom image row at u = {u:.1}, beyond the horizon (the ray there does not point down to the ground)"
+    )]
+    InterceptBeyondHorizon {
+        /// Which row line.
+        what: &'static str,
+        /// The crossing's u.
+        u: f64,
+    },
     /// A camera's optical centre is at or below the ground, so the ground is not below it.
     #[error("the {what} optical centre is not above the ground (height {height_m:.4} m)")]
     CameraNotAboveGround {

@@ -105,16 +105,22 @@ impl CameraView {
         let half = 0.5 * row_spacing_m;
         let left_line = self.image_line(&Vector3::new(-half, 0.0, 0.0), &y);
         let right_line = self.image_line(&Vector3::new(half, 0.0, 0.0), &y);
+        // The image line of a ground line also holds the rays of its plane that point above
+        // the horizontal: an intercept there is no ground point of the row.
+        let on_ground = |line: &Vector3<f64>, what: &'static str| {
+            let u = line_at_row(line, v_bottom, what)?;
+            let ray = self.world_from_camera
+                * (self.intrinsics.camera_from_image() * Vector3::new(u, v_bottom, 1.0));
+            if ray.z < 0.0 {
+                Ok(u)
+            } else {
+                Err(GeometryError::InterceptBeyondHorizon { what, u })
+            }
+        };
         Ok(KeypointTriple {
             vanishing_point: vp,
-            left_intercept: [
-                line_at_row(&left_line, v_bottom, "left crop row")?,
-                v_bottom,
-            ],
-            right_intercept: [
-                line_at_row(&right_line, v_bottom, "right crop row")?,
-                v_bottom,
-            ],
+            left_intercept: [on_ground(&left_line, "left crop row")?, v_bottom],
+            right_intercept: [on_ground(&right_line, "right crop row")?, v_bottom],
         })
     }
 }
@@ -219,6 +225,23 @@ mod tests {
             up.keypoints(0.76),
             Err(GeometryError::BottomRowAboveVanishingPoint { vp_v, bottom_v })
                 if vp_v > bottom_v
+        ));
+        // Rows 5 m apart seen from 0.35 m (the orchard's spacing on the default rig), the robot
+        // 1.2 m left of the centre line, turned and rolled (the pose of the synthetic orchard's
+        // seed 3, frame 0): the right row's image line crosses the bottom row at u = -30595,
+        // beyond the horizon, where the ray points up; it used to come out as a label.
+        let mut wide = rig;
+        wide.field.row_spacing_m = 5.0;
+        wide.field.robot_width_m = 1.2;
+        let pose = Pose::from_degrees(
+            -1.2166661906421943,
+            -10.271562661587376,
+            2.8086926504174032,
+            5.52074666487807,
+        );
+        assert!(matches!(
+            CameraView::new(&wide, &pose, Camera::Left).keypoints(5.0),
+            Err(GeometryError::InterceptBeyondHorizon { what: "right crop row", u }) if u < -30000.0
         ));
         // A horizontal image line never meets the bottom row.
         let horizontal = Vector3::new(0.0, 1.0, -100.0);

@@ -10,10 +10,11 @@
 //! # Crash safety
 //! Every shard (one per encoded batch) and every rewrite of `index.json` goes through
 //! [`adacrop_data::write_atomic`] (temporary file + fsync + rename), so a killed run leaves at
-//! worst a stray temporary file (removed on the next open) or a complete shard that the index
-//! does not list yet; [`FeatureCache::open`] adopts such shards from their safetensors header,
-//! and drops index entries whose shard is missing or too short. One writer per cache folder at a
-//! time.
+//! worst a stray temporary file (removed by an open once it is 10 minutes old) or a complete
+//! shard that the index does not list yet; [`FeatureCache::open`] adopts such shards from their
+//! safetensors header, and drops index entries whose shard is missing, too short or does not
+//! hold them. Several processes may fill one folder at once: a shard's name is reserved by
+//! creating the file exclusively, so no shard is ever replaced (see `docs/cache.md`).
 //!
 //! # Staleness
 //! The folder is named by [`EncoderId::slug`] (name, weights hash prefix, input size) and
@@ -149,6 +150,19 @@ pub enum CacheError {
     /// The dataset could not be read.
     #[error(transparent)]
     Data(#[from] adacrop_data::DataError),
+}
+
+/// Whether `e` is a file that does not exist (e.g. removed by another process meanwhile).
+fn is_not_found(e: &CacheError) -> bool {
+    matches!(e, CacheError::Io { source, .. } if source.kind() == std::io::ErrorKind::NotFound)
+}
+
+/// Remove `path`; one already gone (another process removed it first) is fine.
+fn remove_if_present(path: &Path) -> Result<(), CacheError> {
+    match std::fs::remove_file(path) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(io_err(path)(e)),
+        _ => Ok(()),
+    }
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> CacheError + '_ {
@@ -525,37 +539,55 @@ impl FeatureCache {
         let mut changed = false;
         // Stray temporaries of a killed write (old ones only: a recent one may belong to a
         // writer in another process), and the shards on disk. An empty shard file is a name
-        // another writer has reserved and not yet filled (see `write_shard`): left alone.
+        // another writer has reserved and not yet filled (see `write_shard`): left alone. A
+        // file that another process renames or removes while this loop runs is skipped.
         let mut shards = BTreeMap::new();
         for entry in std::fs::read_dir(&dir).map_err(io_err(&dir))? {
             let entry = entry.map_err(io_err(&dir))?;
             let name = entry.file_name().to_string_lossy().into_owned();
-            let meta = entry.metadata().map_err(io_err(&entry.path()))?;
-            if name.starts_with('.') && name.contains(".tmp-") {
-                let age = meta.modified().ok().and_then(|t| t.elapsed().ok());
-                if age.is_none_or(|a| a >= STALE_TEMPORARY) {
-                    let path = entry.path();
-                    std::fs::remove_file(&path).map_err(io_err(&path))?;
+            let path = entry.path();
+            let meta = match entry.metadata() {
+                Ok(meta) => meta,
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => continue,
+                Err(e) => return Err(io_err(&path)(e)),
+            };
+            // Stale only when provably old: a timestamp in the future (clock skew, a network
+            // filesystem) is a write that may be in progress.
+            let stale = meta
+                .modified()
+                .is_ok_and(|t| t.elapsed().is_ok_and(|age| age >= STALE_TEMPORARY));
+            let temporary = name.starts_with('.') && name.contains(".tmp-");
+            let shard = shard_number(&name).is_some();
+            if temporary || (shard && meta.len() == 0) {
+                // A stray temporary, or a reserved shard name its writer never filled.
+                if stale {
+                    remove_if_present(&path)?;
                 }
-            } else if shard_number(&name).is_some() && meta.len() > 0 {
+            } else if shard {
                 shards.insert(name, meta.len());
             }
         }
         // Entries whose shard is missing, too short, or does not hold that tensor at that
-        // place (its header is checked: one entry can never read another's bytes).
-        let before = index.entries.len();
+        // place (its header is checked: one entry can never read another's bytes). A header
+        // that cannot be parsed (or a shard gone meanwhile) drops the shard's entries; any
+        // other I/O error is an error, so that a passing fault never deletes a good shard.
+        let listed: HashSet<&String> = index.entries.values().map(|e| &e.shard).collect();
         let mut headers: HashMap<String, Option<HashMap<String, (u64, u64)>>> = HashMap::new();
+        for shard in listed.into_iter().filter(|s| shards.contains_key(*s)) {
+            let header = match shard_header(&dir.join(shard)) {
+                Ok(header) => Some(header),
+                Err(e) if is_not_found(&e) || matches!(e, CacheError::Safetensors { .. }) => None,
+                Err(e) => return Err(e),
+            };
+            headers.insert(shard.clone(), header);
+        }
+        let before = index.entries.len();
         index.entries.retain(|_, e| {
-            let Some(&len) = shards.get(&e.shard) else {
+            let (Some(&len), Some(Some(header))) = (shards.get(&e.shard), headers.get(&e.shard))
+            else {
                 return false;
             };
-            let header = headers
-                .entry(e.shard.clone())
-                .or_insert_with(|| shard_header(&dir.join(&e.shard)).ok());
-            e.offset + e.nbytes <= len
-                && header
-                    .as_ref()
-                    .is_some_and(|h| h.get(&e.tensor) == Some(&(e.offset, e.nbytes)))
+            e.offset + e.nbytes <= len && header.get(&e.tensor) == Some(&(e.offset, e.nbytes))
         });
         changed |= index.entries.len() != before;
         // Complete shards the index does not list (written, then killed before the index).
@@ -569,8 +601,10 @@ impl FeatureCache {
                         changed = true;
                     }
                 }
-                // Unreadable: cannot come from an atomic write; remove it so it is recomputed.
-                Err(_) => std::fs::remove_file(&path).map_err(io_err(&path))?,
+                Err(e) if is_not_found(&e) => {}
+                // Unparseable: cannot come from an atomic write; remove it so it is recomputed.
+                Err(CacheError::Safetensors { .. }) => remove_if_present(&path)?,
+                Err(e) => return Err(e),
             }
         }
         if changed || !index_path.exists() {

@@ -186,11 +186,29 @@ fn an_interrupted_run_resumes_and_equals_a_clean_run() -> Result<(), Box<dyn std
         .set_modified(an_hour_ago)?;
     let in_progress = fdir.join(".shard-000009.safetensors.tmp-4343");
     std::fs::write(&in_progress, b"being written")?;
+    // A temporary dated in the future (clock skew) is a write in progress too.
+    let skewed = fdir.join(".index.json.tmp-4444-0");
+    std::fs::write(&skewed, b"{")?;
+    let in_an_hour = std::time::SystemTime::now() + std::time::Duration::from_secs(3600);
+    std::fs::File::options()
+        .write(true)
+        .open(&skewed)?
+        .set_modified(in_an_hour)?;
+    // A shard name a killed writer reserved an hour ago and never filled.
+    let reserved = fdir.join("shard-000099.safetensors");
+    std::fs::write(&reserved, b"")?;
+    std::fs::File::options()
+        .write(true)
+        .open(&reserved)?
+        .set_modified(an_hour_ago)?;
 
     let reopened = FeatureCache::open(dir.path(), &enc.id(), CacheDtype::F16)?;
     assert!(!torn.exists(), "stray temporary not removed");
     assert!(in_progress.exists(), "another writer's temporary removed");
+    assert!(skewed.exists(), "a temporary dated in the future removed");
+    assert!(!reserved.exists(), "an old, empty reserved shard kept");
     std::fs::remove_file(&in_progress)?;
+    std::fs::remove_file(&skewed)?;
     // Shard 1 (listed) and shard 3 (adopted) survive; shard 2's entries are recomputed.
     assert_eq!(reopened.len(), 4);
     assert!(reopened.contains(&all[4].0) && reopened.contains(&all[5].0));

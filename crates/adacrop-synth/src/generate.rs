@@ -10,7 +10,7 @@ use adacrop_data::{
     Dataset, FORMAT_VERSION, Frame, FrameKeypoints, PoseRecord, Progress, Split, write_atomic,
 };
 use adacrop_geometry::projection::stereo_keypoints;
-use adacrop_geometry::{Camera, CameraView, Pose, Rig, StereoKeypoints};
+use adacrop_geometry::{Camera, CameraView, GeometryError, Pose, Rig, StereoKeypoints};
 use image::RgbImage;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -22,6 +22,10 @@ use crate::error::SynthError;
 use crate::render::{finish, render_view};
 use crate::scene::{Look, build};
 use crate::texture::GroundTexture;
+
+/// How many poses [`Synthesizer::render_frame`] draws before it gives up on a frame whose
+/// poses never give labels (pose ranges far beyond what the rig can see the rows with).
+const MAX_POSE_DRAWS: usize = 100;
 
 /// Rendering quality.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -220,12 +224,27 @@ impl Synthesizer {
     ) -> Result<RenderedFrame, SynthError> {
         let fs = frame_seed(seed, index);
         let mut rng = ChaCha8Rng::seed_from_u64(fs);
-        let (pose, imu_roll_deg) = self.sample_pose(ranges, &mut rng);
-        let keypoints =
-            stereo_keypoints(&self.rig, &pose).map_err(|source| SynthError::Geometry {
-                frame: index,
-                source,
-            })?;
+        // A pose whose bottom image row does not see both rows' ground lines (the camera
+        // pitched far up, or widely spaced rows with a large heading or roll) has no labels:
+        // it is drawn again from the same stream (so the result stays a function of the seed;
+        // the default ranges of every shipped rig and domain never need it).
+        let mut draws = 1;
+        let (pose, imu_roll_deg, keypoints) = loop {
+            let (pose, imu_roll_deg) = self.sample_pose(ranges, &mut rng);
+            match stereo_keypoints(&self.rig, &pose) {
+                Ok(keypoints) => break (pose, imu_roll_deg, keypoints),
+                Err(
+                    GeometryError::BottomRowAboveVanishingPoint { .. }
+                    | GeometryError::InterceptBeyondHorizon { .. },
+                ) if draws < MAX_POSE_DRAWS => draws += 1,
+                Err(source) => {
+                    return Err(SynthError::Geometry {
+                        frame: index,
+                        source,
+                    });
+                }
+            }
+        };
         let images = self.render_pose(&pose, rng.random());
         Ok(RenderedFrame {
             pose,

@@ -342,6 +342,24 @@ fn orchard_row_spacing_overrides_the_rig_and_labels_use_it() -> TestResult {
     assert_eq!(f.keypoints, stereo_keypoints(s.rig(), &f.pose)?);
     // The pose respects the physical offset bound of the wide rows.
     assert!(f.pose.lateral_offset_m.abs() <= s.rig().field.max_lateral_offset_m());
+    // On this low default rig, 5 m rows and a turned or rolled robot can put a row's crossing
+    // of the bottom image row beyond the horizon (seed 3, frame 0 did: a right intercept at
+    // u = -30595 px with a negative stereo disparity); such poses are drawn again, so every
+    // label is a ground point: both intercepts have a positive disparity.
+    for (seed, frame) in [(3, 0), (3, 1), (3, 2), (1, 1), (2, 0), (7, 3)] {
+        let f = s.render_frame(seed, frame, &PoseRanges::default())?;
+        let right = f.keypoints.right.ok_or("stereo rig without right labels")?;
+        for (l, r) in [
+            (f.keypoints.left.left_intercept, right.left_intercept),
+            (f.keypoints.left.right_intercept, right.right_intercept),
+        ] {
+            assert!(
+                l[0] - r[0] > 0.0,
+                "seed {seed} frame {frame}: disparity {}",
+                l[0] - r[0]
+            );
+        }
+    }
     Ok(())
 }
 
