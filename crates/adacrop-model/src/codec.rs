@@ -47,8 +47,10 @@ pub const MIN_LINE_DROP_PX: f64 = 1.0;
 /// continues the line from the VP through a border point `B` to the bottom row.
 ///
 /// Labelled row lines need far less: on the synthetic domains the largest factor is 2.9 on the
-/// corn fields and 8.8 on the orchard (5 m rows seen from 1 m, tilted 15 deg). A predicted
-/// border point almost level with the VP would otherwise multiply its error by up to `H`.
+/// corn fields and 8.8 on the orchard (5 m rows seen from 1 m, tilted 15 deg) in rendered sets;
+/// a sweep of 40,000 orchard poses of the default ranges found up to 11.9 (19 labels above 10,
+/// which even a perfect border point decodes 41 px off at the median). A predicted border point
+/// almost level with the VP would otherwise multiply its error by up to `H`.
 pub const DEFAULT_MAX_LINE_EXTENSION: f64 = 10.0;
 
 /// Codec errors.

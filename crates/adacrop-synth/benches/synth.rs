@@ -36,7 +36,21 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         if !wanted.is_empty() && !wanted.split(',').any(|w| w == name) {
             continue;
         }
-        let synth = Synthesizer::new(Domain::resolve(name)?, &rig, RenderOptions::default())?;
+        // Each domain on the rig the demo renders it with: the orchard on its own (1 m high,
+        // 15 deg tilt), whose 5 m rows the default rig's low camera does not see well.
+        let domain_rig = if name == "orchard" {
+            Rig::from_json_file(
+                &std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                    .join("../../configs/rigs/orchard.json"),
+            )?
+        } else {
+            rig
+        };
+        let synth = Synthesizer::new(
+            Domain::resolve(name)?,
+            &domain_rig,
+            RenderOptions::default(),
+        )?;
         // Warm-up (page faults, thread pool).
         synth.render_frame(0, 0, &PoseRanges::default())?;
         let t = Instant::now();
