@@ -89,19 +89,21 @@ pub fn canonical_triangle_at(
     })
 }
 
-/// World X of `camera`'s optical centre in the canonical pose at lateral offset `offset_m`:
-/// `o` for the left camera, `o + b` for the right one.
+/// World X of `camera`'s optical centre in the canonical pose at lateral offset `offset_m` (of
+/// the robot centre line): `o + m` for the left camera (`m` = `mount.lateral_offset_m`), `o + m
+/// + b` for the right one.
 pub fn canonical_centre_x_m(
     rig: &Rig,
     offset_m: f64,
     camera: Camera,
 ) -> Result<f64, GeometryError> {
+    let left = offset_m + rig.mount.lateral_offset();
     match camera {
-        Camera::Left => Ok(offset_m),
+        Camera::Left => Ok(left),
         Camera::Right => rig
             .camera
             .baseline_m
-            .map(|b| offset_m + b)
+            .map(|b| left + b)
             .ok_or(GeometryError::NoRightCamera),
     }
 }

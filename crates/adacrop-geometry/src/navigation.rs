@@ -78,7 +78,17 @@ mod tests {
 
     #[test]
     fn recovers_heading_and_offset_over_the_sweep() -> Result<(), GeometryError> {
-        let rig = Rig::default_rig();
+        // On the centre line, and a centred stereo camera (left lens b/2 to the left).
+        let mut off_centre = Rig::default_rig();
+        off_centre.mount.lateral_offset_m = Some(-0.06);
+        for rig in [Rig::default_rig(), off_centre] {
+            sweep(&rig)?;
+        }
+        Ok(())
+    }
+
+    fn sweep(rig: &Rig) -> Result<(), GeometryError> {
+        let rig = *rig;
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         for i in 0..1000 {
             let pose = random_pose(&mut rng);

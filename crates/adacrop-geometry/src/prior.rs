@@ -149,6 +149,50 @@ mod tests {
         Ok(())
     }
 
+    /// A camera mounted `m` to the right of the robot centre line sees every canonical
+    /// intercept `fx m / z0` further left, over the same robot offsets; the base width and the
+    /// disparity do not change.
+    #[test]
+    fn a_sideways_mount_shifts_the_intercept_ranges() -> Result<(), GeometryError> {
+        let rig = Rig::default_rig();
+        let mut shifted = rig;
+        shifted.mount.lateral_offset_m = Some(-0.06);
+        shifted
+            .validate("test")
+            .map_err(|_| GeometryError::NonFinite { what: "rig" })?;
+        let (a, b) = (
+            GeometricPrior::from_rig(&rig)?,
+            GeometricPrior::from_rig(&shifted)?,
+        );
+        let z0 = bottom_row_depth_m(&rig.camera.intrinsics(), 5.0, 0.35)?;
+        let shift = 177.0 * 0.06 / z0;
+        assert!((shift - 21.6).abs() < 0.05, "{shift}");
+        for (pa, pb) in [
+            (a.left, b.left),
+            (
+                a.right.ok_or(GeometryError::NoRightCamera)?,
+                b.right.ok_or(GeometryError::NoRightCamera)?,
+            ),
+        ] {
+            for k in 0..2 {
+                assert_relative_eq!(
+                    pb.left_intercept_u[k],
+                    pa.left_intercept_u[k] + shift,
+                    epsilon = 1e-9
+                );
+                assert_relative_eq!(
+                    pb.right_intercept_u[k],
+                    pa.right_intercept_u[k] + shift,
+                    epsilon = 1e-9
+                );
+            }
+        }
+        assert_relative_eq!(a.base_width_px, b.base_width_px);
+        assert_eq!(a.intercept_disparity_px, b.intercept_disparity_px);
+        assert_eq!(a.lateral_offset_range_m, b.lateral_offset_range_m);
+        Ok(())
+    }
+
     /// The default rig's prior, against the closed forms (numbers quoted in docs/geometry.md).
     #[test]
     fn default_rig_prior_numbers() -> Result<(), GeometryError> {

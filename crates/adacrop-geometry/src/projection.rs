@@ -36,7 +36,12 @@ impl CameraView {
     /// returns the left camera's view.
     pub fn new(rig: &Rig, pose: &Pose, camera: Camera) -> Self {
         let world_from_camera = world_from_camera_rotation(pose, &rig.mount);
-        let left_centre = Vector3::new(pose.lateral_offset_m, 0.0, rig.mount.height_m);
+        // The robot centre line is at X = o at the camera; the left camera sits m to its right.
+        let left_centre = Vector3::new(
+            pose.lateral_offset_m + rig.mount.lateral_offset(),
+            0.0,
+            rig.mount.height_m,
+        );
         let centre_world = match (camera, rig.camera.baseline_m) {
             (Camera::Right, Some(b)) => left_centre + world_from_camera.column(0) * b,
             _ => left_centre,

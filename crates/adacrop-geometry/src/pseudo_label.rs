@@ -887,6 +887,26 @@ mod tests {
             .ok_or("not mapped")?;
         assert!(far.intercept_range_px > 100.0, "{far:?}");
         assert!(far.total_px() > m.total_px() + 500.0, "{far:?} vs {m:?}");
+        // A camera mounted 6 cm left of the robot centre line (a centred ZED 2): exact pairs
+        // still fit its rig's prior exactly; the centred rig's prior misses some of them.
+        let mut zed = Rig::default_rig();
+        zed.mount.lateral_offset_m = Some(-0.06);
+        let zed_sel = PseudoLabeler::new(&zed, PseudoLabelTolerances::default())?;
+        let mut missed_by_the_centred_prior = 0;
+        for i in 0..200 {
+            let pose = random_pose(&mut rng);
+            let kp = stereo_keypoints(&zed, &pose)?;
+            let (zl, zr) = (kp.left, kp.right.ok_or(GeometryError::NoRightCamera)?);
+            let m = zed_sel
+                .misfit(&select_pair(&zed_sel, zl, zr, pose.roll))
+                .ok_or("exact pair not mapped")?;
+            assert!(m.total_px() < 1e-6, "off-centre pose {i}: {m:?}");
+            let centred = sel
+                .misfit(&select_pair(&sel, zl, zr, pose.roll))
+                .ok_or("not mapped")?;
+            missed_by_the_centred_prior += usize::from(centred.intercept_range_px > 0.0);
+        }
+        assert!(missed_by_the_centred_prior > 0);
         // A VP with no attitude: no fit at all.
         let mut up = l;
         up.vanishing_point[1] = 1e6;

@@ -144,8 +144,9 @@ impl StereoCamera {
     }
 }
 
-/// How the camera sits on the robot: on the robot centre line, optical centre at `height_m` above
-/// the ground, optical axis tilted down by `tilt_down_deg`.
+/// How the camera sits on the robot: the left camera's optical centre `height_m` above the
+/// ground and `lateral_offset_m` to the right of the robot centre line (0, the default, when it
+/// is on it), optical axis tilted down by `tilt_down_deg`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Mount {
@@ -153,6 +154,18 @@ pub struct Mount {
     pub height_m: f64,
     /// Downward tilt of the optical axis from horizontal, degrees, in (-90, 90).
     pub tilt_down_deg: f64,
+    /// How far the left camera's optical centre sits to the right (+) or left (-) of the robot
+    /// centre line, metres; absent = 0. A stereo camera mounted centred has its left lens at
+    /// `-baseline / 2` (e.g. -0.06 for a ZED 2).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lateral_offset_m: Option<f64>,
+}
+
+impl Mount {
+    /// [`Mount::lateral_offset_m`], 0 when absent.
+    pub fn lateral_offset(&self) -> f64 {
+        self.lateral_offset_m.unwrap_or(0.0)
+    }
 }
 
 /// The field layout that the geometric prior needs.
@@ -201,6 +214,7 @@ impl Rig {
             mount: Mount {
                 height_m: 0.35,
                 tilt_down_deg: 5.0,
+                lateral_offset_m: None,
             },
             field: Field {
                 row_spacing_m: 0.76,
@@ -322,6 +336,20 @@ impl Rig {
                 ),
             );
         }
+        if let Some(m) = self.mount.lateral_offset_m {
+            if !m.is_finite() {
+                return bad("mount.lateral_offset_m", format!("must be finite, got {m}"));
+            }
+            if m.abs() >= 0.5 * self.field.robot_width_m {
+                return bad(
+                    "mount.lateral_offset_m",
+                    format!(
+                        "puts the camera outside the robot (|{m}| m >= half the robot width, {} m)",
+                        0.5 * self.field.robot_width_m
+                    ),
+                );
+            }
+        }
         if self.field.robot_width_m >= self.field.row_spacing_m {
             return bad(
                 "field.robot_width_m",
@@ -371,6 +399,11 @@ const RIG_SCHEMA: [(&str, &[(&str, &str, FieldKind)]); 3] = [
         &[
             ("mount.height_m", "height_m", FieldKind::Number),
             ("mount.tilt_down_deg", "tilt_down_deg", FieldKind::Number),
+            (
+                "mount.lateral_offset_m",
+                "lateral_offset_m",
+                FieldKind::OptionalNumber,
+            ),
         ],
     ),
     (
@@ -516,6 +549,14 @@ mod tests {
             ("mount.height_m", Box::new(|r| r.mount.height_m = -0.35)),
             ("mount.height_m", Box::new(|r| r.mount.height_m = f64::NAN)),
             (
+                "mount.lateral_offset_m",
+                Box::new(|r| r.mount.lateral_offset_m = Some(0.16)),
+            ),
+            (
+                "mount.lateral_offset_m",
+                Box::new(|r| r.mount.lateral_offset_m = Some(f64::NAN)),
+            ),
+            (
                 "mount.tilt_down_deg",
                 Box::new(|r| r.mount.tilt_down_deg = 90.0),
             ),
@@ -625,5 +666,20 @@ mod tests {
             .and_then(std::error::Error::source)
             .map(|c| c.to_string());
         assert!(cause.is_some_and(|c| !msg.contains(&c)), "{msg}");
+    }
+
+    /// The sideways mount offset is optional: a rig without it reads as 0 and writes the same
+    /// JSON as before it existed; one with it round-trips.
+    #[test]
+    fn the_mount_offset_is_optional_and_round_trips() -> Result<(), RigError> {
+        let rig = Rig::from_json_str(DEFAULT_JSON, "default.json")?;
+        assert_eq!(rig.mount.lateral_offset_m, None);
+        assert_eq!(rig.mount.lateral_offset(), 0.0);
+        assert!(!rig.to_json_pretty().contains("lateral_offset_m"));
+        let mut zed = rig;
+        zed.mount.lateral_offset_m = Some(-0.06);
+        let again = Rig::from_json_str(&zed.to_json_pretty(), "zed.json")?;
+        assert_eq!(again, zed);
+        Ok(())
     }
 }
