@@ -227,7 +227,8 @@ impl Synthesizer {
         // A pose whose bottom image row does not see both rows' ground lines (the camera
         // pitched far up, or widely spaced rows with a large heading or roll) has no labels:
         // it is drawn again from the same stream (so the result stays a function of the seed;
-        // the default ranges of every shipped rig and domain never need it).
+        // the default ranges never need it with each domain's own shipped rig, while the
+        // orchard's rows on the default rig do for about 3 % of frames).
         let mut draws = 1;
         let (pose, imu_roll_deg, keypoints) = loop {
             let (pose, imu_roll_deg) = self.sample_pose(ranges, &mut rng);
