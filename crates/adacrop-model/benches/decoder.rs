@@ -7,8 +7,9 @@
 //! Environment: `ADACROP_BENCH_REPS` (timed repetitions, default 3), `ADACROP_BENCH_TORCH=0`
 //! skips PyTorch, `ADACROP_BENCH_QUICK=1` runs batch 16 on 16x16 only (add
 //! `ADACROP_BENCH_PROFILE=1` for the per-layer profile); `ADACROP_BENCH_GRID=HxW` and
-//! `ADACROP_BENCH_BATCH=N` restrict our rows to one token grid and batch size (PyTorch's run
-//! all of theirs; the per-layer profile takes that grid's layer sizes); `ADACROP_BENCH_AB=0` skips the A/B against burn's modules (for profiling).
+//! `ADACROP_BENCH_BATCH=N` restrict the rows (ours and PyTorch's) to one token grid and batch
+//! size (the per-layer profile takes that grid's layer sizes); `ADACROP_BENCH_AB=0` skips the
+//! A/B against burn's modules (for profiling).
 
 /// The CLI's allocator (see `adacrop-cli`'s `main.rs`), so that the timings are the CLI's.
 #[global_allocator]
@@ -19,7 +20,7 @@ use std::process::Command;
 use std::time::Instant;
 
 use adacrop_model::backend::{default_autodiff_device, default_device};
-use adacrop_model::conv::conv3x3;
+use adacrop_model::conv::{conv3x3, up_conv3x3};
 use adacrop_model::decoder::{KeypointDecoder, KeypointDecoderConfig, TrainPhase};
 use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsParams};
@@ -253,6 +254,30 @@ fn profile_layers(reps: usize, (gh, gw): (usize, usize)) {
         });
         report("  w-grad only", f64::NAN, both);
     }
+    // The decoder's up-sampled convolutions (`up_conv3x3`: computed at the input's
+    // resolution), the first of each block; block 1's with the weight gradient only, as trained.
+    for (cin, cout, (hh, ww), weight_only) in [(384, 128, (gh, gw), true), (128, 64, b1, false)] {
+        let w = Tensor::<4>::random([cout, cin, 3, 3], Distribution::Normal(0.0, 0.05), &device)
+            .require_grad();
+        let x = Tensor::<4>::random([n, cin, hh, ww], Distribution::Normal(0.0, 1.0), &device);
+        let xt = if weight_only {
+            x.clone()
+        } else {
+            x.clone().require_grad()
+        };
+        let fwd = time(reps, || sync(&up_conv3x3(x.clone(), w.clone())));
+        let both = time(reps, || {
+            let _ = up_conv3x3(xt.clone(), w.clone()).sum().backward();
+        });
+        report(
+            &format!(
+                "ours up x2 + conv3x3 {cin}->{cout} from {hh}x{ww}{}",
+                if weight_only { ", w-grad" } else { "" }
+            ),
+            fwd,
+            both,
+        );
+    }
     // The GEMM a 3x3 convolution 384->128 at block 1's size reduces to (one of its nine kernel taps
     // over the zero-padded batch): what flex's matrix multiply reaches on that shape bounds
     // what any convolution written on it could.
@@ -284,8 +309,13 @@ fn profile_layers(reps: usize, (gh, gw): (usize, usize)) {
     }
 }
 
-/// Run the PyTorch twin and parse its `key value` lines (ms/image).
-fn torch_results(quick: bool) -> Option<BTreeMap<String, f64>> {
+/// Run the PyTorch twin on the same grids and batches (`quick`: its ViT at 224x224 only) and parse
+/// its `key value` lines (ms/image).
+fn torch_results(
+    quick: bool,
+    grids: &[(usize, usize)],
+    batches: &[usize],
+) -> Option<BTreeMap<String, f64>> {
     if std::env::var("ADACROP_BENCH_TORCH").is_ok_and(|v| v == "0") {
         return None;
     }
@@ -295,7 +325,23 @@ fn torch_results(quick: bool) -> Option<BTreeMap<String, f64>> {
         .arg("--threads")
         .arg("2")
         .arg("--reps")
-        .arg(reps().to_string());
+        .arg(reps().to_string())
+        .arg("--grids")
+        .arg(
+            grids
+                .iter()
+                .map(|(h, w)| format!("{h}x{w}"))
+                .collect::<Vec<_>>()
+                .join(","),
+        )
+        .arg("--batches")
+        .arg(
+            batches
+                .iter()
+                .map(usize::to_string)
+                .collect::<Vec<_>>()
+                .join(","),
+        );
     if quick {
         cmd.arg("--quick");
     }
@@ -409,7 +455,7 @@ fn main() {
         profile_layers(reps, grids[0]);
     }
     println!("\nPyTorch (benches/decoder_torch.py), same machine, same run:");
-    let Some(torch) = torch_results(quick) else {
+    let Some(torch) = torch_results(quick, &grids, &batches) else {
         println!("  skipped");
         return;
     };

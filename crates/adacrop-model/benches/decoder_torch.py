@@ -85,13 +85,16 @@ def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--reps", type=int, default=3)
-    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--quick", action="store_true", help="the ViT-S/14 forward at 224x224 only")
+    parser.add_argument("--grids", default="16x16,16x22,8x11", help="token grids, HxW,...")
+    parser.add_argument("--batches", default="16,64", help="batch sizes, N,...")
+    parser.add_argument("--no-vit", action="store_true", help="the decoder only")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, best of {args.reps}")
-    grids = [(16, 16)] if args.quick else [(16, 16), (16, 22), (8, 11)]
-    batches = [16] if args.quick else [16, 64]
+    grids = [tuple(int(v) for v in g.split("x")) for g in args.grids.split(",")]
+    batches = [int(b) for b in args.batches.split(",")]
     for gh, gw in grids:
         for n in batches:
             key = f"{gh}x{gw}_b{n}"
@@ -114,7 +117,8 @@ def main():
             print(f"RESULT decoder_forward_{key} {1e3 * fwd / n:.3f}")
             print(f"RESULT decoder_step_{key} {1e3 * st / n:.3f}")
     vit = VitS14().eval()
-    for h, w in [(224, 224)] if args.quick else [(224, 224), (224, 308)]:
+    vit_sizes = [(224, 224)] if args.quick else [(224, 224), (224, 308)]
+    for h, w in [] if args.no_vit else vit_sizes:
         n = 8
         img = torch.randn(n, 3, h, w)
         with torch.no_grad():

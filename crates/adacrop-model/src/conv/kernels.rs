@@ -25,21 +25,13 @@
 //!   cut into [`REDUCTION_CHUNKS`] fixed slices computed in parallel and summed in a fixed
 //!   order (the result does not depend on the thread count).
 //!
-//! - **Bilinear x2 up-sampling fused in** ([`Padded::from_nchw_upsampled`]): the decoder's
-//!   blocks up-sample before their first convolution; the up-sampled image is written straight
-//!   into the padded layout, and its gradient is the up-sampling's adjoint
-//!   ([`upsample2_adjoint`]) of the convolution's input gradient. Half-pixel centres (PyTorch
-//!   `align_corners=False`): output `o` samples input coordinate `o / 2 - 1/4`, clamped to the
-//!   image, so along each axis `out[2i] = 3/4 x[i] + 1/4 x[max(i - 1, 0)]` and
-//!   `out[2i + 1] = 3/4 x[i] + 1/4 x[min(i + 1, n - 1)]`.
-//!
 //! - **Buffers**: the padded operands, the GEMM outputs and the weight gradient's partial sums
 //!   come from and go back to [`pool`] (their contents are unspecified: each is written before
 //!   it is read; a test runs every kernel on NaN-filled buffers); the layout copies are block
-//!   transposes ([`transpose`], 4x4 SSE tiles on x86_64). The up-sampled convolution's input
-//!   gradient is taken through the up-sampling's adjoint straight from the GEMMs'
-//!   channels-last output ([`upsample2_adjoint_positions`]). None of this changes a sum: the
-//!   results are the same bits as before these changes (checked on the demo's checkpoints).
+//!   transposes ([`transpose`], 4x4 SSE tiles on x86_64).
+//!
+//! The decoder's up-sampled convolutions do not come here: [`super::upconv`] computes them at
+//! the input's resolution.
 //!
 //! These are the textbook identities of convolution backpropagation; the tests compare every
 //! kernel with a direct loop over the definition.
@@ -84,9 +76,6 @@ impl std::fmt::Debug for Padded {
 /// How many fixed slices the weight gradient's reduction over positions is cut into.
 pub(crate) const REDUCTION_CHUNKS: usize = 8;
 
-/// Channels per block of the up-sampling copy (its two passes work on this many channels).
-const CHANNEL_BLOCK: usize = 16;
-
 /// Transposes a `rows x cols` block: `dst[i * dst_stride + j] = src[j * src_stride + i]` for
 /// `j < rows`, `i < cols` — the layout copies between channels-first and channels-last.
 fn transpose(
@@ -118,7 +107,7 @@ fn transpose(
 }
 
 /// [`transpose`] into an initialised slice.
-fn transpose_init(
+pub(super) fn transpose_init(
     src: &[f32],
     src_stride: usize,
     dst: &mut [f32],
@@ -239,44 +228,6 @@ impl Padded {
         })
     }
 
-    /// Copies the bilinear x2 up-sampling of `x` (`[n, c, h, w]`, contiguous), an
-    /// `[n, c, 2h, 2w]` batch, into the padded layout without materialising it first.
-    pub(crate) fn from_nchw_upsampled(x: &[f32], n: usize, c: usize, h: usize, w: usize) -> Self {
-        assert_eq!(x.len(), n * c * h * w, "input length and shape disagree");
-        let (h2, w2) = (2 * h, 2 * w);
-        let row = w2 + 2;
-        let (rows, cols) = (taps2(h), taps2(w));
-        Self::filled(n, c, h2, w2, |i, dst| {
-            let src = &x[i * c * h * w..(i + 1) * c * h * w];
-            // The vertical pass of one block of channels, `[cb, w]`, and the horizontal pass
-            // after it, `[cb, 2w]`, which is then transposed into the padded row.
-            let mut lines = vec![0.0f32; CHANNEL_BLOCK * w];
-            let mut wide = vec![0.0f32; CHANNEL_BLOCK * w2];
-            for (yy, &(y0, y1)) in rows.iter().enumerate() {
-                let out_row = &mut dst[(yy + 1) * row * c + c..(yy + 2) * row * c];
-                for c0 in (0..c).step_by(CHANNEL_BLOCK) {
-                    let cb = CHANNEL_BLOCK.min(c - c0);
-                    for (j, (line, out)) in lines
-                        .chunks_mut(w)
-                        .zip(wide.chunks_mut(w2))
-                        .take(cb)
-                        .enumerate()
-                    {
-                        let plane = &src[(c0 + j) * h * w..(c0 + j + 1) * h * w];
-                        let (r0, r1) = (&plane[y0 * w..(y0 + 1) * w], &plane[y1 * w..(y1 + 1) * w]);
-                        for ((l, &a), &b) in line.iter_mut().zip(r0).zip(r1) {
-                            *l = 0.75 * a + 0.25 * b;
-                        }
-                        for (o, &(x0, x1)) in out.iter_mut().zip(&cols) {
-                            *o = 0.75 * line[x0] + 0.25 * line[x1];
-                        }
-                    }
-                    transpose_init(&wide, w2, &mut out_row[c0..], c, cb, w2);
-                }
-            }
-        })
-    }
-
     fn row(&self) -> usize {
         self.w + 2
     }
@@ -300,100 +251,75 @@ impl Padded {
     }
 }
 
-/// The two input indices of each of the `2 len` outputs of a bilinear x2 up-sampling along one
-/// axis, `(near, far)` with weights 3/4 and 1/4 (see the module documentation).
-fn taps2(len: usize) -> Vec<(usize, usize)> {
-    (0..2 * len)
-        .map(|o| {
-            let i = o / 2;
-            let far = if o % 2 == 0 {
-                i.saturating_sub(1)
-            } else {
-                (i + 1).min(len - 1)
-            };
-            (i, far)
-        })
-        .collect()
+/// A matrix operand of [`matmul`]: element `(i, j)` is `data[i * row_stride + j * col_stride]`.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Mat<'a> {
+    pub(super) data: &'a [f32],
+    pub(super) row_stride: usize,
+    pub(super) col_stride: usize,
 }
 
-/// The adjoint of the bilinear x2 up-sampling, reading the gradient of the up-sampled batch
-/// where [`forward_positions`] leaves it: `d` is `[P, c]` at the padded positions of an
-/// `[n, c, 2h, 2w]` batch (only the interior is read); the result is `[n, c, h, w]`. The same
-/// sums as [`upsample2_adjoint`], in the same order for every element (so the same bits),
-/// vectorised over the channels and without the copy of `d` to `[n, c, 2h, 2w]`.
-pub(crate) fn upsample2_adjoint_positions(
-    d: &[f32],
+impl Mat<'_> {
+    /// Whether every element of a `rows x cols` matrix lies inside `data`.
+    fn holds(&self, rows: usize, cols: usize) -> bool {
+        rows == 0
+            || cols == 0
+            || (rows - 1) * self.row_stride + (cols - 1) * self.col_stride < self.data.len()
+    }
+}
+
+/// `dst = lhs rhs`, or `dst += lhs rhs` with `accumulate`: `lhs` `m x k`, `rhs` `k x n`, `dst`
+/// `m x n` row-major and contiguous; on the thread pool for products large enough
+/// ([`parallelism`]). A safe entry to the `gemm` crate for strided operands (the bounds are
+/// asserted). The `gemm` crate blocks the reduction by `k` only, so every element is the same
+/// sum in the same order whatever the thread count.
+pub(super) fn matmul(
+    m: usize,
     n: usize,
-    c: usize,
-    h: usize,
-    w: usize,
-) -> Vec<f32> {
-    let row = 2 * w + 2;
-    let image = (2 * h + 2) * row * c;
-    assert_eq!(d.len(), n * image, "gradient length and shape disagree");
-    let (rows, cols) = (taps2(h), taps2(w));
-    let mut out = vec![0.0f32; n * c * h * w];
-    out.par_chunks_mut(c * h * w)
-        .zip(d.par_chunks(image))
-        .for_each(|(dst, src)| {
-            // The input gradient channels-last, [h, w, c], and one row of it, [w, c].
-            let mut acc = vec![0.0f32; h * w * c];
-            let mut line = vec![0.0f32; w * c];
-            for (yy, &(y0, y1)) in rows.iter().enumerate() {
-                // Columns first: the output row's 2w pixels onto w.
-                line.fill(0.0);
-                let in_row = &src[(yy + 1) * row * c..(yy + 2) * row * c];
-                for (xo, &(x0, x1)) in cols.iter().enumerate() {
-                    let v = &in_row[(xo + 1) * c..(xo + 2) * c];
-                    for (l, &g) in line[x0 * c..(x0 + 1) * c].iter_mut().zip(v) {
-                        *l += 0.75 * g;
-                    }
-                    for (l, &g) in line[x1 * c..(x1 + 1) * c].iter_mut().zip(v) {
-                        *l += 0.25 * g;
-                    }
-                }
-                for (a, &l) in acc[y0 * w * c..(y0 + 1) * w * c].iter_mut().zip(&line) {
-                    *a += 0.75 * l;
-                }
-                for (a, &l) in acc[y1 * w * c..(y1 + 1) * w * c].iter_mut().zip(&line) {
-                    *a += 0.25 * l;
-                }
-            }
-            transpose_init(&acc, c, dst, h * w, h * w, c);
-        });
-    out
-}
-
-/// The adjoint of the bilinear x2 up-sampling: `d` (`[n, c, 2h, 2w]`, the gradient of the
-/// up-sampled batch) summed back onto the `[n, c, h, w]` input (the reference of
-/// [`upsample2_adjoint_positions`]).
-#[cfg(test)]
-pub(crate) fn upsample2_adjoint(d: &[f32], n: usize, c: usize, h: usize, w: usize) -> Vec<f32> {
-    assert_eq!(
-        d.len(),
-        n * c * 4 * h * w,
-        "gradient length and shape disagree"
+    k: usize,
+    lhs: Mat<'_>,
+    rhs: Mat<'_>,
+    dst: &mut [f32],
+    accumulate: bool,
+) {
+    assert!(
+        lhs.holds(m, k) && rhs.holds(k, n) && dst.len() >= m * n,
+        "matmul operands out of bounds"
     );
-    let (rows, cols) = (taps2(h), taps2(w));
-    let mut out = vec![0.0f32; n * c * h * w];
-    out.par_chunks_mut(h * w)
-        .zip(d.par_chunks(4 * h * w))
-        .for_each(|(dst, src)| {
-            let mut line = vec![0.0f32; w];
-            for (yy, &(y0, y1)) in rows.iter().enumerate() {
-                // Columns first: the output row's 2w values onto w.
-                line.iter_mut().for_each(|l| *l = 0.0);
-                for (&v, &(x0, x1)) in src[yy * 2 * w..(yy + 1) * 2 * w].iter().zip(&cols) {
-                    line[x0] += 0.75 * v;
-                    line[x1] += 0.25 * v;
-                }
-                for (xx, &l) in line.iter().enumerate() {
-                    dst[y0 * w + xx] += 0.75 * l;
-                    dst[y1 * w + xx] += 0.25 * l;
-                }
-            }
-        });
-    out
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            dst[..m * n].fill(0.0);
+        }
+        return;
+    }
+    // SAFETY: the assertion bounds every element the call reads (lhs, rhs) and writes (dst,
+    // rows of n at row stride n).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            lhs.data.as_ptr(),
+            lhs.col_stride as isize,
+            lhs.row_stride as isize,
+            rhs.data.as_ptr(),
+            rhs.col_stride as isize,
+            rhs.row_stride as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            parallelism(m, n, k),
+        );
+    }
 }
 
 /// Whether the gemm calls of a product of this size should use the thread pool.
@@ -424,7 +350,7 @@ pub(crate) fn forward(x: &Padded, weight: &[f32], cout: usize) -> Vec<f32> {
 /// output element is the same sum in the same order either way (the `gemm` crate's blocking of
 /// the reduction depends on its length only), so the result does not depend on the thread
 /// count or the batch size.
-pub(crate) fn forward_positions(x: &Padded, weight: &[f32], cout: usize) -> Vec<f32> {
+fn forward_positions(x: &Padded, weight: &[f32], cout: usize) -> Vec<f32> {
     let (n, cin, h, w) = (x.n, x.c, x.h, x.w);
     assert_eq!(
         weight.len(),
@@ -770,81 +696,6 @@ mod tests {
         assert_close(&ours, &reference, 1e-4);
     }
 
-    /// Bilinear x2 by its definition (half-pixel centres, clamped): `[n, c, 2h, 2w]`.
-    fn upsample_direct(x: &[f32], [n, c, h, w]: [usize; 4]) -> Vec<f32> {
-        let coord = |o: usize, len: usize| -> (usize, usize, f32) {
-            let s = (o as f32 + 0.5) / 2.0 - 0.5;
-            let s = s.max(0.0);
-            let i0 = (s.floor() as usize).min(len - 1);
-            let i1 = (i0 + 1).min(len - 1);
-            (i0, i1, s - i0 as f32)
-        };
-        let mut out = vec![0.0f32; n * c * 4 * h * w];
-        for p in 0..n * c {
-            for yo in 0..2 * h {
-                let (y0, y1, fy) = coord(yo, h);
-                for xo in 0..2 * w {
-                    let (x0, x1, fx) = coord(xo, w);
-                    let v = |y: usize, xx: usize| x[(p * h + y) * w + xx];
-                    out[(p * 2 * h + yo) * 2 * w + xo] = (1.0 - fy)
-                        * ((1.0 - fx) * v(y0, x0) + fx * v(y0, x1))
-                        + fy * ((1.0 - fx) * v(y1, x0) + fx * v(y1, x1));
-                }
-            }
-        }
-        out
-    }
-
-    /// The fused up-sampling writes the up-sampled batch: convolving it equals convolving the
-    /// explicit up-sampling.
-    #[test]
-    fn upsampled_padding_is_the_upsampling() {
-        let [n, c, h, w] = SHAPE;
-        let x = fill(n * c * h * w, 13);
-        let up = upsample_direct(&x, SHAPE);
-        let weight = fill(COUT * c * 9, 14);
-        let fused = forward(&Padded::from_nchw_upsampled(&x, n, c, h, w), &weight, COUT);
-        let explicit = forward(&Padded::from_nchw(&up, n, c, 2 * h, 2 * w), &weight, COUT);
-        assert_close(&fused, &explicit, 1e-5);
-        assert_close(
-            &fused,
-            &direct(&up, [n, c, 2 * h, 2 * w], &weight, COUT),
-            1e-5,
-        );
-    }
-
-    /// <up(x), d> = <x, up^T(d)>, and up^T of a one-hot picks the up-sampling's weights.
-    #[test]
-    fn upsampling_adjoint_is_the_transpose() {
-        let [n, c, h, w] = SHAPE;
-        let x = fill(n * c * h * w, 15);
-        let d = fill(n * c * 4 * h * w, 16);
-        let up = upsample_direct(&x, SHAPE);
-        let back = upsample2_adjoint(&d, n, c, h, w);
-        let lhs: f64 = up.iter().zip(&d).map(|(a, b)| f64::from(a * b)).sum();
-        let rhs: f64 = x.iter().zip(&back).map(|(a, b)| f64::from(a * b)).sum();
-        assert!(
-            (lhs - rhs).abs() < 1e-4 * lhs.abs().max(1.0),
-            "{lhs} vs {rhs}"
-        );
-        // Column j of the up-sampling matrix, for every input pixel j of a 1-image batch.
-        let (h1, w1) = (3, 4);
-        for j in 0..h1 * w1 {
-            let mut e = vec![0.0f32; h1 * w1];
-            e[j] = 1.0;
-            let column = upsample_direct(&e, [1, 1, h1, w1]);
-            for (o, &want) in column.iter().enumerate() {
-                let mut one_hot = vec![0.0f32; 4 * h1 * w1];
-                one_hot[o] = 1.0;
-                let got = upsample2_adjoint(&one_hot, 1, 1, h1, w1)[j];
-                assert!(
-                    (got - want).abs() < 1e-6,
-                    "pixel {j}, output {o}: {got} vs {want}"
-                );
-            }
-        }
-    }
-
     /// The block transpose against its definition, for every block size up to 9x10 (whole
     /// 4x4 tiles, edges, both) with strides wider than the block.
     #[test]
@@ -869,21 +720,6 @@ mod tests {
         }
     }
 
-    /// The fused adjoint reads the GEMMs' padded, channels-last output and gives the same
-    /// bits as the adjoint of the `[n, c, 2h, 2w]` copy.
-    #[test]
-    fn upsampling_adjoint_from_positions_is_bit_identical() {
-        let [n, c, h, w] = SHAPE;
-        let d = fill(n * c * 4 * h * w, 17);
-        let padded = Padded::from_nchw(&d, n, c, 2 * h, 2 * w);
-        let start = padded.guard() * c;
-        let positions = &padded.data[start..start + padded.positions() * c];
-        assert_eq!(
-            upsample2_adjoint_positions(positions, n, c, h, w),
-            upsample2_adjoint(&d, n, c, h, w)
-        );
-    }
-
     /// Floats the padded layout of an `[n, c, h, w]` batch takes.
     fn padded_len([n, c, h, w]: [usize; 4]) -> usize {
         2 * (w + 3) * c + n * (h + 2) * (w + 2) * c
@@ -894,28 +730,15 @@ mod tests {
     #[test]
     fn kernels_do_not_read_stale_pool_buffers() {
         let [n, c, h, w] = SHAPE;
-        let up_shape = [n, c, 2 * h, 2 * w];
         let x = fill(n * c * h * w, 18);
         let weight = fill(COUT * c * 9, 19);
         let positions = |[n, _, h, w]: [usize; 4]| n * (h + 2) * (w + 2);
         for _ in 0..2 {
-            pool::poison(&[
-                padded_len(SHAPE),
-                padded_len(up_shape),
-                positions(SHAPE) * COUT,
-                positions(up_shape) * COUT,
-                9 * c * COUT,
-            ]);
+            pool::poison(&[padded_len(SHAPE), positions(SHAPE) * COUT, 9 * c * COUT]);
             let padded = Padded::from_nchw(&x, n, c, h, w);
             assert_close(
                 &forward(&padded, &weight, COUT),
                 &direct(&x, SHAPE, &weight, COUT),
-                1e-5,
-            );
-            let up = upsample_direct(&x, SHAPE);
-            assert_close(
-                &forward(&Padded::from_nchw_upsampled(&x, n, c, h, w), &weight, COUT),
-                &direct(&up, up_shape, &weight, COUT),
                 1e-5,
             );
             let g = fill(n * COUT * h * w, 20);

@@ -20,9 +20,13 @@
 //! On **flex** ([`kernels`]) the forward pass and both gradients run on one zero-padded,
 //! channels-last copy per operand, where the three taps of a kernel row are adjacent rows, so
 //! each product is three GEMMs the `gemm` crate reads in place (no im2col buffer; flex's own
-//! `conv2d` builds tiled im2col copies). On other backends (wgpu) the forward is the backend's
-//! `conv2d` and the gradients are the two formulas above written with backend tensor ops
-//! ([`input_grad`], [`weight_grad`]).
+//! `conv2d` builds tiled im2col copies).
+//! The up-sampled convolution (`up_conv3x3`, the first convolution of each decoder block)
+//! runs at the input's resolution instead ([`upconv`]): the channel mixing commutes with the
+//! up-sampling, so its three products multiply at a quarter of the pixels.
+//!
+//! On other backends (wgpu) the forward is the backend's `conv2d` and the gradients are the two
+//! formulas above written with backend tensor ops ([`input_grad`], [`weight_grad`]).
 //!
 //! Both formulas are the textbook identities of convolution backpropagation; the tests compare
 //! them (and the flex kernels) with burn's own `conv2d` and its gradients.
@@ -46,6 +50,7 @@ use std::sync::Arc;
 
 mod kernels;
 mod pool;
+mod upconv;
 
 /// A 3x3 convolution with stride 1, zero padding 1 and no bias, differentiated by the formulas
 /// in the module documentation.
@@ -83,14 +88,23 @@ impl Conv3x3Backend for Flex {
     }
 }
 
-/// The kernels' forward on flex (`upsample`: of `up_conv3x3`): the output, the padded input its
+/// What flex's forward multiplied and its backward reads again: the zero-padded,
+/// channels-last input of a `conv3x3` ([`kernels`]), or the channels-last, not up-sampled
+/// input of an `up_conv3x3` ([`upconv`]).
+#[derive(Debug)]
+enum Operand {
+    Padded(kernels::Padded),
+    ChannelsLast(upconv::ChannelsLast),
+}
+
+/// The kernels' forward on flex (`upsample`: of `up_conv3x3`): the output, the operand its
 /// GEMMs read and the input's `[N, Cin, H, W]`; `None` for operands the kernels do not take
 /// (empty, not f32, mismatched channels), which go to the backend's own ops.
 fn flex_forward(
     x: &FloatTensor<Flex>,
     weight: &FloatTensor<Flex>,
     upsample: bool,
-) -> Option<(FloatTensor<Flex>, kernels::Padded, [usize; 4])> {
+) -> Option<(FloatTensor<Flex>, Operand, [usize; 4])> {
     let ((xs, dims @ [n, cin, h, w]), (ws, [cout, wcin, 3, 3])) = (flex4(x)?, flex4(weight)?)
     else {
         return None;
@@ -98,17 +112,19 @@ fn flex_forward(
     if wcin != cin {
         return None;
     }
-    let (padded, scale) = if upsample {
-        (kernels::Padded::from_nchw_upsampled(&xs, n, cin, h, w), 2)
+    Some(if upsample {
+        let operand = upconv::ChannelsLast::from_nchw(&xs, n, cin, h, w);
+        let out = flex_tensor(
+            upconv::forward(&operand, &ws, cout),
+            &[n, cout, 2 * h, 2 * w],
+            x,
+        );
+        (out, Operand::ChannelsLast(operand), dims)
     } else {
-        (kernels::Padded::from_nchw(&xs, n, cin, h, w), 1)
-    };
-    let out = flex_tensor(
-        kernels::forward(&padded, &ws, cout),
-        &[n, cout, scale * h, scale * w],
-        x,
-    );
-    Some((out, padded, dims))
+        let padded = kernels::Padded::from_nchw(&xs, n, cin, h, w);
+        let out = flex_tensor(kernels::forward(&padded, &ws, cout), &[n, cout, h, w], x);
+        (out, Operand::Padded(padded), dims)
+    })
 }
 
 #[cfg(feature = "wgpu")]
@@ -118,7 +134,7 @@ impl Conv3x3Backend for burn::backend::Cube {}
 /// forward keeps what the backward will need ([`Conv3x3Grads::Saved`]), and the backward
 /// computes the gradients with respect to the input and the weight, each only when asked for.
 /// On other backends (wgpu) they are the generic formulas ([`input_grad`], [`weight_grad`]);
-/// flex runs the kernels of [`kernels`] and keeps the forward's padded (up-sampled) input for
+/// flex runs the kernels of [`kernels`] and [`upconv`] and keeps the forward's GEMM operand for
 /// the weight gradient rather than building it again.
 pub trait Conv3x3Grads: Backend {
     /// What the backward step keeps of the forward.
@@ -210,9 +226,9 @@ pub struct FlexSaved {
 /// The part of [`FlexSaved`] that stands for the input.
 #[derive(Debug, Clone)]
 enum FlexInput {
-    /// The padded (for `up_conv3x3`, up-sampled) input that the forward's GEMMs read, and the
-    /// input's `[N, Cin, H, W]`: kept when the weight's gradient will be asked for.
-    Padded(Arc<kernels::Padded>, [usize; 4]),
+    /// The operand the forward's GEMMs read, and the input's `[N, Cin, H, W]`: kept when the
+    /// weight's gradient will be asked for.
+    Operand(Arc<Operand>, [usize; 4]),
     /// Only the input's `[N, Cin, H, W]` (the input gradient needs no more).
     Shape([usize; 4]),
     /// The input itself, for the generic path (an input the kernels do not take).
@@ -228,9 +244,9 @@ impl Conv3x3Grads for Flex {
         upsample: bool,
         weight_grad: bool,
     ) -> (FloatTensor<Self>, FlexSaved) {
-        let fast = flex_forward(&x, &weight, upsample).map(|(out, padded, dims)| {
+        let fast = flex_forward(&x, &weight, upsample).map(|(out, operand, dims)| {
             let input = if weight_grad {
-                FlexInput::Padded(Arc::new(padded), dims)
+                FlexInput::Operand(Arc::new(operand), dims)
             } else {
                 FlexInput::Shape(dims)
             };
@@ -255,9 +271,9 @@ impl Conv3x3Grads for Flex {
         upsample: bool,
     ) -> Grads<Self> {
         let FlexSaved { weight, input } = saved;
-        let (padded, [n, cin, h, w]) = match input {
+        let (operand, dims @ [n, cin, h, w]) = match input {
             FlexInput::Tensor(x) => return generic_grads::<Flex>(x, weight, grad, need, upsample),
-            FlexInput::Padded(padded, dims) => (Some(padded), dims),
+            FlexInput::Operand(operand, dims) => (Some(operand), dims),
             FlexInput::Shape(dims) => (None, dims),
         };
         // The forward took the kernels' path, so the weight and the output (and with it its
@@ -265,28 +281,37 @@ impl Conv3x3Grads for Flex {
         let (Some((ws, [cout, _, _, _])), Some((gs, _))) = (flex4(&weight), flex4(&grad)) else {
             unreachable!("a conv3x3 on flex's kernels has an f32 weight and gradient")
         };
-        let scale = if upsample { 2 } else { 1 };
-        let g = kernels::Padded::from_nchw(&gs, n, cout, scale * h, scale * w);
+        let saved_operand = || {
+            operand.as_deref().unwrap_or_else(|| {
+                unreachable!("the forward keeps its operand when the weight is tracked")
+            })
+        };
+        if upsample {
+            let x = need.weight.then(|| match saved_operand() {
+                Operand::ChannelsLast(x) => x,
+                Operand::Padded(_) => unreachable!("an up_conv3x3 keeps its channels-last input"),
+            });
+            let (dx, dw) = upconv::grads(x, &ws, &gs, dims, need.input);
+            return (
+                dx.map(|d| flex_tensor(d, &[n, cin, h, w], &weight)),
+                dw.map(|d| flex_tensor(d, &[cout, cin, 3, 3], &weight)),
+            );
+        }
+        let g = kernels::Padded::from_nchw(&gs, n, cout, h, w);
         let dx = need.input.then(|| {
             let adjoint = kernels::adjoint(&ws, cout, cin);
-            let d = if upsample {
-                // The gradient of the up-sampled batch goes through the up-sampling's adjoint
-                // straight from the GEMMs' channels-last output.
-                let up = kernels::forward_positions(&g, &adjoint, cin);
-                let d = kernels::upsample2_adjoint_positions(&up, n, cin, h, w);
-                pool::give(up);
-                d
-            } else {
-                kernels::forward(&g, &adjoint, cin)
-            };
-            flex_tensor(d, &[n, cin, h, w], &weight)
+            flex_tensor(
+                kernels::forward(&g, &adjoint, cin),
+                &[n, cin, h, w],
+                &weight,
+            )
         });
         let dw = need.weight.then(|| {
-            let padded = padded.unwrap_or_else(|| {
-                unreachable!("the forward keeps the padded input when the weight is tracked")
-            });
+            let Operand::Padded(padded) = saved_operand() else {
+                unreachable!("a conv3x3 keeps its padded input")
+            };
             flex_tensor(
-                kernels::weight_grad(&padded, &g),
+                kernels::weight_grad(padded, &g),
                 &[cout, cin, 3, 3],
                 &weight,
             )
@@ -482,7 +507,8 @@ fn tracked_conv<B: Backend + Conv3x3Backend + Conv3x3Grads, C: CheckpointStrateg
 
 /// Bilinear x2 up-sampling (half-pixel centres, PyTorch `align_corners=False`) of `x`
 /// `[N, Cin, h, w]` followed by a 3x3 convolution with `weight` `[Cout, Cin, 3, 3]` ->
-/// `[N, Cout, 2h, 2w]`, as one op (on flex the up-sampled batch is never materialised).
+/// `[N, Cout, 2h, 2w]`, as one op (on flex computed at the input's resolution, [`upconv`]: a
+/// quarter of the multiply-adds of convolving the up-sampled batch).
 pub fn up_conv3x3(x: Tensor<4>, weight: Tensor<4>) -> Tensor<4> {
     Tensor::from_dispatch(<Dispatch as Conv3x3Backend>::up_conv3x3(
         x.into_dispatch(),
