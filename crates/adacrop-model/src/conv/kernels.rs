@@ -48,29 +48,13 @@ use std::mem::MaybeUninit;
 
 /// A batch in the flat, zero-padded, channels-last layout of the module documentation. Its
 /// buffer comes from and goes back to the [`pool`].
+#[derive(Debug)]
 pub(crate) struct Padded {
-    data: Vec<f32>,
+    data: pool::Pooled,
     n: usize,
     c: usize,
     h: usize,
     w: usize,
-}
-
-impl Drop for Padded {
-    fn drop(&mut self) {
-        pool::give(std::mem::take(&mut self.data));
-    }
-}
-
-impl std::fmt::Debug for Padded {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Padded")
-            .field("n", &self.n)
-            .field("c", &self.c)
-            .field("h", &self.h)
-            .field("w", &self.w)
-            .finish_non_exhaustive()
-    }
 }
 
 /// How many fixed slices the weight gradient's reduction over positions is cut into.
@@ -211,7 +195,13 @@ impl Padded {
                 }
                 fill(i, img);
             });
-        Self { data, n, c, h, w }
+        Self {
+            data: pool::Pooled(data),
+            n,
+            c,
+            h,
+            w,
+        }
     }
 
     /// Copies `x` (`[n, c, h, w]`, contiguous) into the padded layout.

@@ -68,6 +68,36 @@ pub(crate) fn give(buffer: Vec<f32>) {
     }
 }
 
+/// A buffer from [`take`] that goes back to the pool when dropped (the kernels' operands that
+/// outlive one call: the padded and channels-last batches a forward keeps for its backward).
+pub(crate) struct Pooled(pub(crate) Vec<f32>);
+
+impl Drop for Pooled {
+    fn drop(&mut self) {
+        give(std::mem::take(&mut self.0));
+    }
+}
+
+impl std::ops::Deref for Pooled {
+    type Target = Vec<f32>;
+
+    fn deref(&self) -> &Vec<f32> {
+        &self.0
+    }
+}
+
+impl std::ops::DerefMut for Pooled {
+    fn deref_mut(&mut self) -> &mut Vec<f32> {
+        &mut self.0
+    }
+}
+
+impl std::fmt::Debug for Pooled {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Pooled({} floats)", self.0.len())
+    }
+}
+
 /// Fills the pool with NaN-filled buffers of the given lengths, so that a test that reads a
 /// value its kernel did not write fails.
 #[cfg(test)]

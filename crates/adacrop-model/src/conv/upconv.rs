@@ -41,29 +41,13 @@ use rayon::prelude::*;
 /// A batch `[n, c, h, w]` channels-last, `[n h w, c]` row-major: the up-sampled convolution's
 /// GEMM operand, kept by the forward for the weight gradient. Its buffer comes from and goes
 /// back to the [`pool`].
+#[derive(Debug)]
 pub(crate) struct ChannelsLast {
-    data: Vec<f32>,
+    data: pool::Pooled,
     n: usize,
     c: usize,
     h: usize,
     w: usize,
-}
-
-impl Drop for ChannelsLast {
-    fn drop(&mut self) {
-        pool::give(std::mem::take(&mut self.data));
-    }
-}
-
-impl std::fmt::Debug for ChannelsLast {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("ChannelsLast")
-            .field("n", &self.n)
-            .field("c", &self.c)
-            .field("h", &self.h)
-            .field("w", &self.w)
-            .finish_non_exhaustive()
-    }
 }
 
 impl ChannelsLast {
@@ -71,7 +55,7 @@ impl ChannelsLast {
     pub(crate) fn from_nchw(x: &[f32], n: usize, c: usize, h: usize, w: usize) -> Self {
         assert_eq!(x.len(), n * c * h * w, "input length and shape disagree");
         Self {
-            data: nchw_to_nhwc(x, n, c, h * w),
+            data: pool::Pooled(nchw_to_nhwc(x, n, c, h * w)),
             n,
             c,
             h,
