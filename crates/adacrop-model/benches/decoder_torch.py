@@ -81,20 +81,47 @@ def best_of(reps, fn):
     return best
 
 
+def positive_ints(text, sep):
+    values = [int(v) for v in text.split(sep)]
+    if any(v <= 0 for v in values):
+        raise ValueError(text)
+    return values
+
+
+def grid_list(text):
+    """`HxW,HxW,...` -> [(H, W), ...]."""
+    try:
+        grids = [tuple(positive_ints(g, "x")) for g in text.split(",")]
+        if any(len(g) != 2 for g in grids):
+            raise ValueError(text)
+        return grids
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"token grids must be HxW,..., got {text!r}")
+
+
+def batch_list(text):
+    """`N,N,...` -> [N, ...]."""
+    try:
+        return positive_ints(text, ",")
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"batch sizes must be N,..., got {text!r}")
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--reps", type=int, default=3)
     parser.add_argument("--quick", action="store_true", help="the ViT-S/14 forward at 224x224 only")
-    parser.add_argument("--grids", default="16x16,16x22,8x11", help="token grids, HxW,...")
-    parser.add_argument("--batches", default="16,64", help="batch sizes, N,...")
+    parser.add_argument(
+        "--grids", type=grid_list, default="16x16,16x22,8x11", help="token grids, HxW,..."
+    )
+    parser.add_argument("--batches", type=batch_list, default="16,64", help="batch sizes, N,...")
     parser.add_argument("--no-vit", action="store_true", help="the decoder only")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, best of {args.reps}")
-    grids = [tuple(int(v) for v in g.split("x")) for g in args.grids.split(",")]
-    batches = [int(b) for b in args.batches.split(",")]
+    grids, batches = args.grids, args.batches
     for gh, gw in grids:
         for n in batches:
             key = f"{gh}x{gw}_b{n}"
@@ -116,9 +143,10 @@ def main():
             st = best_of(args.reps, step)
             print(f"RESULT decoder_forward_{key} {1e3 * fwd / n:.3f}")
             print(f"RESULT decoder_step_{key} {1e3 * st / n:.3f}")
+    if args.no_vit:
+        return
     vit = VitS14().eval()
-    vit_sizes = [(224, 224)] if args.quick else [(224, 224), (224, 308)]
-    for h, w in [] if args.no_vit else vit_sizes:
+    for h, w in [(224, 224)] if args.quick else [(224, 224), (224, 308)]:
         n = 8
         img = torch.randn(n, 3, h, w)
         with torch.no_grad():

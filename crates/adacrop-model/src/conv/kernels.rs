@@ -250,11 +250,16 @@ pub(super) struct Mat<'a> {
 }
 
 impl Mat<'_> {
-    /// Whether every element of a `rows x cols` matrix lies inside `data`.
+    /// Whether every element of a `rows x cols` matrix lies inside `data` (without overflow),
+    /// and its strides fit the `gemm` crate's `isize`.
     fn holds(&self, rows: usize, cols: usize) -> bool {
-        rows == 0
-            || cols == 0
-            || (rows - 1) * self.row_stride + (cols - 1) * self.col_stride < self.data.len()
+        let strides_fit =
+            isize::try_from(self.row_stride).is_ok() && isize::try_from(self.col_stride).is_ok();
+        let last = (rows.saturating_sub(1))
+            .checked_mul(self.row_stride)
+            .zip(cols.saturating_sub(1).checked_mul(self.col_stride))
+            .and_then(|(a, b)| a.checked_add(b));
+        strides_fit && (rows == 0 || cols == 0 || last.is_some_and(|l| l < self.data.len()))
     }
 }
 
@@ -273,7 +278,10 @@ pub(super) fn matmul(
     accumulate: bool,
 ) {
     assert!(
-        lhs.holds(m, k) && rhs.holds(k, n) && dst.len() >= m * n,
+        lhs.holds(m, k)
+            && rhs.holds(k, n)
+            && m.checked_mul(n).is_some_and(|len| len <= dst.len())
+            && isize::try_from(n).is_ok(),
         "matmul operands out of bounds"
     );
     if m == 0 || n == 0 {

@@ -1,7 +1,8 @@
 //! Reused scratch buffers of the flex convolution kernels.
 //!
 //! Every training step needs the same large temporaries (the padded, channels-last operands
-//! and the GEMM outputs of [`super::kernels`], 10-140 MB each at the decoder's sizes). Freshly
+//! and the GEMM outputs of [`super::kernels`] and [`super::upconv`], 10-140 MB each at the
+//! decoder's sizes). Freshly
 //! allocated, each one cost page faults (glibc serves allocations above its mmap threshold,
 //! at most 32 MiB, from new pages) or a `memset`; together these were about 9 % of a `perf`
 //! profile of the decoder's training step. Buffers given back here are handed out again by the

@@ -27,7 +27,7 @@
 //! (`taps2`), first along `y`, for each column tap `b`:
 //! `V[y, j, b] = sum_a [0 <= y + a - 1 < 2h] (U_h Z_{a,b})[y + a - 1, j]`, then along `x`:
 //! `Y[y, x] = sum_b [0 <= x + b - 1 < 2w] (U_w V_b)[y, x + b - 1]`; about 15 multiply-adds per
-//! output value, against `18 Cin` in the GEMM it replaces. [`spread_adjoint`] runs the two
+//! output value, against `9 Cin` in the GEMM it replaces. [`spread_adjoint`] runs the two
 //! passes' transposes in reverse order.
 //!
 //! **Layout.** `X` and `Z` are channels-last, `[N h w, C]` row-major (pixel-major, `Z`'s nine
@@ -151,7 +151,7 @@ fn axpy(dst: &mut [f32], wt: f32, src: &[f32]) {
 
 /// The spreading pass of one image (module documentation): `z` `[h w, 9, c]` (the GEMM's
 /// output) -> `out` `[2h 2w, c]`, the up-sampled, shifted sum of the taps; `v` is scratch of
-/// `2h w 3 c` floats.
+/// `2h w 3 c` floats (any contents; `out`'s are overwritten).
 fn spread(z: &[f32], h: usize, w: usize, c: usize, v: &mut [f32], out: &mut [f32]) {
     let (rows, cols) = (taps2(h), taps2(w));
     let (h2, w2) = (2 * h, 2 * w);
@@ -187,7 +187,7 @@ fn spread(z: &[f32], h: usize, w: usize, c: usize, v: &mut [f32], out: &mut [f32
 }
 
 /// The transpose of [`spread`] for one image: `dout` `[2h 2w, c]` -> `dz` `[h w, 9, c]`; `v`
-/// is scratch of `2h w 3 c` floats.
+/// is scratch of `2h w 3 c` floats (any contents; `dz`'s are overwritten).
 fn spread_adjoint(dout: &[f32], h: usize, w: usize, c: usize, v: &mut [f32], dz: &mut [f32]) {
     let (rows, cols) = (taps2(h), taps2(w));
     let (h2, w2) = (2 * h, 2 * w);
@@ -253,8 +253,9 @@ pub(crate) fn forward(x: &ChannelsLast, weight: &[f32], cout: usize) -> Vec<f32>
     y.par_chunks_mut(image_out)
         .zip(z.par_chunks(image_in))
         .for_each(|(out, z)| {
-            let mut v = vec![0.0f32; 6 * h * w * cout];
+            let mut v = pool::take(6 * h * w * cout);
             spread(z, h, w, cout, &mut v, out);
+            pool::give(v);
         });
     pool::give(z);
     let out = nhwc_to_nchw(&y, n, cout, 4 * h * w);
@@ -285,13 +286,17 @@ pub(crate) fn grads(
         n * cout * p_out,
         "gradient length and shape disagree"
     );
+    if !input && x.is_none() {
+        return (None, None);
+    }
     let g = nchw_to_nhwc(grad, n, cout, p_out);
     let mut dz = pool::take(n * p_in * k9);
     dz.par_chunks_mut(p_in * k9)
         .zip(g.par_chunks(p_out * cout))
         .for_each(|(dz, g)| {
-            let mut v = vec![0.0f32; 6 * h * w * cout];
+            let mut v = pool::take(6 * h * w * cout);
             spread_adjoint(g, h, w, cout, &mut v, dz);
+            pool::give(v);
         });
     pool::give(g);
     let pixels = n * p_in;
@@ -512,6 +517,54 @@ mod tests {
             let (none, dw_only) = grads(Some(&xs), &weight, &g, shape, false);
             assert!(none.is_none());
             assert_eq!(dw_only.as_deref(), Some(&dw[..]));
+        }
+    }
+
+    /// At the decoder's channel count: GEMMs large enough for the thread pool and reductions
+    /// longer than one of the `gemm` crate's blocks. The forward against the definition, and
+    /// both gradients by the identities of a bilinear map `f(x, W)`:
+    /// `<f(x, W), g> = <x, dX> = <W, dW>` (with `g` the output gradient). The same bits with
+    /// one thread and with three.
+    #[test]
+    fn decoder_sized_products_match_and_do_not_depend_on_threads() {
+        let shape @ [n, c, h, w] = [2, 384, 16, 20];
+        let x = fill(n * c * h * w, 70);
+        let weight = fill(COUT * c * 9, 71);
+        let g = fill(n * COUT * 4 * h * w, 72);
+        let run = |threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .expect("thread pool")
+                .install(|| {
+                    let xs = ChannelsLast::from_nchw(&x, n, c, h, w);
+                    let y = forward(&xs, &weight, COUT);
+                    let (dx, dw) = grads(Some(&xs), &weight, &g, shape, true);
+                    (y, dx.expect("input gradient"), dw.expect("weight gradient"))
+                })
+        };
+        let one = run(1);
+        assert_eq!(one, run(3));
+        let (y, dx, dw) = one;
+        let reference = direct(&x, shape, &weight, COUT);
+        let scale = reference.iter().fold(1.0f64, |m, v| m.max(v.abs()));
+        assert_close(&y, &reference, 1e-5 * scale);
+        let dot = |a: &[f32], b: &[f32]| -> f64 {
+            a.iter()
+                .zip(b)
+                .map(|(&p, &q)| f64::from(p) * f64::from(q))
+                .sum()
+        };
+        let fg: f64 = reference
+            .iter()
+            .zip(&g)
+            .map(|(a, &b)| a * f64::from(b))
+            .sum();
+        for (name, value) in [("<x, dX>", dot(&x, &dx)), ("<W, dW>", dot(&weight, &dw))] {
+            assert!(
+                (value - fg).abs() <= 1e-4 * fg.abs().max(1.0),
+                "{name} = {value}, <f, g> = {fg}"
+            );
         }
     }
 
