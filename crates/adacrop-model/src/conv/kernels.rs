@@ -548,11 +548,12 @@ pub(crate) fn weight_grad(x: &Padded, grad: &Padded) -> Vec<f32> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    /// A deterministic pseudo-random fill in [-1, 1).
-    fn fill(len: usize, seed: u64) -> Vec<f32> {
+    /// A deterministic pseudo-random fill in [-1, 1) (xorshift), for this module's and
+    /// [`super::super::upconv`]'s tests.
+    pub(crate) fn fill(len: usize, seed: u64) -> Vec<f32> {
         let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
         (0..len)
             .map(|_| {

@@ -364,17 +364,28 @@ pub(crate) fn grads(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::conv::kernels::tests::fill;
 
-    fn fill(len: usize, seed: u64) -> Vec<f32> {
-        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        (0..len)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 7;
-                s ^= s << 17;
-                ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-            })
-            .collect()
+    /// The forward, the input gradient and the weight gradient for output gradient `g`.
+    fn products(
+        x: &[f32],
+        weight: &[f32],
+        g: &[f32],
+        shape @ [n, c, h, w]: [usize; 4],
+    ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let xs = ChannelsLast::from_nchw(x, n, c, h, w);
+        let y = forward(&xs, weight, COUT);
+        let (dx, dw) = grads(Some(&xs), weight, g, shape, true);
+        (y, dx.expect("input gradient"), dw.expect("weight gradient"))
+    }
+
+    /// `f` on a thread pool of `threads` threads.
+    fn with_threads<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("thread pool")
+            .install(f)
     }
 
     /// Bilinear x2 (half-pixel centres, clamped) by its definition, in f64: `[n, c, 2h, 2w]`.
@@ -531,18 +542,7 @@ mod tests {
         let x = fill(n * c * h * w, 70);
         let weight = fill(COUT * c * 9, 71);
         let g = fill(n * COUT * 4 * h * w, 72);
-        let run = |threads: usize| {
-            rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .expect("thread pool")
-                .install(|| {
-                    let xs = ChannelsLast::from_nchw(&x, n, c, h, w);
-                    let y = forward(&xs, &weight, COUT);
-                    let (dx, dw) = grads(Some(&xs), &weight, &g, shape, true);
-                    (y, dx.expect("input gradient"), dw.expect("weight gradient"))
-                })
-        };
+        let run = |threads: usize| with_threads(threads, || products(&x, &weight, &g, shape));
         let one = run(1);
         assert_eq!(one, run(3));
         let (y, dx, dw) = one;
@@ -594,18 +594,7 @@ mod tests {
         let x = fill(n * c * h * w, 60);
         let weight = fill(COUT * c * 9, 61);
         let g = fill(n * COUT * 4 * h * w, 62);
-        let run = |threads: usize| {
-            rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .expect("thread pool")
-                .install(|| {
-                    let xs = ChannelsLast::from_nchw(&x, n, c, h, w);
-                    let y = forward(&xs, &weight, COUT);
-                    let (dx, dw) = grads(Some(&xs), &weight, &g, shape, true);
-                    (y, dx, dw)
-                })
-        };
+        let run = |threads: usize| with_threads(threads, || products(&x, &weight, &g, shape));
         let one = run(1);
         assert_eq!(one, run(3));
         let pixels = n * h * w;
