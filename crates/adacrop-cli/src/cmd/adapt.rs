@@ -211,10 +211,12 @@ fn print_summary(run: &AdaptRun, report: &AdaptReport) {
     for it in &report.iterations {
         let c = &it.counts;
         println!(
-            "iteration {}: {} images labelled, {} intercept labels (pairs: both {}, left only {}, right only {}, transferred {}; {} images with one intercept), {} pairs rejected {:?}, loss {:.4}",
+            "iteration {}: {} images labelled, {} intercept labels (left {}, right {}; pairs: both {}, left only {}, right only {}, transferred {}; {} images with one intercept), {} pairs rejected {:?}, loss {:.4}",
             it.iteration,
             c.images,
             c.intercepts,
+            c.left_intercepts,
+            c.right_intercepts,
             c.both,
             c.left_only,
             c.right_only,

@@ -106,6 +106,16 @@ pub struct LabelCounts {
     /// Labelled images with a single intercept label.
     #[serde(default)]
     pub partial: usize,
+    /// Images whose *left* intercept is labelled (image frame, before any flip). With
+    /// `right_intercepts` this shows an intercept the prior never accepts: a network whose
+    /// prediction of it does not move with the image between the two views (no stereo
+    /// disparity) gets no label for it, and stage 2 then teaches that channel only through
+    /// the flipped labels of the other one. Label-free, like every count here.
+    #[serde(default)]
+    pub left_intercepts: usize,
+    /// Images whose *right* intercept is labelled.
+    #[serde(default)]
+    pub right_intercepts: usize,
     /// Pairs without any label.
     pub rejected: usize,
     /// Rejected pairs per violated constraint (a pair may count under several).

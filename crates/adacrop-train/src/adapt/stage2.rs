@@ -58,6 +58,8 @@ fn finish_counts(out: &mut Selection) {
         .iter()
         .filter(|s| s.mask[1] != s.mask[2])
         .count();
+    out.counts.left_intercepts = out.samples.iter().filter(|s| s.mask[1]).count();
+    out.counts.right_intercepts = out.samples.iter().filter(|s| s.mask[2]).count();
 }
 
 /// Drop the samples whose label the codec cannot encode as target heatmaps (a decoded prediction
@@ -549,6 +551,12 @@ mod tests {
         assert_eq!(sel.counts.images, 6);
         assert_eq!(sel.counts.intercepts, 8);
         assert_eq!(sel.counts.partial, 4);
+        // Pairs 1 and 2 have a spoilt left intercept (in one image or both): only pair 0's
+        // two images label it; all six images label the right one.
+        assert_eq!(
+            (sel.counts.left_intercepts, sel.counts.right_intercepts),
+            (2, 6)
+        );
         // Every kept label is exact (the spoilt ones are masked out).
         let e = label_errors(&sel.samples, &truth).ok_or("labelled")?;
         for k in 0..3 {
@@ -577,6 +585,10 @@ mod tests {
         assert_eq!(sel.samples[0].mask, [true, false, true]);
         assert_eq!(sel.counts.left_only, 1);
         assert_eq!((sel.counts.intercepts, sel.counts.partial), (1, 1));
+        assert_eq!(
+            (sel.counts.left_intercepts, sel.counts.right_intercepts),
+            (0, 1)
+        );
     }
 
     #[test]
