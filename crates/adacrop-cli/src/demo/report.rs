@@ -295,8 +295,11 @@ pub fn markdown(r: &DemoReport) -> String {
     s.push_str("## Pseudo-labels accepted per stage-2 iteration\n\n");
     s.push_str(
         "Images with a pseudo-label (of 2 x pairs) / intercept labels among them (two per fully \
-         labelled image), and in brackets the pairs with both images accepted / left only / \
-         right only, and the labels transferred to the mate through the prior.\n\n",
+         labelled image), split into left (L) and right (R) intercepts, and in brackets the \
+         pairs with both images accepted / left only / right only, and the labels transferred \
+         to the mate through the prior. An intercept that stays at L 0 (or R 0) is one the \
+         network does not see on this target: its predictions never pass the stereo \
+         disparity test.\n\n",
     );
     let iterations = p.stage2_iterations;
     s.push_str("| Target | Method |");
@@ -316,9 +319,11 @@ pub fn markdown(r: &DemoReport) -> String {
                     Some(i) => {
                         let c = &i.counts;
                         s.push_str(&format!(
-                            " {} / {} ({}/{}/{}, +{}) |",
+                            " {} / {} = L {} + R {} ({}/{}/{}, +{}) |",
                             c.images,
                             c.intercepts,
+                            c.left_intercepts,
+                            c.right_intercepts,
                             c.both,
                             c.left_only,
                             c.right_only,
@@ -469,6 +474,8 @@ mod tests {
                         transferred: 1,
                         images: 5,
                         intercepts: 9,
+                        left_intercepts: 5,
+                        right_intercepts: 4,
                         ..LabelCounts::default()
                     },
                 }],
@@ -527,7 +534,10 @@ mod tests {
             "median table: {md}"
         );
         assert!(md.contains("| orchard | 5.0 / 10.0 / 15.0 | 3.0 / 6.0 / 9.3 |"));
-        assert!(md.contains(" 5 / 9 (2/0/0, +1) |"), "pseudo-label counts");
+        assert!(
+            md.contains(" 5 / 9 = L 5 + R 4 (2/0/0, +1) |"),
+            "pseudo-label counts"
+        );
         assert!(
             md.contains("| ran | source (adapted 272.8 px, source 140.5 px) |"),
             "border reference column: {md}"
