@@ -895,9 +895,10 @@ fn score_step(
     Ok(())
 }
 
-/// The end of stage 2: with `stage2.keep = most_accepted`, score the final weights too (one
-/// more prediction and selection) and write the best-scored step's weights to `checkpoint/`;
-/// record what was kept in the report.
+/// The end of stage 2: note an intercept that got no pseudo-label in any iteration; with
+/// `stage2.keep = most_accepted`, score the final weights too (one more prediction and
+/// selection) and write the best-scored step's weights to `checkpoint/`; record what was kept
+/// in the report.
 fn finish_keep(
     ctx: &Ctx<'_>,
     labeler: &PseudoLabeler,
@@ -906,6 +907,12 @@ fn finish_keep(
     decoder: &KeypointDecoder,
     report: &mut AdaptReport,
 ) -> Result<(), TrainError> {
+    if let Some(note) =
+        report::unlabelled_intercept_note(&report.iterations, ctx.config.stage2.flip)
+        && !report.notes.contains(&note)
+    {
+        report.notes.push(note);
+    }
     if !keeps_best(ctx.config) {
         report.kept = Some(KeptStep {
             step: state.last_step.clone(),

@@ -262,6 +262,34 @@ pub fn border_choice(candidates: &[BorderCandidate]) -> Option<String> {
     Some(format!("{} ({})", chosen.border_reference, each.join(", ")))
 }
 
+/// A note when one intercept got no pseudo-label in any stage-2 iteration while the other did:
+/// the selection never accepted the network's prediction of it on this target (under
+/// `geometric`, typically a prediction that does not move between the two views, so the stereo
+/// disparity test fails), and stage 2 trained that heatmap only through the flipped labels of
+/// the other intercept (`flip`) or not at all. `None` when both intercepts were labelled at some
+/// iteration, or neither was (the loop then stops with its own message).
+pub fn unlabelled_intercept_note(iterations: &[IterationReport], flip: bool) -> Option<String> {
+    let left: usize = iterations.iter().map(|i| i.counts.left_intercepts).sum();
+    let right: usize = iterations.iter().map(|i| i.counts.right_intercepts).sum();
+    let (missing, other, other_labels) = match (left, right) {
+        (0, r) if r > 0 => ("left", "right", r),
+        (l, 0) if l > 0 => ("right", "left", l),
+        _ => return None,
+    };
+    let effect = if flip {
+        format!("stage 2 trained it only through the flipped {other}-intercept labels")
+    } else {
+        "stage 2 did not train it".to_string()
+    };
+    Some(format!(
+        "stage 2: the {missing} intercept got no pseudo-label in any of the {} iterations ({} \
+         {other}-intercept labels in all): the selection never accepted the network's prediction \
+         of it on this target, so {effect}",
+        iterations.len(),
+        other_labels
+    ))
+}
+
 /// The cap on one pair's summed residuals in [`StepFit::mean_capped_px`], px.
 pub const FIT_CAP_PX: f64 = 1000.0;
 
@@ -343,5 +371,43 @@ mod tests {
             border_choice(&[c("adapted", None, true), c("source", None, false)]).as_deref(),
             Some("adapted (adapted unmeasured, source unmeasured)")
         );
+    }
+
+    #[test]
+    fn unlabelled_intercept_note_names_the_intercept_never_labelled() {
+        let it = |k: usize, left: usize, right: usize| IterationReport {
+            iteration: k,
+            counts: LabelCounts {
+                left_intercepts: left,
+                right_intercepts: right,
+                ..LabelCounts::default()
+            },
+            loss: vec![1.0],
+            label_l1_px: None,
+            seconds: 0.0,
+        };
+        let note = unlabelled_intercept_note(&[it(1, 0, 14), it(2, 0, 8)], true);
+        assert_eq!(
+            note.as_deref(),
+            Some(
+                "stage 2: the left intercept got no pseudo-label in any of the 2 iterations (22 \
+                 right-intercept labels in all): the selection never accepted the network's \
+                 prediction of it on this target, so stage 2 trained it only through the \
+                 flipped right-intercept labels"
+            )
+        );
+        let note = unlabelled_intercept_note(&[it(1, 3, 0)], false).unwrap_or_default();
+        assert!(
+            note.contains("the right intercept got no pseudo-label"),
+            "{note}"
+        );
+        assert!(note.ends_with("stage 2 did not train it"), "{note}");
+        // Labelled at some iteration, or neither ever labelled: no note.
+        assert_eq!(
+            unlabelled_intercept_note(&[it(1, 0, 5), it(2, 1, 5)], true),
+            None
+        );
+        assert_eq!(unlabelled_intercept_note(&[it(1, 0, 0)], true), None);
+        assert_eq!(unlabelled_intercept_note(&[], true), None);
     }
 }
