@@ -136,6 +136,12 @@ pub enum SelectionRule {
     /// prior's disparity labels both images (averaged through the prior).
     #[default]
     Intercept,
+    /// As [`SelectionRule::Intercept`]; where only one intercept of a pair is accepted, the
+    /// other is completed from it through the prior's canonical base width (`u_R - u_L = W` in
+    /// the canonical frame, at any lateral offset) and labels both images too (*not in the
+    /// paper*: it uses the base-width bound the way the paper uses the disparity to label a
+    /// mate). Marked in [`PseudoLabel::completed`].
+    InterceptWidth,
 }
 
 /// One violated constraint, with the measured value, the expected one and by how much it misses.
@@ -311,6 +317,10 @@ pub struct PseudoLabel {
     /// prediction for completeness and must not be trained on. Always both under
     /// [`SelectionRule::Image`].
     pub intercepts: [bool; 2],
+    /// Which intercepts (left, right) were completed through the base width from the other
+    /// ([`SelectionRule::InterceptWidth`]); always a subset of `intercepts`.
+    #[serde(default)]
+    pub completed: [bool; 2],
 }
 
 /// The outcome of [`PseudoLabeler::select`] for one pair.
@@ -500,12 +510,19 @@ impl PseudoLabeler {
                 },
                 source,
                 intercepts: [true, true],
+                completed: [false, false],
             }
         };
         let pair_ok = pair_violations.is_empty();
         let (mut left_label, mut right_label) = (None, None);
         match (&right, right_pred) {
-            (Some(rc), Some(rp)) if pair_ok && self.rule == SelectionRule::Intercept => {
+            (Some(rc), Some(rp))
+                if pair_ok
+                    && matches!(
+                        self.rule,
+                        SelectionRule::Intercept | SelectionRule::InterceptWidth
+                    ) =>
+            {
                 if let Some((l, r)) = self.label_intercepts(
                     &left,
                     rc,
@@ -603,7 +620,7 @@ impl PseudoLabeler {
         }
         // The left camera's canonical estimate of each intercept, from both images.
         let mean = |l: f64, r: f64| 0.5 * (l + r + d);
-        let canonical_left = KeypointTriple {
+        let mut canonical_left = KeypointTriple {
             vanishing_point: cl.vanishing_point,
             left_intercept: [
                 mean(cl.left_intercept[0], cr.left_intercept[0]),
@@ -614,6 +631,27 @@ impl PseudoLabeler {
                 cl.right_intercept[1],
             ],
         };
+        // InterceptWidth: the missing intercept from the accepted one and the base width. The
+        // prior's two intercept ranges are the same interval shifted by the base width, so the
+        // completed intercept is in range whenever the accepted one is.
+        let mut completed = [false, false];
+        if self.rule == SelectionRule::InterceptWidth {
+            let w = self.prior.base_width_px;
+            match ok {
+                [false, true] => {
+                    canonical_left.left_intercept[0] = canonical_left.right_intercept[0] - w;
+                    completed = [true, false];
+                }
+                [true, false] => {
+                    canonical_left.right_intercept[0] = canonical_left.left_intercept[0] + w;
+                    completed = [false, true];
+                }
+                _ => {}
+            }
+            if completed != [false, false] {
+                ok = [true, true];
+            }
+        }
         let to_left =
             image_from_canonical_triple(&canonical_left, attitude, &self.rig, Camera::Left).ok()?;
         let to_right = self
@@ -630,6 +668,7 @@ impl PseudoLabeler {
                 },
                 source: LabelSource::Predicted,
                 intercepts: ok,
+                completed,
             }
         };
         Some((make(&to_left, predicted[0]), make(&to_right, predicted[1])))
@@ -939,6 +978,41 @@ mod tests {
         // Both intercepts of the left image off: nothing consistent, no label.
         let s = select_pair(&sel, shift(&l, 60.0, -70.0), r, pose.roll);
         assert!(!s.has_label());
+        Ok(())
+    }
+
+    /// `InterceptWidth`: the same spoilt left intercept is completed from the right one through
+    /// the base width, in both images and exactly (the pose's row lines are the rig's), and marked
+    /// as completed; a pair that passes both intercepts is labelled as under `Intercept`.
+    #[test]
+    fn intercept_width_rule_completes_the_rejected_intercept() -> TestResult {
+        let sel = intercept_labeler()?.with_rule(SelectionRule::InterceptWidth);
+        let plain = intercept_labeler()?;
+        for pose in [
+            Pose::from_degrees(0.05, 6.0, 1.0, 3.0),
+            Pose::from_degrees(-0.1, -4.0, -2.0, -1.5),
+        ] {
+            let (l, r) = exact(&pose)?;
+            let s = select_pair(&sel, shift(&l, 60.0, 0.0), r, pose.roll);
+            let (ll, rl) = both_labels(&s)?;
+            assert_eq!((ll.intercepts, rl.intercepts), ([true; 2], [true; 2]));
+            assert_eq!((ll.completed, rl.completed), ([true, false], [true, false]));
+            assert!(close(&ll.keypoints, &l, 1e-6), "{ll:?} vs {l:?}");
+            assert!(close(&rl.keypoints, &r, 1e-6), "{rl:?} vs {r:?}");
+            // The right intercept spoilt instead: completed from the left one.
+            let s = select_pair(&sel, l, shift(&r, 0.0, -50.0), pose.roll);
+            let (ll, rl) = both_labels(&s)?;
+            assert_eq!((ll.completed, rl.completed), ([false, true], [false, true]));
+            assert!(close(&ll.keypoints, &l, 1e-6), "{ll:?} vs {l:?}");
+            assert!(close(&rl.keypoints, &r, 1e-6), "{rl:?} vs {r:?}");
+            // Nothing consistent: nothing to complete from.
+            assert!(!select_pair(&sel, shift(&l, 60.0, -70.0), r, pose.roll).has_label());
+            // Both consistent: the same labels as the `Intercept` rule, nothing completed.
+            let a = select_pair(&sel, shift(&l, 3.0, -2.0), r, pose.roll);
+            let b = select_pair(&plain, shift(&l, 3.0, -2.0), r, pose.roll);
+            assert_eq!((a.left_label, a.right_label), (b.left_label, b.right_label));
+            assert_eq!(both_labels(&a)?.0.completed, [false, false]);
+        }
         Ok(())
     }
 

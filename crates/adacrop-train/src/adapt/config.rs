@@ -291,8 +291,9 @@ pub struct Stage2Config {
     /// How the geometric prior's checks become pseudo-labels (`geometric` only): `intercept`
     /// (default) labels each intercept whose two stereo predictions agree with the prior, in
     /// both images; `image` labels an image whose own prediction passes the range and base-width
-    /// checks and transfers it to the mate (the paper's per-image reading). See
-    /// `docs/adaptation.md` for the measured label errors of each.
+    /// checks and transfers it to the mate (the paper's per-image reading); `intercept_width`
+    /// also completes an intercept the prior rejects from the accepted one through the base
+    /// width (not in the paper). See `docs/adaptation.md` for the measured label errors of each.
     pub selection: SelectionRule,
     /// The geometric-prior test (`geometric` only).
     pub tolerances: PseudoLabelTolerances,

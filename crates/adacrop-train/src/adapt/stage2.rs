@@ -567,6 +567,30 @@ mod tests {
         Ok(())
     }
 
+    /// The same three pairs under `intercept_width`: the spoilt left intercepts are completed
+    /// from the right ones through the base width, so every image labels both, exactly.
+    #[test]
+    fn intercept_width_rule_completes_the_masked_intercept() -> Result<(), String> {
+        let rig = Rig::default_rig();
+        let labeler = PseudoLabeler::new(&rig, PseudoLabelTolerances::default())
+            .map_err(|e| e.to_string())?
+            .with_rule(SelectionRule::InterceptWidth);
+        let (_, pairs, predicted, truth) = three_pairs(&rig)?;
+        let sel = select_geometric(&labeler, &pairs, &predicted);
+        assert!(sel.samples.iter().all(|s| s.mask == [true; 3]));
+        assert_eq!(sel.counts.images, 6);
+        assert_eq!(
+            (sel.counts.left_intercepts, sel.counts.right_intercepts),
+            (6, 6)
+        );
+        assert_eq!((sel.counts.intercepts, sel.counts.partial), (12, 0));
+        let e = label_errors(&sel.samples, &truth).ok_or("labelled")?;
+        for k in 0..3 {
+            assert!(e[k].is_some_and(|e| e < 1e-6), "{e:?}");
+        }
+        Ok(())
+    }
+
     #[test]
     fn confidence_selection_masks_each_keypoint() {
         let k = plain_triple();
