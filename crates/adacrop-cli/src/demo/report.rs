@@ -297,9 +297,9 @@ pub fn markdown(r: &DemoReport) -> String {
         "Images with a pseudo-label (of 2 x pairs) / intercept labels among them (two per fully \
          labelled image), split into left (L) and right (R) intercepts, and in brackets the \
          pairs with both images accepted / left only / right only, and the labels transferred \
-         to the mate through the prior. An intercept that stays at L 0 (or R 0) is one the \
-         network does not see on this target: its predictions never pass the stereo \
-         disparity test.\n\n",
+         to the mate through the prior. An intercept that stays at L 0 (or R 0) under \
+         `geometric` is usually one the network does not see on this target: its two \
+         predictions never pass the stereo disparity test.\n\n",
     );
     let iterations = p.stage2_iterations;
     s.push_str("| Target | Method |");
