@@ -32,6 +32,10 @@
 //!    - an intercept that is not accepted carries no label ([`PseudoLabel::intercepts`]); the
 //!      image is still labelled when its other intercept is.
 //!
+//!    [`SelectionRule::InterceptWidth`] (opt-in, not in the paper) is `Intercept` plus: where
+//!    exactly one intercept of the pair is accepted, the other is completed from it through the
+//!    prior's canonical base width and labels both images too ([`PseudoLabel::completed`]).
+//!
 //!    The disparity test is the discriminating one: a single image's intercepts pass the range
 //!    and base-width tests by chance far more often (see `docs/adaptation.md`).
 //!
@@ -579,9 +583,10 @@ impl PseudoLabeler {
         }
     }
 
-    /// [`SelectionRule::Intercept`] on a pair that passed the pair-level checks: the accepted
-    /// intercepts, averaged through the prior and mapped back to each image, and the two labels
-    /// (`None` when no intercept is accepted). `predicted` is the pair's predictions (left,
+    /// [`SelectionRule::Intercept`] (and `InterceptWidth`) on a pair that passed the pair-level
+    /// checks: the accepted intercepts, averaged through the prior (under `InterceptWidth` a
+    /// single accepted one completes the other through the base width) and mapped back to each
+    /// image, and the two labels (`None` when no intercept is accepted). `predicted` is the pair's predictions (left,
     /// right); their VP is replaced by the shared one.
     fn label_intercepts(
         &self,

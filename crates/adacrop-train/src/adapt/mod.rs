@@ -776,7 +776,7 @@ pub fn adapt_prepared(
                 &mut state,
                 &mut best,
                 &decoder,
-                selection.counts.intercepts,
+                selection.counts.accepted_intercepts(),
             )?;
         }
         if selection.samples.is_empty() {
@@ -930,7 +930,9 @@ fn finish_keep(
             ctx.rows(),
             &ctx.infer,
         )?;
-        let labels = select(ctx, labeler, &predicted).counts.intercepts;
+        let labels = select(ctx, labeler, &predicted)
+            .counts
+            .accepted_intercepts();
         score_step(ctx, state, best, decoder, labels)?;
     }
     let (step, labels) = state

@@ -116,6 +116,11 @@ pub struct LabelCounts {
     /// Images whose *right* intercept is labelled.
     #[serde(default)]
     pub right_intercepts: usize,
+    /// Intercept labels completed through the prior's base width from the pair's accepted
+    /// intercept (`stage2.selection = intercept_width`); included in `intercepts` and the two
+    /// per-intercept counts, not in [`LabelCounts::accepted_intercepts`].
+    #[serde(default)]
+    pub completed: usize,
     /// Pairs without any label.
     pub rejected: usize,
     /// Rejected pairs per violated constraint (a pair may count under several).
@@ -125,6 +130,15 @@ pub struct LabelCounts {
     /// `images`.
     #[serde(default)]
     pub unencodable: usize,
+}
+
+impl LabelCounts {
+    /// The intercept labels the selection accepted itself (`intercepts` less the `completed`
+    /// ones): the score of `stage2.keep = most_accepted`, so that completing an intercept does
+    /// not count as the prior accepting it.
+    pub fn accepted_intercepts(&self) -> usize {
+        self.intercepts.saturating_sub(self.completed)
+    }
 }
 
 /// One stage-2 iteration.
@@ -267,8 +281,16 @@ pub fn border_choice(candidates: &[BorderCandidate]) -> Option<String> {
 /// `geometric`, typically a prediction that does not move between the two views, so the stereo
 /// disparity test fails), and stage 2 trained that heatmap only through the flipped labels of
 /// the other intercept (`flip`) or not at all. `None` when both intercepts were labelled at some
-/// iteration, or neither was (the loop then stops with its own message).
+/// iteration, or neither was (the loop then stops with its own message), and when an
+/// iteration's per-intercept counts do not add up to its intercept labels (an iteration
+/// written before they were recorded, in a resumed run).
 pub fn unlabelled_intercept_note(iterations: &[IterationReport], flip: bool) -> Option<String> {
+    if iterations
+        .iter()
+        .any(|i| i.counts.left_intercepts + i.counts.right_intercepts != i.counts.intercepts)
+    {
+        return None;
+    }
     let left: usize = iterations.iter().map(|i| i.counts.left_intercepts).sum();
     let right: usize = iterations.iter().map(|i| i.counts.right_intercepts).sum();
     let (missing, other, other_labels) = match (left, right) {
@@ -378,6 +400,7 @@ mod tests {
         let it = |k: usize, left: usize, right: usize| IterationReport {
             iteration: k,
             counts: LabelCounts {
+                intercepts: left + right,
                 left_intercepts: left,
                 right_intercepts: right,
                 ..LabelCounts::default()
@@ -409,5 +432,10 @@ mod tests {
         );
         assert_eq!(unlabelled_intercept_note(&[it(1, 0, 0)], true), None);
         assert_eq!(unlabelled_intercept_note(&[], true), None);
+        // An iteration recorded before the per-intercept counts existed (its labels load as
+        // left 0, right 0) says nothing about which intercept was labelled: no note.
+        let mut old = it(1, 0, 0);
+        old.counts.intercepts = 12;
+        assert_eq!(unlabelled_intercept_note(&[old, it(2, 0, 14)], true), None);
     }
 }

@@ -36,6 +36,9 @@ pub struct Sample {
     pub mask: [bool; 3],
     /// Index of its pair in the pair list.
     pub pair: usize,
+    /// Which intercepts (left, right) of the label were completed through the prior's base
+    /// width rather than accepted (`intercept_width`); a subset of `mask[1..]`.
+    pub completed: [bool; 2],
 }
 
 impl Sample {
@@ -60,6 +63,11 @@ fn finish_counts(out: &mut Selection) {
         .count();
     out.counts.left_intercepts = out.samples.iter().filter(|s| s.mask[1]).count();
     out.counts.right_intercepts = out.samples.iter().filter(|s| s.mask[2]).count();
+    out.counts.completed = out
+        .samples
+        .iter()
+        .map(|s| s.completed.iter().filter(|c| **c).count())
+        .sum();
 }
 
 /// Drop the samples whose label the codec cannot encode as target heatmaps (a decoded prediction
@@ -149,6 +157,7 @@ pub fn select_geometric(
                 label: l.keypoints,
                 mask: mask(&l),
                 pair: p,
+                completed: l.completed,
             });
         }
         if let (Some(l), Some(row)) = (sel.right_label, pair.right) {
@@ -157,6 +166,7 @@ pub fn select_geometric(
                 label: l.keypoints,
                 mask: mask(&l),
                 pair: p,
+                completed: l.completed,
             });
         }
     }
@@ -254,6 +264,7 @@ pub fn select_confident(
                 label: predicted[pair.left].keypoints,
                 mask,
                 pair: p,
+                completed: [false; 2],
             });
         }
         if let (Some(mask), Some(row)) = (mr, pair.right) {
@@ -262,6 +273,7 @@ pub fn select_confident(
                 label: predicted[row].keypoints,
                 mask,
                 pair: p,
+                completed: [false; 2],
             });
         }
     }
@@ -282,6 +294,7 @@ pub fn select_oracle(pairs: &[TargetPair], truth: &[Option<KeypointTriple>]) -> 
                 label,
                 mask: [true; 3],
                 pair: p,
+                completed: [false; 2],
             });
         }
         if let (Some(label), Some(row)) = (r, pair.right) {
@@ -290,6 +303,7 @@ pub fn select_oracle(pairs: &[TargetPair], truth: &[Option<KeypointTriple>]) -> 
                 label,
                 mask: [true; 3],
                 pair: p,
+                completed: [false; 2],
             });
         }
     }
@@ -464,6 +478,7 @@ mod tests {
             label,
             mask: [true; 3],
             pair: 0,
+            completed: [false; 2],
         };
         let mut sel = Selection {
             samples: vec![sample(0, good), sample(1, bad)],
@@ -481,6 +496,10 @@ mod tests {
                 sel.counts.unencodable
             ),
             (1, 2, 1)
+        );
+        assert_eq!(
+            (sel.counts.left_intercepts, sel.counts.right_intercepts),
+            (1, 1)
         );
         Ok(())
     }
@@ -584,6 +603,10 @@ mod tests {
             (6, 6)
         );
         assert_eq!((sel.counts.intercepts, sel.counts.partial), (12, 0));
+        // Pair 1 (right image spoilt) and pair 2 (both spoilt) complete their left intercept
+        // in both images: 4 of the 12 are completed, 8 accepted (as under `intercept`).
+        assert_eq!(sel.counts.completed, 4);
+        assert_eq!(sel.counts.accepted_intercepts(), 8);
         let e = label_errors(&sel.samples, &truth).ok_or("labelled")?;
         for k in 0..3 {
             assert!(e[k].is_some_and(|e| e < 1e-6), "{e:?}");
