@@ -371,6 +371,13 @@ mod tests {
         }
     }
 
+    /// The default-tolerance labeler of `rig` with `rule`.
+    fn labeler(rig: &Rig, rule: SelectionRule) -> Result<PseudoLabeler, String> {
+        Ok(PseudoLabeler::new(rig, PseudoLabelTolerances::default())
+            .map_err(|e| e.to_string())?
+            .with_rule(rule))
+    }
+
     /// The poses, pairs, predictions and true labels of three pairs from exact projections:
     /// intact; the right image's left intercept 120 px off; that and the left image's left
     /// intercept 150 px off.
@@ -420,8 +427,7 @@ mod tests {
     #[test]
     fn prior_fit_summarises_the_geometry_crate_misfit() -> Result<(), String> {
         let rig = Rig::default_rig();
-        let labeler = PseudoLabeler::new(&rig, PseudoLabelTolerances::default())
-            .map_err(|e| e.to_string())?;
+        let labeler = labeler(&rig, SelectionRule::Intercept)?;
         let (_, pairs, predicted, _) = three_pairs(&rig)?;
         let fit = prior_fit(&labeler, &pairs, &predicted, "before");
         let totals: Vec<f64> = pairs
@@ -509,9 +515,7 @@ mod tests {
     #[test]
     fn geometric_selection_agrees_with_the_geometry_crate() -> Result<(), String> {
         let rig = Rig::default_rig();
-        let labeler = PseudoLabeler::new(&rig, PseudoLabelTolerances::default())
-            .map_err(|e| e.to_string())?
-            .with_rule(SelectionRule::Image);
+        let labeler = labeler(&rig, SelectionRule::Image)?;
         let (poses, pairs, predicted, _) = three_pairs(&rig)?;
         let sel = select_geometric(&labeler, &pairs, &predicted);
         assert_eq!(sel.counts.pairs, 3);
@@ -559,8 +563,7 @@ mod tests {
     #[test]
     fn intercept_rule_masks_the_inconsistent_intercept() -> Result<(), String> {
         let rig = Rig::default_rig();
-        let labeler = PseudoLabeler::new(&rig, PseudoLabelTolerances::default())
-            .map_err(|e| e.to_string())?;
+        let labeler = labeler(&rig, SelectionRule::Intercept)?;
         let (_, pairs, predicted, truth) = three_pairs(&rig)?;
         let sel = select_geometric(&labeler, &pairs, &predicted);
         let masks: Vec<[bool; 3]> = sel.samples.iter().map(|s| s.mask).collect();
@@ -591,9 +594,7 @@ mod tests {
     #[test]
     fn intercept_width_rule_completes_the_masked_intercept() -> Result<(), String> {
         let rig = Rig::default_rig();
-        let labeler = PseudoLabeler::new(&rig, PseudoLabelTolerances::default())
-            .map_err(|e| e.to_string())?
-            .with_rule(SelectionRule::InterceptWidth);
+        let labeler = labeler(&rig, SelectionRule::InterceptWidth)?;
         let (_, pairs, predicted, truth) = three_pairs(&rig)?;
         let sel = select_geometric(&labeler, &pairs, &predicted);
         assert!(sel.samples.iter().all(|s| s.mask == [true; 3]));
