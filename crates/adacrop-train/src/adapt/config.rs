@@ -4,6 +4,7 @@
 
 use std::path::Path;
 
+use super::evidence::EvidenceRule;
 use adacrop_geometry::{PseudoLabelTolerances, SelectionRule};
 use adacrop_model::decoder::{TrainPhase, TrainableParts};
 use serde::{Deserialize, Serialize};
@@ -258,6 +259,13 @@ pub enum KeepRule {
     /// predictions the method's pseudo-label selection accepts most often, the earlier on a tie.
     /// For `oracle` (true labels, always all accepted) it is the last step.
     MostAccepted,
+    /// Label-free, per keypoint, step by step: the source model is the first candidate, and
+    /// each step (AdaBN, stage 1, each stage-2 iteration) replaces its predecessor only when its
+    /// evidence ([`super::evidence`]: VP stereo disparity, intercept disparity against the
+    /// prior's, flip consistency) is better on at least one keypoint and worse on none
+    /// (`stage2.evidence` sets by how much); a rejected step is undone, and a rejected stage-2
+    /// iteration ends stage 2. For `oracle` every step is kept.
+    Evidence,
 }
 
 /// Stage 2: pseudo-label the intercepts and fine-tune.
@@ -288,6 +296,8 @@ pub struct Stage2Config {
     /// round on few or wrong pseudo-labels can make the predictions less consistent with the
     /// prior, which this rule notices without labels.
     pub keep: KeepRule,
+    /// The thresholds of `keep = evidence`.
+    pub evidence: EvidenceRule,
     /// How the geometric prior's checks become pseudo-labels (`geometric` only): `intercept`
     /// (default) labels each intercept whose two stereo predictions agree with the prior, in
     /// both images; `image` labels an image whose own prediction passes the range and base-width
@@ -313,7 +323,8 @@ impl Default for Stage2Config {
             parts: TrainPhase::AdaptStage2.default_parts().into(),
             flip: true,
             batch_statistics: false,
-            keep: KeepRule::MostAccepted,
+            keep: KeepRule::Evidence,
+            evidence: EvidenceRule::default(),
             selection: SelectionRule::Intercept,
             tolerances: PseudoLabelTolerances::default(),
         }
@@ -445,6 +456,16 @@ impl AdaptConfig {
         if !s2.parts.any() {
             return Err(invalid("stage2.parts", "must train at least one part"));
         }
+        let e = &s2.evidence;
+        for (field, v) in [
+            ("stage2.evidence.max_worse", e.max_worse),
+            ("stage2.evidence.min_better", e.min_better),
+            ("stage2.evidence.slack_px", e.slack_px),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(invalid(field, format!("must be >= 0, got {v}")));
+            }
+        }
         s2.tolerances
             .validate()
             .map_err(|e| invalid("stage2.tolerances", e.to_string()))?;
@@ -489,6 +510,51 @@ mod tests {
     fn shipped_config_is_the_default() -> Result<(), ConfigError> {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/adapt.json");
         assert_eq!(AdaptConfig::load(&path)?, AdaptConfig::default());
+        Ok(())
+    }
+
+    #[test]
+    fn paper_config_is_the_paper_with_no_addition() -> Result<(), ConfigError> {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/adapt-paper.json");
+        let c = AdaptConfig::load(&path)?;
+        // The paper's parameter sets and values.
+        assert_eq!(c.method, Method::Geometric);
+        assert_eq!(c.gate.vp_disparity_px, 10.0);
+        assert_eq!(c.gate.min_fraction, 0.5);
+        assert_eq!(c.stage1.batch_pairs, 64);
+        assert_eq!(c.stage1.optimizer.weight_decay, 0.01);
+        assert_eq!(
+            TrainableParts::from(c.stage1.parts),
+            TrainPhase::AdaptStage1.default_parts()
+        );
+        assert_eq!(
+            TrainableParts::from(c.stage2.parts),
+            TrainPhase::AdaptStage2.default_parts()
+        );
+        assert_eq!(c.stage2.iterations, 5);
+        assert!(c.stage2.flip);
+        assert_eq!(c.stage2.optimizer.weight_decay, 0.01);
+        // No addition beyond the paper is active.
+        assert_eq!(c.adabn, AdabnScope::Off);
+        assert_eq!(c.gate.horizon_fraction, None);
+        let s1 = &c.stage1;
+        for (name, w) in [
+            ("tether", s1.tether_weight),
+            ("sharpness", s1.sharpness_weight),
+            ("border tether", s1.border_tether_weight),
+            ("intercept tether", s1.intercept_tether_weight),
+            ("horizon", s1.horizon_weight),
+        ] {
+            assert_eq!(w, 0.0, "stage 1 {name} term active");
+        }
+        assert_eq!(s1.border_reference, BorderReference::Adapted);
+        assert!(!s1.batch_statistics && !c.stage2.batch_statistics);
+        assert_eq!(c.stage2.keep, KeepRule::Last);
+        assert_eq!(c.stage2.selection, SelectionRule::Image);
+        // Everything else is the shipped config's.
+        let shipped = AdaptConfig::default();
+        assert_eq!(c.stage2.tolerances, shipped.stage2.tolerances);
+        assert_eq!(c.stage1.steps, shipped.stage1.steps);
         Ok(())
     }
 

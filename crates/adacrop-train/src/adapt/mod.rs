@@ -28,6 +28,7 @@
 //! ```
 
 pub mod config;
+pub mod evidence;
 pub mod report;
 pub mod stage1;
 pub mod stage2;
@@ -50,9 +51,10 @@ use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
 pub use config::{AdabnScope, AdaptConfig, BorderReference, KeepRule, Method};
+pub use evidence::{Evidence, EvidenceRule, StepDecision, Verdict};
 pub use report::{
     AdaptReport, BorderCandidate, EvalPoint, GateDecision, IterationReport, KeptStep, LabelCounts,
-    StepFit, border_choice,
+    StepEvidence, StepFit, border_choice,
 };
 pub use stage2::{Sample, Selection, TargetPair};
 
@@ -322,9 +324,20 @@ pub fn predict_rows(
     rows: usize,
     device: &Device,
 ) -> Result<Vec<DecodedKeypoints>, TrainError> {
-    let model = decoder.valid();
     let items: Vec<(usize, bool)> = (0..rows).map(|i| (i, false)).collect();
-    let mut out = Vec::with_capacity(rows);
+    predict_items(decoder, codec, table, &items, device)
+}
+
+/// Decoded predictions of the feature rows `items` (`(row, flipped)`), in order.
+fn predict_items(
+    decoder: &KeypointDecoder,
+    codec: &HeatmapCodec,
+    table: &FeatureTable,
+    items: &[(usize, bool)],
+    device: &Device,
+) -> Result<Vec<DecodedKeypoints>, TrainError> {
+    let model = decoder.valid();
+    let mut out = Vec::with_capacity(items.len());
     for chunk in items.chunks(INFERENCE_BATCH) {
         out.extend(
             codec
@@ -517,6 +530,99 @@ impl Ctx<'_> {
         Ok(())
     }
 
+    /// The label-free evidence of `decoder` on the adapt pairs (plain and mirrored predictions
+    /// of every adapt image); recorded in `report.evidence` under `step` (once per step).
+    fn evidence_of(
+        &self,
+        labeler: &PseudoLabeler,
+        decoder: &KeypointDecoder,
+        step: &str,
+        report: &mut AdaptReport,
+    ) -> Result<Evidence, TrainError> {
+        if let Some(e) = report.evidence.iter().find(|e| e.step == step) {
+            return Ok(e.evidence);
+        }
+        let t = Instant::now();
+        let rows = self.rows();
+        let items: Vec<(usize, bool)> = (0..rows)
+            .map(|i| (i, false))
+            .chain((0..rows).map(|i| (i, true)))
+            .collect();
+        let predicted = predict_items(
+            decoder,
+            &self.source.codec,
+            &self.target.table,
+            &items,
+            &self.infer,
+        )?;
+        let width = self.source.codec.config().image_width;
+        let (plain, flipped) = predicted.split_at(rows);
+        let plain: Vec<KeypointTriple> = plain.iter().map(|p| p.keypoints).collect();
+        let mirrored: Vec<KeypointTriple> = flipped
+            .iter()
+            .map(|p| flip_triple_horizontal(&p.keypoints, width))
+            .collect();
+        let e = evidence::evidence(labeler.prior(), &self.target.pairs, &plain, &mirrored);
+        report.evidence.push(StepEvidence {
+            step: step.to_string(),
+            evidence: e,
+            score: e.score(),
+        });
+        *report.timings.entry("evidence".into()).or_default() += t.elapsed().as_secs_f64();
+        Ok(e)
+    }
+
+    /// Whether the run judges its steps by the evidence (`stage2.keep = evidence`, not for
+    /// `oracle` or `none`).
+    fn judges(&self) -> bool {
+        self.config.stage2.keep == KeepRule::Evidence
+            && !matches!(self.config.method, Method::Oracle | Method::None)
+    }
+
+    /// `keep = evidence`: judge `step` against the last kept step (`kept`, whose evidence is in
+    /// the report), record the decision, and say whether the step is kept. Always `true` when
+    /// the run does not judge.
+    fn judge(
+        &self,
+        labeler: &PseudoLabeler,
+        decoder: &KeypointDecoder,
+        step: &str,
+        kept: &str,
+        report: &mut AdaptReport,
+    ) -> Result<bool, TrainError> {
+        let after = self.evidence_of(labeler, decoder, step, report)?;
+        if !self.judges() {
+            return Ok(true);
+        }
+        let before = report
+            .evidence
+            .iter()
+            .find(|e| e.step == kept)
+            .map(|e| e.evidence)
+            .ok_or_else(|| {
+                TrainError::RunFolder(format!(
+                    "report.json has no evidence of the kept step `{kept}`"
+                ))
+            })?;
+        let verdict = self.config.stage2.evidence.judge(&before, &after);
+        report.notes.push(format!(
+            "{step} {} ({} against {kept})",
+            if verdict.kept { "kept" } else { "undone" },
+            verdict.why
+        ));
+        let kept_now = verdict.kept;
+        report.decisions.push(StepDecision {
+            step: step.to_string(),
+            predecessor: kept.to_string(),
+            score_before: before.score(),
+            score_after: after.score(),
+            before,
+            after,
+            verdict,
+        });
+        Ok(kept_now)
+    }
+
     fn trained(&self, decoder: &KeypointDecoder, step: &str) -> TrainedModel {
         let mut meta = self.source.meta.clone();
         meta.provenance = serde_json::json!({
@@ -660,6 +766,8 @@ pub fn adapt_prepared(
             kept: None,
             eval: Vec::new(),
             prior_fit: Vec::new(),
+            evidence: Vec::new(),
+            decisions: Vec::new(),
             timings: BTreeMap::new(),
         };
         if !target.stereo {
@@ -677,6 +785,7 @@ pub fn adapt_prepared(
         }
         *report.timings.entry("eval".into()).or_default() += t.elapsed().as_secs_f64();
         ctx.record_fit(&labeler, &decoder, None, "before", &mut report)?;
+        ctx.evidence_of(&labeler, &decoder, "before", &mut report)?;
     }
     let mut steps_this_call = 0usize;
     let stop_now = |n: usize| opts.stop_after_steps.is_some_and(|s| n >= s);
@@ -705,16 +814,28 @@ pub fn adapt_prepared(
             report
                 .timings
                 .insert("adabn".into(), t.elapsed().as_secs_f64());
-            state.last_step = "AdaBN".to_string();
             let te = Instant::now();
             if let Some(p) = ctx.evaluate(&decoder, "AdaBN")? {
                 report.eval.push(p);
             }
             *report.timings.entry("eval".into()).or_default() += te.elapsed().as_secs_f64();
             ctx.record_fit(&labeler, &decoder, None, "AdaBN", &mut report)?;
+            if ctx.judge(&labeler, &decoder, "AdaBN", &state.last_step, &mut report)? {
+                state.last_step = "AdaBN".to_string();
+            } else {
+                decoder = pre_adabn.clone();
+            }
         }
+        let before_stage1 = decoder.clone();
         let t = Instant::now();
-        let s1 = run_stage1(&ctx, &labeler, &mut decoder, &pre_adabn, &mut report)?;
+        let s1 = run_stage1(
+            &ctx,
+            &labeler,
+            &mut decoder,
+            &pre_adabn,
+            &state.last_step,
+            &mut report,
+        )?;
         let mut s1 = s1;
         s1.seconds = t.elapsed().as_secs_f64();
         let ran = s1.status == "ran";
@@ -730,7 +851,11 @@ pub fn adapt_prepared(
             *report.timings.entry("eval".into()).or_default() += te.elapsed().as_secs_f64();
         }
         if ran {
-            state.last_step = "stage 1".to_string();
+            if ctx.judge(&labeler, &decoder, "stage 1", &state.last_step, &mut report)? {
+                state.last_step = "stage 1".to_string();
+            } else {
+                decoder = before_stage1;
+            }
         }
         state.stage1_done = true;
         if config.method == Method::None || config.stage2.iterations == 0 {
@@ -803,6 +928,7 @@ pub fn adapt_prepared(
         } else {
             None
         };
+        let before_iteration = decoder.clone();
         let loss = match run_stage2_iteration(&ctx, &mut decoder, &selection.samples, k) {
             Ok(l) => l,
             Err(TrainError::NonFiniteLoss { step, value }) => {
@@ -831,15 +957,21 @@ pub fn adapt_prepared(
         }
         *report.timings.entry("eval".into()).or_default() += te.elapsed().as_secs_f64();
         state.iterations_done = k;
-        state.last_step = format!("iteration {k}");
+        let step = format!("iteration {k}");
+        if ctx.judge(&labeler, &decoder, &step, &state.last_step, &mut report)? {
+            state.last_step = step;
+        } else {
+            decoder = before_iteration;
+            let msg = format!(
+                "stage 2 stops after iteration {k}: undone by the evidence; the run keeps the weights after {}",
+                state.last_step
+            );
+            report.stopped = Some(msg.clone());
+            report.notes.push(msg);
+            state.finished = true;
+        }
         let kept = best.as_ref().zip(state.best.as_ref().map(|b| b.0.as_str()));
-        ctx.commit(
-            &decoder,
-            &format!("iteration {k}"),
-            state.clone(),
-            &report,
-            kept,
-        )?;
+        ctx.commit(&decoder, &state.last_step, state.clone(), &report, kept)?;
         on_step(&run, &report);
         steps_this_call += 1;
         if stop_now(steps_this_call) {
@@ -961,6 +1093,7 @@ fn run_stage1(
     labeler: &PseudoLabeler,
     decoder: &mut KeypointDecoder,
     pre_adabn: &KeypointDecoder,
+    kept: &str,
     report: &mut AdaptReport,
 ) -> Result<Stage1Report, TrainError> {
     let config = ctx.config;
@@ -1050,41 +1183,75 @@ fn run_stage1(
         BorderReference::Adapted => &[BorderReference::Adapted],
         BorderReference::Source => &[BorderReference::Source],
     };
-    let mut tried: Vec<Stage1Run> = Vec::new();
-    for &reference in candidates {
+    let judging = ctx.judges();
+    let run_candidate = |reference: BorderReference,
+                         protect: f64,
+                         report: &mut AdaptReport|
+     -> Result<Stage1Run, TrainError> {
         let mut references = adapted.clone();
         if reference == BorderReference::Source {
             let before_adabn =
                 soft_references(pre_adabn, codec, &target.table, ctx.rows(), &ctx.infer)?;
             stage1::take_border_points(&mut references, &before_adabn);
         }
-        let (model, steps) = train_stage1(ctx, decoder, &references, horizon_band, reference)?;
+        let (model, steps) =
+            train_stage1(ctx, decoder, &references, horizon_band, reference, protect)?;
         let predicted = predict_rows(&model, codec, &target.table, ctx.rows(), &ctx.infer)?;
-        let fit = (candidates.len() > 1).then(|| {
-            stage2::prior_fit(
-                labeler,
-                &target.pairs,
-                &predicted,
-                &format!("stage 1 ({})", reference.name()),
+        let label = if protect > 1.0 {
+            format!("{}, intercepts protected", reference.name())
+        } else {
+            reference.name().to_string()
+        };
+        let name = format!("stage 1 ({label})");
+        let fit = (candidates.len() > 1)
+            .then(|| stage2::prior_fit(labeler, &target.pairs, &predicted, &name));
+        let (worst_ratio, kept_by_evidence) = if judging {
+            let after = ctx.evidence_of(labeler, &model, &name, report)?;
+            let before = ctx.evidence_of(labeler, decoder, kept, report)?;
+            let rule = &ctx.config.stage2.evidence;
+            (
+                Some(rule.worst_ratio(&before, &after)),
+                rule.judge(&before, &after).kept,
             )
-        });
-        tried.push(Stage1Run {
+        } else {
+            (None, true)
+        };
+        Ok(Stage1Run {
             model,
             steps,
             predicted,
+            kept_by_evidence,
             candidate: BorderCandidate {
-                border_reference: reference.name().to_string(),
+                border_reference: label,
                 fit,
+                worst_ratio,
                 chosen: false,
             },
-        });
+        })
+    };
+    let mut tried: Vec<Stage1Run> = Vec::new();
+    for &reference in candidates {
+        tried.push(run_candidate(reference, 1.0, report)?);
     }
-    // The lowest median misfit wins; the first candidate (`adapted`) on a tie or where no
-    // median could be measured.
+    // Protection: where the evidence rejects every candidate (typically a VP that moved while an
+    // intercept got worse), stage 1 runs once more from each border reference with the border
+    // and intercept tethers `STAGE1_PROTECT` times stronger.
+    if judging && !tried.iter().any(|t| t.kept_by_evidence) {
+        report.notes.push(format!(
+            "stage 1: every candidate worse on a keypoint by the evidence; running again with the \
+             border and intercept tethers x{STAGE1_PROTECT}"
+        ));
+        for &reference in candidates {
+            tried.push(run_candidate(reference, STAGE1_PROTECT, report)?);
+        }
+    }
+    // With `stage2.keep = evidence`, the candidate whose worst keypoint changed least (or
+    // improved most) by the evidence wins; otherwise the lowest median prior misfit. The first
+    // candidate (`adapted`) on a tie or where nothing could be measured.
     let score = |c: &BorderCandidate| {
-        c.fit
-            .as_ref()
-            .and_then(|f| f.median_px)
+        c.worst_ratio
+            .or_else(|| c.fit.as_ref().and_then(|f| f.median_px))
+            .filter(|v| v.is_finite())
             .unwrap_or(f64::INFINITY)
     };
     let mut chosen = 0;
@@ -1101,7 +1268,7 @@ fn run_stage1(
     };
     if let Some(choice) = report::border_choice(&border_candidates) {
         report.notes.push(format!(
-            "stage 1: border reference chosen by the prior fit (median misfit): {choice}"
+            "stage 1: border reference chosen by the label-free evidence: {choice}"
         ));
     }
     let Stage1Run {
@@ -1150,8 +1317,14 @@ struct Stage1Run {
     model: KeypointDecoder,
     steps: Vec<Stage1Step>,
     predicted: Vec<DecodedKeypoints>,
+    /// Whether the evidence rule would keep it over the model stage 1 starts from (`true` when
+    /// the run does not judge).
+    kept_by_evidence: bool,
     candidate: BorderCandidate,
 }
+
+/// How much stronger the border and intercept tethers are in stage 1's protected run.
+const STAGE1_PROTECT: f64 = 10.0;
 
 /// Stage 1's optimiser steps from `start` with the tethers' `references` (one per feature
 /// row); returns the trained model and the per-step log.
@@ -1161,6 +1334,7 @@ fn train_stage1(
     source: &[stage1::SoftReference],
     horizon_band: [f64; 2],
     reference: BorderReference,
+    protect: f64,
 ) -> Result<(KeypointDecoder, Vec<Stage1Step>), TrainError> {
     let config = ctx.config;
     let codec = &ctx.source.codec;
@@ -1202,8 +1376,8 @@ fn train_stage1(
         let weights = stage1::Stage1Weights {
             tether: s1.tether_weight,
             sharpness: s1.sharpness_weight,
-            border_tether: s1.border_tether_weight,
-            intercept_tether: s1.intercept_tether_weight,
+            border_tether: s1.border_tether_weight * protect,
+            intercept_tether: s1.intercept_tether_weight * protect,
             horizon: s1.horizon_weight,
             horizon_band,
         };

@@ -4,6 +4,7 @@
 
 use std::collections::BTreeMap;
 
+use super::evidence::{Evidence, StepDecision};
 use serde::{Deserialize, Serialize};
 
 use crate::metrics::KEYPOINT_LABELS;
@@ -219,8 +220,28 @@ pub struct AdaptReport {
     /// (`before`, `AdaBN`, `stage 1`, `iteration k`), in order.
     #[serde(default)]
     pub prior_fit: Vec<StepFit>,
+    /// The label-free evidence per keypoint of each step's predictions on the adapt pairs
+    /// (`before`, `AdaBN`, `stage 1`, `iteration k`), in order, whatever the keep rule.
+    #[serde(default)]
+    pub evidence: Vec<StepEvidence>,
+    /// `stage2.keep = evidence`: each judged step, its evidence against its predecessor's, and
+    /// whether and why it was kept.
+    #[serde(default)]
+    pub decisions: Vec<StepDecision>,
     /// Seconds: `encoding`, `stage1`, `stage2`, `eval`, `total`.
     pub timings: BTreeMap<String, f64>,
+}
+
+/// The evidence of one step ([`super::evidence::evidence`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StepEvidence {
+    /// The step whose weights predicted.
+    pub step: String,
+    /// The evidence.
+    pub evidence: Evidence,
+    /// Its per-keypoint score (VP, left, right), px.
+    pub score: [f64; 3],
 }
 
 /// How well one step's predictions on the adapt pairs fit the target's geometric prior, without
@@ -254,17 +275,26 @@ pub struct BorderCandidate {
     pub border_reference: String,
     /// The prior fit of the predictions after this stage-1 run.
     pub fit: Option<StepFit>,
-    /// Whether the run continued with it (the lowest median misfit).
+    /// `stage2.keep = evidence`: the largest ratio over the keypoints of its evidence score to
+    /// that of the model stage 1 started from ([`super::evidence::EvidenceRule::worst_ratio`]).
+    #[serde(default)]
+    pub worst_ratio: Option<f64>,
+    /// Whether the run continued with it (the lowest worst ratio, or without it the lowest
+    /// median misfit).
     pub chosen: bool,
 }
 
 /// The chosen border reference and every candidate's median prior misfit, e.g. `source
-/// (adapted 272.8 px, source 140.5 px)`; `None` without candidates (a single reference).
+/// (adapted 272.8 px, source 140.5 px)`, or its worst evidence ratio (`adapted worst keypoint
+/// x0.91`); `None` without candidates (a single reference).
 pub fn border_choice(candidates: &[BorderCandidate]) -> Option<String> {
     let chosen = candidates.iter().find(|c| c.chosen)?;
     let each: Vec<String> = candidates
         .iter()
         .map(|c| {
+            if let Some(r) = c.worst_ratio {
+                return format!("{} worst keypoint x{r:.2}", c.border_reference);
+            }
             let m = c.fit.as_ref().and_then(|f| f.median_px);
             format!(
                 "{} {}",
@@ -378,6 +408,7 @@ mod tests {
         let c = |name: &str, m: Option<f64>, chosen: bool| BorderCandidate {
             border_reference: name.into(),
             fit: Some(fit(m)),
+            worst_ratio: None,
             chosen,
         };
         assert_eq!(border_choice(&[]), None);

@@ -128,6 +128,9 @@ fn tiny_config(method: Method) -> AdaptConfig {
     c.stage2.iterations = 2;
     c.stage2.epochs_per_iteration = 1;
     c.stage2.batch_size = 4;
+    // The tests of the stages themselves keep every step's weights in the chain; the evidence
+    // keep rule has its own test.
+    c.stage2.keep = super::KeepRule::MostAccepted;
     c
 }
 
@@ -367,6 +370,61 @@ fn adapt_end_to_end_on_a_tiny_target() -> R {
 
     // The source checkpoint's bytes never changed.
     assert_eq!(dir_bytes(&source_ckpt)?, before);
+    Ok(())
+}
+
+/// `stage2.keep = evidence`: every step is judged against the last kept one, the source model
+/// first; a step the evidence does not call better is undone, so a run where nothing is better
+/// keeps the source weights byte for byte.
+#[test]
+fn the_evidence_rule_keeps_the_source_unless_a_step_beats_it() -> R {
+    let fx = Fixture::new()?;
+    let mut c = tiny_config(Method::Geometric);
+    c.stage2.keep = super::KeepRule::Evidence;
+    // Nothing can be 1e9 times better: every step is undone.
+    c.stage2.evidence.min_better = 1e9;
+    let r = fx.run(&c, "strict", false, None)?;
+    let steps: Vec<&str> = r.decisions.iter().map(|d| d.step.as_str()).collect();
+    assert_eq!(steps[..2], ["AdaBN", "stage 1"], "{steps:?}");
+    assert!(r.decisions.iter().all(|d| !d.verdict.kept));
+    assert!(r.decisions.iter().all(|d| d.predecessor == "before"));
+    assert!(
+        r.decisions
+            .iter()
+            .all(|d| d.verdict.why.contains("no keypoint better"))
+    );
+    assert_eq!(r.kept.as_ref().map(|k| k.step.as_str()), Some("before"));
+    let weights = |dir: PathBuf| std::fs::read(dir.join("decoder.safetensors"));
+    let run = AdaptRun::new(fx.root.join("strict"));
+    assert_eq!(
+        weights(run.checkpoint())?,
+        weights(fx.source().join("checkpoint"))?
+    );
+    // The evidence of every step is in the report, the source's first.
+    assert_eq!(r.evidence.first().map(|e| e.step.as_str()), Some("before"));
+    for d in &r.decisions {
+        assert_eq!(d.score_before, d.before.score());
+        assert_eq!(d.score_after, d.after.score());
+        assert!(r.evidence.iter().any(|e| e.step == d.step));
+    }
+    // A rejected stage-2 iteration ends stage 2.
+    if let Some(d) = r.decisions.iter().find(|d| d.step.starts_with("iteration")) {
+        assert_eq!(d.step, "iteration 1");
+        assert!(r.stopped.as_deref().is_some_and(|s| s.contains("undone")));
+    }
+
+    // With the shipped thresholds, the chain is consistent: each judged step's predecessor is
+    // the last kept step before it, and the kept step is the chain's last.
+    c.stage2.evidence = super::EvidenceRule::default();
+    let r = fx.run(&c, "shipped", false, None)?;
+    let mut kept = "before".to_string();
+    for d in &r.decisions {
+        assert_eq!(d.predecessor, kept, "{:?}", r.decisions);
+        if d.verdict.kept {
+            kept = d.step.clone();
+        }
+    }
+    assert_eq!(r.kept.map(|k| k.step), Some(kept));
     Ok(())
 }
 

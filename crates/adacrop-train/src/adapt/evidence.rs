@@ -1,0 +1,382 @@
+//! Label-free evidence per keypoint (VP, left intercept, right intercept) of a model's
+//! predictions on the target's adapt pairs, and the keep rule that compares a step with its
+//! predecessor by it (`stage2.keep = evidence`).
+//!
+//! Each signal is a median over the pairs (robust to the few pairs a model gets badly wrong),
+//! in pixels, lower is better, and none of the intercept signals goes through the pose that the
+//! VP implies, so a wrong VP does not inflate them:
+//!
+//! * **VP stereo disparity**: `|VP_left - VP_right|`. The VP is a point at infinity, so in a
+//!   rectified pair its two projections coincide (the paper's stage-1 loss).
+//! * **Flip consistency** (each keypoint): the model predicts the mirrored image; mirrored back
+//!   (`u -> W - 1 - u`, left and right intercepts swapped) it should give the same keypoints.
+//!   Taken on the left and right images of every pair.
+//! * **Intercept disparity** (each intercept): both intercepts lie on the bottom row, where the
+//!   ground plane is at the same depth in both rectified images, so `u_left_image - u_right_image`
+//!   is the prior's canonical intercept disparity (`fx B / Z` of the bottom row) at any lateral
+//!   offset and heading; the misfit is `|(u_L - u_R) - d_prior|`.
+//! * **Base width**: `|(u_right - u_left) - W_prior|` in the left image (the canonical base
+//!   width; heading and roll change it a little, so it is a weaker, shared signal).
+//!
+//! The per-keypoint **score** the keep rule compares is `vp_disparity + flip[VP]` for the VP and
+//! `intercept_disparity[i] + flip[i]` for each intercept ([`Evidence::score`]); a monocular target
+//! has no disparity terms and scores by flip consistency alone. How well each signal ranks the
+//! true per-keypoint error is measured on random fields in `docs/adaptation.md`.
+
+use adacrop_geometry::{GeometricPrior, KeypointTriple};
+use serde::{Deserialize, Serialize};
+
+use super::stage2::TargetPair;
+
+/// Keypoint names in channel order.
+pub const KEYPOINTS: [&str; 3] = ["VP", "left", "right"];
+
+/// The label-free evidence of one model on the adapt pairs (medians over the pairs, px).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Evidence {
+    /// Median `|VP_left - VP_right|` over the stereo pairs (`None`: monocular).
+    pub vp_disparity_px: Option<f64>,
+    /// Median flip inconsistency per keypoint (VP, left, right) over every adapt image.
+    pub flip_px: [f64; 3],
+    /// Median `|(u_L - u_R) - d_prior|` per intercept (left, right) over the stereo pairs
+    /// (`None`: monocular or no stereo prior).
+    pub intercept_disparity_px: Option<[f64; 2]>,
+    /// Median `|(u_right - u_left) - W_prior|` in the left images.
+    pub base_width_px: f64,
+}
+
+impl Evidence {
+    /// The per-keypoint score the keep rule compares (VP, left, right; px, lower is better).
+    pub fn score(&self) -> [f64; 3] {
+        let disparity = self.intercept_disparity_px.unwrap_or([0.0; 2]);
+        [
+            self.vp_disparity_px.unwrap_or(0.0) + self.flip_px[0],
+            disparity[0] + self.flip_px[1],
+            disparity[1] + self.flip_px[2],
+        ]
+    }
+}
+
+/// The median of the finite values (`0` when there is none: no evidence either way).
+fn median(mut values: Vec<f64>) -> f64 {
+    values.retain(|v| v.is_finite());
+    if values.is_empty() {
+        return 0.0;
+    }
+    values.sort_by(f64::total_cmp);
+    let n = values.len();
+    if n % 2 == 1 {
+        values[n / 2]
+    } else {
+        0.5 * (values[n / 2 - 1] + values[n / 2])
+    }
+}
+
+fn distance(a: [f64; 2], b: [f64; 2]) -> f64 {
+    (a[0] - b[0]).hypot(a[1] - b[1])
+}
+
+/// The evidence of `plain[row]` (predictions of each adapt image) and `mirrored[row]` (the
+/// predictions of each mirrored image, already mirrored back: `flip_triple_horizontal`).
+pub fn evidence(
+    prior: &GeometricPrior,
+    pairs: &[TargetPair],
+    plain: &[KeypointTriple],
+    mirrored: &[KeypointTriple],
+) -> Evidence {
+    let mut flip: [Vec<f64>; 3] = Default::default();
+    for (p, m) in plain.iter().zip(mirrored) {
+        for (k, (a, b)) in p.to_array().iter().zip(m.to_array()).enumerate() {
+            flip[k].push(distance(*a, b));
+        }
+    }
+    let mut vp = Vec::new();
+    let mut disparity: [Vec<f64>; 2] = Default::default();
+    let mut width = Vec::new();
+    for pair in pairs {
+        let l = &plain[pair.left];
+        width.push((l.right_intercept[0] - l.left_intercept[0] - prior.base_width_px).abs());
+        let Some(r) = pair.right.map(|r| &plain[r]) else {
+            continue;
+        };
+        vp.push(distance(l.vanishing_point, r.vanishing_point));
+        if let Some(d) = prior.intercept_disparity_px {
+            disparity[0].push((l.left_intercept[0] - r.left_intercept[0] - d).abs());
+            disparity[1].push((l.right_intercept[0] - r.right_intercept[0] - d).abs());
+        }
+    }
+    let stereo = !vp.is_empty();
+    Evidence {
+        vp_disparity_px: stereo.then(|| median(vp)),
+        flip_px: flip.map(median),
+        intercept_disparity_px: (stereo && prior.intercept_disparity_px.is_some())
+            .then(|| disparity.map(median)),
+        base_width_px: median(width),
+    }
+}
+
+/// The keep rule's thresholds (`stage2.evidence`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvidenceRule {
+    /// A step is rejected when any keypoint's score rises by more than this fraction of its
+    /// predecessor's (and by more than `slack_px`).
+    pub max_worse: f64,
+    /// A step is kept only when at least one keypoint's score falls by at least this fraction.
+    pub min_better: f64,
+    /// Score changes smaller than this (px) count as no change (medians of a few dozen pairs
+    /// move by a pixel between equivalent models).
+    pub slack_px: f64,
+}
+
+impl Default for EvidenceRule {
+    fn default() -> Self {
+        Self {
+            max_worse: 0.05,
+            min_better: 0.05,
+            slack_px: 1.0,
+        }
+    }
+}
+
+/// Whether a step is kept, and why.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Verdict {
+    /// The step's weights replace its predecessor's.
+    pub kept: bool,
+    /// One line: which keypoints got better or worse by the evidence, and by how much.
+    pub why: String,
+}
+
+impl EvidenceRule {
+    /// The largest ratio over the keypoints of a step's score to its predecessor's (each
+    /// denominator at least `slack_px`): below 1 every keypoint got better by the evidence.
+    pub fn worst_ratio(&self, before: &Evidence, after: &Evidence) -> f64 {
+        let (b, a) = (before.score(), after.score());
+        (0..3)
+            .map(|k| a[k].max(0.0) / b[k].max(self.slack_px))
+            .fold(f64::NEG_INFINITY, |m, r| {
+                if r.is_nan() { f64::INFINITY } else { m.max(r) }
+            })
+    }
+
+    /// Compare a step's evidence (`after`) with its predecessor's (`before`).
+    pub fn judge(&self, before: &Evidence, after: &Evidence) -> Verdict {
+        let (b, a) = (before.score(), after.score());
+        let mut worse = Vec::new();
+        let mut better = Vec::new();
+        for k in 0..3 {
+            let change = a[k] - b[k];
+            if !a[k].is_finite() {
+                worse.push(format!("{} not finite", KEYPOINTS[k]));
+                continue;
+            }
+            let rel = change / b[k].max(self.slack_px);
+            let text = format!("{} {:.1} -> {:.1} px", KEYPOINTS[k], b[k], a[k]);
+            if change > self.slack_px && rel > self.max_worse {
+                worse.push(text);
+            } else if -change > self.slack_px && -rel >= self.min_better {
+                better.push(text);
+            }
+        }
+        if !worse.is_empty() {
+            Verdict {
+                kept: false,
+                why: format!("worse by the evidence: {}", worse.join(", ")),
+            }
+        } else if better.is_empty() {
+            Verdict {
+                kept: false,
+                why: "no keypoint better by the evidence".to_string(),
+            }
+        } else {
+            Verdict {
+                kept: true,
+                why: format!("better by the evidence: {}", better.join(", ")),
+            }
+        }
+    }
+}
+
+/// One judged step of a run (`report.json`'s `decisions`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StepDecision {
+    /// The step (`AdaBN`, `stage 1`, `iteration N`).
+    pub step: String,
+    /// The step it was compared with: the last kept one (`before` is the source model).
+    pub predecessor: String,
+    /// The predecessor's evidence.
+    pub before: Evidence,
+    /// The step's evidence.
+    pub after: Evidence,
+    /// The scores compared (VP, left, right), before and after.
+    pub score_before: [f64; 3],
+    /// See `score_before`.
+    pub score_after: [f64; 3],
+    /// Whether the step was kept, and why.
+    pub verdict: Verdict,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn prior() -> GeometricPrior {
+        let rig = adacrop_geometry::Rig::default_rig();
+        GeometricPrior::from_rig(&rig).unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    fn triple(vp: [f64; 2], l: f64, r: f64) -> KeypointTriple {
+        KeypointTriple {
+            vanishing_point: vp,
+            left_intercept: [l, 223.0],
+            right_intercept: [r, 223.0],
+        }
+    }
+
+    fn mirror(t: &KeypointTriple) -> KeypointTriple {
+        adacrop_data::flip_triple_horizontal(t, 320)
+    }
+
+    /// `n` stereo pairs whose right images are the left ones shifted by the prior's disparity at
+    /// the bottom row and `vp_shift` at the VP.
+    fn pairs(n: usize) -> Vec<TargetPair> {
+        (0..n)
+            .map(|i| TargetPair {
+                frame: i,
+                left: 2 * i,
+                right: Some(2 * i + 1),
+                roll: 0.0,
+            })
+            .collect()
+    }
+
+    fn stereo(
+        prior: &GeometricPrior,
+        n: usize,
+        vp_shift: f64,
+        intercept_error: [f64; 2],
+    ) -> Vec<KeypointTriple> {
+        let d = prior.intercept_disparity_px.unwrap_or(0.0);
+        let w = prior.base_width_px;
+        (0..n)
+            .flat_map(|i| {
+                let l = 160.0 - w / 2.0 + i as f64;
+                let left = triple([160.0, 96.5], l, l + w);
+                let right = triple(
+                    [160.0 + vp_shift, 96.5],
+                    l - d + intercept_error[0],
+                    l + w - d + intercept_error[1],
+                );
+                [left, right]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn consistent_predictions_have_no_misfit() {
+        let prior = prior();
+        let p = pairs(5);
+        let plain = stereo(&prior, 5, 0.0, [0.0; 2]);
+        let mirrored: Vec<_> = plain.clone();
+        let e = evidence(&prior, &p, &plain, &mirrored);
+        assert!(e.vp_disparity_px.is_some_and(|v| v < 1e-9));
+        let d = e.intercept_disparity_px.unwrap_or([f64::NAN; 2]);
+        assert!(d[0] < 1e-9 && d[1] < 1e-9, "{d:?}");
+        assert!(e.base_width_px < 1e-9);
+        assert!(e.score().iter().all(|s| s.abs() < 1e-9), "{:?}", e.score());
+    }
+
+    #[test]
+    fn each_signal_measures_its_own_keypoint() {
+        let prior = prior();
+        let p = pairs(5);
+        // VP disparity 6 px; the right image's right intercept 9 px off its disparity.
+        let plain = stereo(&prior, 5, 6.0, [0.0, 9.0]);
+        // Flip: the mirrored model puts the VP 4 px to the side, the left intercept 3 px.
+        let mirrored: Vec<_> = plain
+            .iter()
+            .map(|t| {
+                let mut m = mirror(t);
+                m.vanishing_point[0] += 4.0;
+                m.right_intercept[0] += 3.0; // the mirror's right is the original's left
+                mirror(&m)
+            })
+            .collect();
+        let e = evidence(&prior, &p, &plain, &mirrored);
+        assert!((e.vp_disparity_px.unwrap_or(0.0) - 6.0).abs() < 1e-9);
+        let d = e.intercept_disparity_px.unwrap_or([f64::NAN; 2]);
+        assert!(d[0].abs() < 1e-9 && (d[1] - 9.0).abs() < 1e-9, "{d:?}");
+        assert!((e.flip_px[0] - 4.0).abs() < 1e-9, "{:?}", e.flip_px);
+        assert!((e.flip_px[1] - 3.0).abs() < 1e-9, "{:?}", e.flip_px);
+        assert!(e.flip_px[2].abs() < 1e-9, "{:?}", e.flip_px);
+        let s = e.score();
+        assert!((s[0] - 10.0).abs() < 1e-9 && (s[1] - 3.0).abs() < 1e-9);
+        assert!((s[2] - 9.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_wrong_vp_does_not_inflate_the_intercept_signals() {
+        let prior = prior();
+        let p = pairs(4);
+        let mut plain = stereo(&prior, 4, 0.0, [0.0; 2]);
+        for t in &mut plain {
+            t.vanishing_point = [40.0, 10.0];
+        }
+        let e = evidence(&prior, &p, &plain, &plain);
+        let d = e.intercept_disparity_px.unwrap_or([f64::NAN; 2]);
+        assert!(d[0] < 1e-9 && d[1] < 1e-9);
+        assert!(e.score()[1] < 1e-9 && e.score()[2] < 1e-9);
+    }
+
+    #[test]
+    fn monocular_targets_score_by_flip_alone() {
+        let prior = prior();
+        let p: Vec<TargetPair> = (0..3)
+            .map(|i| TargetPair {
+                frame: i,
+                left: i,
+                right: None,
+                roll: 0.0,
+            })
+            .collect();
+        let plain = vec![triple([160.0, 96.0], 20.0, 290.0); 3];
+        let mirrored = vec![triple([162.0, 96.0], 20.0, 290.0); 3];
+        let e = evidence(&prior, &p, &plain, &mirrored);
+        assert_eq!(e.vp_disparity_px, None);
+        assert_eq!(e.intercept_disparity_px, None);
+        assert_eq!(e.score(), [2.0, 0.0, 0.0]);
+    }
+
+    fn with_scores(s: [f64; 3]) -> Evidence {
+        Evidence {
+            vp_disparity_px: Some(s[0]),
+            flip_px: [0.0; 3],
+            intercept_disparity_px: Some([s[1], s[2]]),
+            base_width_px: 0.0,
+        }
+    }
+
+    #[test]
+    fn the_rule_keeps_only_a_step_better_on_one_keypoint_and_worse_on_none() {
+        let rule = EvidenceRule::default();
+        let before = with_scores([40.0, 20.0, 20.0]);
+        // Better VP, intercepts unchanged: kept.
+        let v = rule.judge(&before, &with_scores([10.0, 20.0, 20.0]));
+        assert!(v.kept, "{}", v.why);
+        assert!(v.why.contains("VP"), "{}", v.why);
+        // Much better VP, but the left intercept 30 % worse: rejected, and the reason names it.
+        let v = rule.judge(&before, &with_scores([5.0, 26.0, 20.0]));
+        assert!(!v.kept);
+        assert!(v.why.contains("left"), "{}", v.why);
+        // Changes inside the slack are no change: nothing better, rejected.
+        let v = rule.judge(&before, &with_scores([39.5, 19.6, 20.4]));
+        assert!(!v.kept, "{}", v.why);
+        // A non-finite score is never kept.
+        let v = rule.judge(&before, &with_scores([f64::NAN, 1.0, 1.0]));
+        assert!(!v.kept);
+    }
+}
