@@ -1,4 +1,5 @@
-//! `adacrop synth` end to end: a tiny run's dataset.json and PNGs, and clear errors on bad input.
+//! `adacrop synth` end to end: a tiny run's dataset.json and PNGs, clear errors on bad input, and
+//! random fields (`--domain random`, `--write-domain`, the orchard rig for orchard draws).
 
 use std::path::Path;
 use std::process::Command;
@@ -243,5 +244,182 @@ fn bad_input_fails_with_a_clear_message() -> TestResult {
             "{args:?} wrote a dataset"
         );
     }
+    Ok(())
+}
+
+fn stderr_of(o: &std::process::Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// `(left/NAME or right/NAME, bytes)` of every image of a dataset folder.
+type Images = Vec<(String, Vec<u8>)>;
+
+/// Every file of a dataset folder's `left/` and `right/` images, by name.
+fn images(dir: &Path) -> Result<Images, Box<dyn std::error::Error>> {
+    let mut out = Vec::new();
+    for side in ["left", "right"] {
+        let mut names: Vec<_> = std::fs::read_dir(dir.join(side))?
+            .filter_map(Result::ok)
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        for n in names {
+            let bytes = std::fs::read(dir.join(side).join(&n))?;
+            out.push((format!("{side}/{n}"), bytes));
+        }
+    }
+    Ok(out)
+}
+
+#[test]
+fn random_field_written_domain_reproduces_the_images() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let rig = write_rig(dir.path())?;
+    let domain_file = dir.path().join("field.json");
+    let domain_s = domain_file.to_str().ok_or("path")?;
+    let a = dir.path().join("a");
+    let b = dir.path().join("b");
+    let common = [
+        "--seed", "7", "--frames", "4", "--rig", &rig, "--splits", "val=1",
+    ];
+    let o = adacrop(
+        &[
+            &["synth", "--domain", "random", "--write-domain", domain_s][..],
+            &common,
+            &["--out", a.to_str().ok_or("path")?],
+        ]
+        .concat(),
+    )?;
+    assert!(o.status.success(), "{}", stderr_of(&o));
+    let err = stderr_of(&o);
+    let drawn = adacrop_synth::random_domain(7);
+    let kind = if adacrop_synth::needs_orchard_rig(&drawn) {
+        "orchard"
+    } else {
+        "corn"
+    };
+    let spacing = drawn
+        .layout
+        .row_spacing_m
+        .ok_or("random fields set the row spacing")?;
+    assert!(
+        err.contains(&format!("(random {kind} field)"))
+            && err.contains(&format!("row spacing {spacing} m")),
+        "summary names the kind and row spacing: {err}"
+    );
+    assert!(err.contains(&drawn.description), "{err}");
+    assert!(!err.contains("orchard rig"), "--rig given: {err}");
+    // The written domain is the drawn one, and the dataset's domain.json holds it too.
+    let written = adacrop_synth::Domain::from_file(&domain_file)?;
+    assert_eq!(written, drawn);
+    assert_eq!(
+        adacrop_synth::Domain::from_file(&a.join("domain.json"))?,
+        drawn
+    );
+    let o = adacrop(
+        &[
+            &["synth", "--domain", domain_s][..],
+            &common,
+            &["--out", b.to_str().ok_or("path")?],
+        ]
+        .concat(),
+    )?;
+    assert!(o.status.success(), "{}", stderr_of(&o));
+    let (ia, ib) = (images(&a)?, images(&b)?);
+    assert_eq!(ia.len(), 8, "4 stereo pairs");
+    assert!(
+        ia == ib,
+        "--domain FILE renders byte-identical images to the random draw"
+    );
+    assert_eq!(
+        std::fs::read_to_string(a.join("dataset.json"))?,
+        std::fs::read_to_string(b.join("dataset.json"))?
+    );
+    // Another seed is another field.
+    let c = dir.path().join("c");
+    let o = adacrop(&[
+        "synth",
+        "--domain",
+        "random",
+        "--seed",
+        "8",
+        "--frames",
+        "1",
+        "--rig",
+        &rig,
+        "--out",
+        c.to_str().ok_or("path")?,
+    ])?;
+    assert!(o.status.success(), "{}", stderr_of(&o));
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(c.join("dataset.json"))?)?;
+    assert_eq!(v["name"], "random-8");
+    Ok(())
+}
+
+#[test]
+fn random_orchard_uses_the_orchard_rig() -> TestResult {
+    let seed = (0..1000u64)
+        .find(|&s| adacrop_synth::needs_orchard_rig(&adacrop_synth::random_domain(s)))
+        .ok_or("no orchard draw in 1000 seeds")?;
+    let drawn = adacrop_synth::random_domain(seed);
+    let spacing = drawn.layout.row_spacing_m.ok_or("row spacing")?;
+    let dir = tempfile::tempdir()?;
+    let out = dir.path().join("o");
+    let seed_s = seed.to_string();
+    let o = adacrop(&[
+        "synth",
+        "--domain",
+        "random",
+        "--seed",
+        &seed_s,
+        "--frames",
+        "1",
+        "--supersample",
+        "1",
+        "--out",
+        out.to_str().ok_or("path")?,
+    ])?;
+    let err = stderr_of(&o);
+    assert!(o.status.success(), "{err}");
+    assert!(
+        err.contains("random orchard field, on the built-in orchard rig"),
+        "{err}"
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("dataset.json"))?)?;
+    let orchard: serde_json::Value = serde_json::from_str(adacrop_synth::ORCHARD_RIG_JSON)?;
+    assert_eq!(v["rig"]["mount"], orchard["mount"]);
+    assert_eq!(
+        v["rig"]["field"]["robot_width_m"],
+        orchard["field"]["robot_width_m"]
+    );
+    assert_eq!(v["rig"]["field"]["row_spacing_m"].as_f64(), Some(spacing));
+    assert!((3.0..=6.0).contains(&spacing));
+    Ok(())
+}
+
+#[test]
+fn write_domain_into_a_missing_folder_fails_in_one_line() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let out = dir.path().join("x");
+    let bad = dir.path().join("no/such/folder/field.json");
+    let o = adacrop(&[
+        "synth",
+        "--domain",
+        "early-corn",
+        "--frames",
+        "1",
+        "--write-domain",
+        bad.to_str().ok_or("path")?,
+        "--out",
+        out.to_str().ok_or("path")?,
+    ])?;
+    let err = stderr_of(&o);
+    assert!(!o.status.success());
+    assert!(err.contains("writing the domain to"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+    assert_eq!(err.trim_end().lines().count(), 1, "one line: {err}");
+    assert!(!out.join("dataset.json").exists());
     Ok(())
 }

@@ -11,11 +11,15 @@
 //!
 //! [`generate()`] writes an `adacrop-dataset/1` folder, in parallel and deterministically: frame
 //! `i` depends only on `(seed, i)`.
+//!
+//! [`random_domain`] draws a plausible random field for a seed from the ranges in
+//! [`RANDOM_RANGES`] (corn or orchard, growth, senescence, soil, light, sensor).
 
 pub mod color;
 pub mod domain;
 pub mod error;
 pub mod generate;
+pub mod random;
 mod render;
 mod scene;
 pub mod texture;
@@ -25,4 +29,7 @@ pub use error::SynthError;
 pub use generate::{
     GenerateSpec, PoseRanges, RenderOptions, RenderedFrame, SplitPlan, StereoImages, Synthesizer,
     frame_seed, generate,
+};
+pub use random::{
+    ORCHARD_RIG_JSON, RANDOM_RANGES, RandomRanges, needs_orchard_rig, orchard_rig, random_domain,
 };

@@ -1,4 +1,5 @@
-//! `adacrop synth`: render a synthetic stereo under-canopy field dataset with exact labels.
+//! `adacrop synth`: render a synthetic stereo under-canopy field dataset with exact labels, from a
+//! shipped domain, a domain file or a random field (`--domain random`).
 
 use std::path::PathBuf;
 
@@ -12,7 +13,9 @@ use crate::progress::Bar;
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// Domain: a shipped name (early-corn, late-green-corn, late-brown-corn, orchard,
-    /// debug-markers) or a path to a domain .json file.
+    /// debug-markers), a path to a domain .json file, or `random`: a random field drawn from
+    /// --seed (corn or orchard; an orchard draw uses the built-in orchard rig unless --rig is
+    /// given).
     #[arg(long)]
     pub domain: String,
     /// Number of frames to render (1 to 10,000,000).
@@ -32,6 +35,10 @@ pub struct Args {
     /// dataset.json is removed before rendering starts).
     #[arg(long)]
     pub out: PathBuf,
+    /// Also write the resolved domain JSON to this file (any domain, random included), so that
+    /// `--domain FILE` with the same seed and rig renders the same field again.
+    #[arg(long, value_name = "FILE")]
+    pub write_domain: Option<PathBuf>,
     /// Largest |lateral offset|, metres (default, and at most: the physical bound
     /// s/2 - robot_width/2, where a wheel touches a row; larger values are refused).
     #[arg(long)]
@@ -56,11 +63,22 @@ pub struct Args {
 /// Run the subcommand.
 pub fn run(args: Args) -> anyhow::Result<()> {
     anyhow::ensure!(args.frames >= 1, "--frames must be at least 1");
+    let random = args.domain == "random";
+    let domain = if random {
+        adacrop_synth::random_domain(args.seed)
+    } else {
+        Domain::resolve(&args.domain)?
+    };
+    // A random orchard needs the higher camera of the orchard rig.
+    let orchard_rig = random && args.rig.is_none() && adacrop_synth::needs_orchard_rig(&domain);
     let rig = match &args.rig {
         Some(path) => Rig::from_json_file(path)?,
+        None if orchard_rig => adacrop_synth::orchard_rig()?,
         None => Rig::default_rig(),
     };
-    let domain = Domain::resolve(&args.domain)?;
+    if random {
+        eprintln!("drew `{}`: {}", domain.name, domain.description);
+    }
     let splits = match &args.splits {
         Some(s) => SplitPlan::parse(s)?,
         None => SplitPlan::default(),
@@ -87,12 +105,44 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             supersample: args.supersample,
         },
     )?;
+    if let Some(path) = &args.write_domain {
+        let mut json = synth.domain().to_json_pretty();
+        json.push('\n');
+        adacrop_data::write_atomic(path, json.as_bytes())
+            .with_context(|| format!("writing the domain to {}", path.display()))?;
+        let rig_hint = match &args.rig {
+            Some(rig) => format!(" --rig {}", rig.display()),
+            None if orchard_rig => " --rig configs/rigs/orchard.json".to_string(),
+            None => String::new(),
+        };
+        eprintln!(
+            "wrote the domain to {} (the same field again: --domain {} --seed {}{rig_hint})",
+            path.display(),
+            path.display(),
+            args.seed
+        );
+    }
+    let what = if random {
+        let kind = if adacrop_synth::needs_orchard_rig(synth.domain()) {
+            "orchard"
+        } else {
+            "corn"
+        };
+        let on_rig = if orchard_rig {
+            ", on the built-in orchard rig configs/rigs/orchard.json"
+        } else {
+            ""
+        };
+        format!(" (random {kind} field{on_rig})")
+    } else {
+        String::new()
+    };
     let bar = Bar::new();
     let dataset = adacrop_synth::generate(&synth, &spec, &args.out, &bar)
         .with_context(|| format!("rendering into {}", args.out.display()))?;
     let count = |s: adacrop_data::Split| dataset.frames.iter().filter(|f| f.split == s).count();
     eprintln!(
-        "wrote {} frames of `{}` to {} (train {}, adapt {}, val {}; row spacing {} m)",
+        "wrote {} frames of `{}`{what} to {} (train {}, adapt {}, val {}; row spacing {} m)",
         dataset.frames.len(),
         dataset.name,
         args.out.join("dataset.json").display(),

@@ -76,9 +76,9 @@ pub struct Plan {
     pub figure_images: usize,
 }
 
-/// The orchard rig as shipped in `configs/rigs/orchard.json` (compiled in, so the demo does not
-/// depend on the working directory).
-pub const ORCHARD_RIG_JSON: &str = include_str!("../../../../configs/rigs/orchard.json");
+/// The orchard rig as shipped in `configs/rigs/orchard.json` (compiled in by adacrop-synth, so
+/// the demo does not depend on the working directory).
+pub use adacrop_synth::ORCHARD_RIG_JSON;
 
 impl Plan {
     /// The sizes of `preset`, with `seed`.
