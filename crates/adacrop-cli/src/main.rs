@@ -2,7 +2,6 @@
 
 mod cmd;
 mod draw;
-mod plot;
 mod progress;
 
 use std::process::ExitCode;

@@ -4,10 +4,10 @@
 
 use std::path::PathBuf;
 
+use adacrop_plot::{Panel, Series, line_panels};
 use adacrop_train::adapt::{AdaptConfig, AdaptOptions, AdaptReport, AdaptRun, Method, adapt};
 use anyhow::Context;
 
-use crate::plot::{Panel, Series, write_panels};
 use crate::progress::Bar;
 
 /// Arguments.
@@ -102,29 +102,53 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Draw `stage1.png` (loss, disparity and tether per step; fraction of the batch over the gate
-/// threshold) and `labels.png` (per iteration: images labelled, both / left-only / right-only
-/// pairs, transferred labels).
+/// Draw `stage1.png` (per step: the loss; the batch's mean VP disparity and tether; the
+/// fraction of the batch over the gate threshold) and `labels.png` (per iteration: images
+/// labelled, intercept labels, both / left-only / right-only pairs, transferred labels; the
+/// training loss).
 pub fn plot_report(run: &AdaptRun, report: &AdaptReport) -> anyhow::Result<()> {
+    let target = std::path::Path::new(&report.target)
+        .file_name()
+        .map_or_else(
+            || report.target.clone(),
+            |n| n.to_string_lossy().into_owned(),
+        );
     if let Some(s1) = report.stage1.as_ref().filter(|s| !s.steps.is_empty()) {
         let series =
-            |label: &str, f: &dyn Fn(&adacrop_train::adapt::report::Stage1Step) -> f64| Series {
-                label: label.into(),
+            |name: &str, f: &dyn Fn(&adacrop_train::adapt::report::Stage1Step) -> f64| Series {
+                name: name.into(),
                 points: s1.steps.iter().map(|s| (s.step as f64, f(s))).collect(),
             };
-        write_panels(
+        let threshold = report
+            .gate
+            .as_ref()
+            .map(|g| format!(" ({} px)", g.threshold_px))
+            .unwrap_or_default();
+        line_panels(
             &run.stage1_plot(),
             &[
                 Panel {
+                    title: format!("Stage 1 on {target}: loss per step"),
+                    x_label: "step".into(),
+                    y_label: "loss".into(),
+                    series: vec![series("loss", &|s| s.loss)],
+                    log_y: false,
+                },
+                Panel {
+                    title: format!("Stage 1 on {target}: batch mean VP disparity and tether"),
+                    x_label: "step".into(),
+                    y_label: "mean L1 (px)".into(),
                     series: vec![
-                        series("loss", &|s| s.loss),
-                        series("disparity px", &|s| s.disparity_px),
-                        series("tether px", &|s| s.tether_px),
+                        series("VP disparity, left vs right", &|s| s.disparity_px),
+                        series("tether to the source VP", &|s| s.tether_px),
                     ],
                     log_y: false,
                 },
                 Panel {
-                    series: vec![series("fraction over threshold", &|s| {
+                    title: format!("Stage 1 on {target}: pairs over the gate threshold{threshold}"),
+                    x_label: "step".into(),
+                    y_label: "fraction of the batch".into(),
+                    series: vec![series("VP disparity over the threshold", &|s| {
                         s.fraction_over_threshold
                     })],
                     log_y: false,
@@ -133,38 +157,43 @@ pub fn plot_report(run: &AdaptRun, report: &AdaptReport) -> anyhow::Result<()> {
         )?;
     }
     if !report.iterations.is_empty() {
-        let series =
-            |label: &str, f: &dyn Fn(&adacrop_train::adapt::LabelCounts) -> usize| Series {
-                label: label.into(),
-                points: report
-                    .iterations
-                    .iter()
-                    .map(|i| (i.iteration as f64, f(&i.counts) as f64))
-                    .collect(),
-            };
+        let series = |name: &str, f: &dyn Fn(&adacrop_train::adapt::LabelCounts) -> usize| Series {
+            name: name.into(),
+            points: report
+                .iterations
+                .iter()
+                .map(|i| (i.iteration as f64, f(&i.counts) as f64))
+                .collect(),
+        };
         let loss = Series {
-            label: "loss".into(),
+            name: "loss (last epoch)".into(),
             points: report
                 .iterations
                 .iter()
                 .filter_map(|i| i.loss.last().map(|l| (i.iteration as f64, *l)))
                 .collect(),
         };
-        write_panels(
+        line_panels(
             &run.labels_plot(),
             &[
                 Panel {
+                    title: format!("Stage 2 on {target}: pseudo-labels per iteration"),
+                    x_label: "iteration".into(),
+                    y_label: "count".into(),
                     series: vec![
-                        series("images", &|c| c.images),
+                        series("images labelled", &|c| c.images),
                         series("intercept labels", &|c| c.intercepts),
-                        series("both", &|c| c.both),
-                        series("left only", &|c| c.left_only),
-                        series("right only", &|c| c.right_only),
-                        series("transferred", &|c| c.transferred),
+                        series("pairs, both accepted", &|c| c.both),
+                        series("pairs, left only", &|c| c.left_only),
+                        series("pairs, right only", &|c| c.right_only),
+                        series("labels transferred", &|c| c.transferred),
                     ],
                     log_y: false,
                 },
                 Panel {
+                    title: format!("Stage 2 on {target}: training loss per iteration"),
+                    x_label: "iteration".into(),
+                    y_label: "loss (log scale)".into(),
                     series: vec![loss],
                     log_y: true,
                 },

@@ -3,12 +3,12 @@
 
 use std::path::PathBuf;
 
+use adacrop_plot::{Panel, Series, line_panels};
 use adacrop_train::SourceTrainConfig;
 use adacrop_train::runlog::{RunFolder, TrainLog};
 use adacrop_train::source::{SourceOptions, train_source};
 use anyhow::Context;
 
-use crate::plot::{Panel, Series, write_panels};
 use crate::progress::Bar;
 
 /// Arguments.
@@ -75,11 +75,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Draw `log` as two panels: train loss (log scale) and val L1 per keypoint (VP blue, left
-/// orange, right green) against the epoch.
+/// Draw `log` as two panels: train loss per epoch (log scale) and val mean L1 per keypoint
+/// (VP blue, left intercept orange, right intercept green) against the epoch.
 pub fn plot_log(path: &std::path::Path, log: &TrainLog) -> anyhow::Result<()> {
     let loss = Series {
-        label: "train loss".into(),
+        name: "train loss (mean over the epoch)".into(),
         points: log
             .epochs
             .iter()
@@ -88,7 +88,7 @@ pub fn plot_log(path: &std::path::Path, log: &TrainLog) -> anyhow::Result<()> {
     };
     let val: Vec<Series> = (0..3)
         .map(|k| Series {
-            label: adacrop_train::metrics::KEYPOINT_NAMES[k].into(),
+            name: adacrop_train::metrics::KEYPOINT_NAMES[k].replace('_', " "),
             points: log
                 .epochs
                 .iter()
@@ -96,19 +96,29 @@ pub fn plot_log(path: &std::path::Path, log: &TrainLog) -> anyhow::Result<()> {
                 .collect(),
         })
         .collect();
-    write_panels(
+    line_panels(
         path,
         &[
             Panel {
+                title: "Source training: train loss per epoch".into(),
+                x_label: "epoch".into(),
+                y_label: "loss (log scale)".into(),
                 series: vec![loss],
                 log_y: true,
             },
             Panel {
+                title: format!(
+                    "Validation mean L1 per keypoint ({} images)",
+                    log.val_images
+                ),
+                x_label: "epoch".into(),
+                y_label: "mean L1 (px)".into(),
                 series: val,
                 log_y: false,
             },
         ],
-    )
+    )?;
+    Ok(())
 }
 
 fn print_summary(run: &RunFolder, log: &TrainLog) {

@@ -1,10 +1,12 @@
 //! `figure.png`, the analogue of the paper's Fig. 3: for each target a few val images, each
 //! shown three times side by side — the labels, the source model's prediction before
 //! adaptation, and the prediction after adaptation — with keypoints and row lines drawn by
-//! [`crate::draw`].
+//! [`crate::draw`], the column captions above (`labels`, `source model`, `adapted`) and the
+//! target's name left of each row (text by [`adacrop_plot::draw_text`]).
 
 use std::path::Path;
 
+use adacrop_plot::{draw_text, text_width};
 use adacrop_train::evaluate::ImagePrediction;
 use anyhow::Context;
 use image::RgbImage;
@@ -15,10 +17,20 @@ use crate::draw::{BACKGROUND, Style, draw_triple, grid, pad};
 pub const TILE_PAD: u32 = 12;
 /// Gap between tiles and rows.
 pub const GAP: u32 = 6;
+/// Column captions, left to right.
+pub const COLUMNS: [&str; 3] = ["labels", "source model", "adapted"];
+/// Height of the column captions, pixels.
+const CAPTION_PX: f32 = 18.0;
+/// Height of the target names, pixels.
+const NAME_PX: f32 = 16.0;
+/// Colour of the captions and names (on [`BACKGROUND`]).
+const TEXT: [u8; 3] = [235, 235, 235];
 
 /// One target's images for the figure: the dataset folder, and per chosen val image its
 /// prediction before and after adaptation (same image, same label).
 pub struct TargetPanel<'a> {
+    /// The target's name, written left of each of its rows (for example `orchard`).
+    pub name: &'a str,
     /// Dataset folder (image paths in predictions are relative to it).
     pub data: &'a Path,
     /// `(before, after)` per image.
@@ -66,16 +78,46 @@ fn row(
     Ok(tiles)
 }
 
-/// Compose the figure (rows grouped by target, in order).
+/// Compose the figure (rows grouped by target, in order), with the column captions above the
+/// first row and each row's target name at its left.
 pub fn compose(panels: &[TargetPanel<'_>]) -> anyhow::Result<RgbImage> {
     let mut rows = Vec::new();
+    let mut names = Vec::new();
     for panel in panels {
         for (before, after) in &panel.images {
             rows.push(row(panel.data, before, after)?);
+            names.push(panel.name);
         }
     }
     anyhow::ensure!(!rows.is_empty(), "figure: no image to draw");
-    Ok(grid(&rows, GAP, BACKGROUND))
+    let body = grid(&rows, GAP, BACKGROUND);
+    let name_width = names
+        .iter()
+        .map(|n| text_width(NAME_PX, n))
+        .max()
+        .unwrap_or(0)
+        + GAP;
+    let header = CAPTION_PX.ceil() as u32 + GAP;
+    let mut figure = RgbImage::from_pixel(
+        name_width + body.width(),
+        header + body.height(),
+        BACKGROUND,
+    );
+    image::imageops::replace(&mut figure, &body, i64::from(name_width), i64::from(header));
+    let mut x = name_width + GAP;
+    for (tile, caption) in rows[0].iter().zip(COLUMNS) {
+        let left = x as i32 + (tile.width() as i32 - text_width(CAPTION_PX, caption) as i32) / 2;
+        draw_text(&mut figure, left, GAP as i32, CAPTION_PX, caption, TEXT);
+        x += tile.width() + GAP;
+    }
+    let mut y = header + GAP;
+    for (tiles, name) in rows.iter().zip(&names) {
+        let height = tiles.iter().map(|t| t.height()).max().unwrap_or(0);
+        let top = y as i32 + (height as i32 - NAME_PX as i32) / 2;
+        draw_text(&mut figure, GAP as i32, top, NAME_PX, name, TEXT);
+        y += height + GAP;
+    }
+    Ok(figure)
 }
 
 /// Compose and write the figure to `path` (atomically).
@@ -88,6 +130,73 @@ pub fn write(path: &Path, panels: &[TargetPanel<'_>]) -> anyhow::Result<(u32, u3
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn prediction(image: &str) -> ImagePrediction {
+        let triple = adacrop_geometry::KeypointTriple {
+            vanishing_point: [20.0, 5.0],
+            left_intercept: [2.0, 29.0],
+            right_intercept: [38.0, 29.0],
+        };
+        ImagePrediction {
+            frame_id: "000000".into(),
+            side: "left".into(),
+            image: image.into(),
+            keypoints: triple,
+            confidence: [1.0; 3],
+            label: Some(triple),
+            l1_px: None,
+            heading_deg: None,
+            lateral_offset_m: None,
+        }
+    }
+
+    /// Pixels brighter than any drawn on [`BACKGROUND`] except text, in the given box.
+    fn bright(img: &RgbImage, xs: std::ops::Range<u32>, ys: std::ops::Range<u32>) -> usize {
+        ys.flat_map(|y| xs.clone().map(move |x| (x, y)))
+            .filter(|&(x, y)| img.get_pixel(x, y).0.iter().all(|&c| c > 150))
+            .count()
+    }
+
+    #[test]
+    fn captions_and_target_names_are_drawn() -> anyhow::Result<()> {
+        let dir = tempfile::tempdir()?;
+        let image = RgbImage::from_pixel(40, 30, image::Rgb([0, 90, 0]));
+        adacrop_data::write_png_atomic(&dir.path().join("a.png"), &image)?;
+        let p = prediction("a.png");
+        let figure = |name| {
+            compose(&[TargetPanel {
+                name,
+                data: dir.path(),
+                images: vec![(&p, &p)],
+            }])
+        };
+        let orchard = figure("orchard")?;
+        let other = figure("late-brown-corn")?;
+        let name_width = text_width(NAME_PX, "orchard") + GAP;
+        let header = CAPTION_PX.ceil() as u32 + GAP;
+        let tile = 40 + 2 * TILE_PAD;
+        assert_eq!(
+            orchard.dimensions(),
+            (
+                name_width + 3 * tile + 4 * GAP,
+                header + 30 + 2 * TILE_PAD + 2 * GAP
+            )
+        );
+        for column in 0..3 {
+            let x0 = name_width + GAP + column * (tile + GAP);
+            assert!(
+                bright(&orchard, x0..x0 + tile, 0..header) > 20,
+                "no caption over column {column}"
+            );
+        }
+        assert!(bright(&orchard, 0..name_width, header..orchard.height()) > 20);
+        assert_ne!(
+            orchard.dimensions(),
+            other.dimensions(),
+            "names differ in width"
+        );
+        Ok(())
+    }
 
     #[test]
     fn spread_covers_first_and_last() {

@@ -393,7 +393,11 @@ pub fn run_demo(
                 .into_iter()
                 .filter_map(|i| Some((before[k].predictions.get(i)?, after.predictions.get(i)?)))
                 .collect();
-            panels.push(figure::TargetPanel { data, images });
+            panels.push(figure::TargetPanel {
+                name: plan.targets[k].domain,
+                data,
+                images,
+            });
         }
         figure::write(&figure_path, &panels).map(|_| ())
     })?;
