@@ -180,13 +180,18 @@ fn synth_train_eval_adapt_eval() -> R {
             s(&target),
             "--json",
         ])?)?;
-        let last = evals.last().ok_or("last eval")?;
+        // `checkpoint/` holds the kept step (`report.json` `kept.step`).
+        let kept_step = report["kept"]["step"].as_str().ok_or("kept step")?;
+        let kept = evals
+            .iter()
+            .find(|e| e["after"] == kept_step)
+            .ok_or("an evaluation of the kept step")?;
         for k in 0..3 {
-            let a = last["mean_l1_px"][k].as_f64().ok_or("l1")?;
+            let a = kept["mean_l1_px"][k].as_f64().ok_or("l1")?;
             // The saved checkpoint reproduces the in-memory model up to float rounding (1e-3).
             assert!(
                 (a - after[k]).abs() <= 1e-3 * a.abs().max(1.0),
-                "adapt's last eval {a} vs eval's {}",
+                "adapt's eval of the kept step ({kept_step}) {a} vs eval's {}",
                 after[k]
             );
         }
