@@ -26,7 +26,7 @@ use anyhow::Context;
 use plan::{ORCHARD_RIG_JSON, Plan};
 use report::{
     DEMO_REPORT_FORMAT, DemoReport, IterationDigest, MethodResult, SourceSummary, TargetResult,
-    Timing, improves_every_target, ratio,
+    Timing, improves_every_keypoint, improves_every_target, not_improved, ratio,
 };
 
 /// Marker file of a demo folder: a folder holding it may be cleared by the next demo run.
@@ -404,6 +404,8 @@ pub fn run_demo(
 
     // 6. Report.
     let geometric_improves_every_target = improves_every_target(&targets, "geometric");
+    let geometric_improves_every_keypoint = improves_every_keypoint(&targets, "geometric");
+    let geometric_not_improved = not_improved(&targets, "geometric");
     let report = DemoReport {
         format: DEMO_REPORT_FORMAT.to_string(),
         plan: plan.clone(),
@@ -411,6 +413,8 @@ pub fn run_demo(
         source,
         targets,
         geometric_improves_every_target,
+        geometric_improves_every_keypoint,
+        geometric_not_improved,
         timings: clock.timings.clone(),
         total_seconds: clock.start.elapsed().as_secs_f64(),
     };

@@ -118,8 +118,15 @@ pub struct DemoReport {
     pub source: SourceSummary,
     /// Every target.
     pub targets: Vec<TargetResult>,
-    /// Whether `geometric` lowered the mean (over the three keypoints) L1 on every target.
+    /// Whether `geometric` lowered the mean (over the three keypoints) L1 on every target
+    /// (`cargo xtask seeds` counts the seeds where it did). A mean can fall while one keypoint
+    /// gets worse: the per-keypoint verdict is `geometric_improves_every_keypoint`.
     pub geometric_improves_every_target: bool,
+    /// Whether `geometric` lowered the mean L1 of every keypoint of every target.
+    pub geometric_improves_every_keypoint: bool,
+    /// Every keypoint of every target whose mean L1 `geometric` did not lower, in target order
+    /// (empty when `geometric_improves_every_keypoint`).
+    pub geometric_not_improved: Vec<KeypointChange>,
     /// Every phase, in order.
     pub timings: Vec<Timing>,
     /// Wall time of the whole demo, seconds.
@@ -148,6 +155,138 @@ pub fn improves_every_target(targets: &[TargetResult], method: &str) -> bool {
             t.method(method)
                 .is_some_and(|m| mean3(&m.after_l1_px) < mean3(&t.before_l1_px))
         })
+}
+
+/// Short keypoint names, in table order (VP, left, right).
+pub const KEYPOINT_SHORT: [&str; 3] = ["VP", "left", "right"];
+
+/// How one keypoint's mean L1 on one target changed under one method.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct KeypointChange {
+    /// The target's domain.
+    pub target: String,
+    /// `VP`, `left` or `right` ([`KEYPOINT_SHORT`]).
+    pub keypoint: String,
+    /// Mean L1 before adaptation, px.
+    pub before_px: f64,
+    /// Mean L1 after adaptation, px.
+    pub after_px: f64,
+    /// `after / before` (NaN where `before` is 0).
+    pub ratio: f64,
+}
+
+impl KeypointChange {
+    /// Whether the error fell.
+    pub fn improved(&self) -> bool {
+        self.after_px < self.before_px
+    }
+
+    /// Whether the error rose.
+    pub fn worse(&self) -> bool {
+        self.after_px > self.before_px
+    }
+
+    /// `x0.32`, or `x-` where the ratio is undefined.
+    fn factor(&self) -> String {
+        if self.ratio.is_finite() {
+            format!("x{:.2}", self.ratio)
+        } else {
+            "x-".into()
+        }
+    }
+
+    /// `VP 37.1 -> 12.0 px (x0.32)`, with `, worse` or `, unchanged` in the brackets when the
+    /// error did not fall.
+    pub fn describe(&self) -> String {
+        let tag = if self.improved() {
+            ""
+        } else if self.worse() {
+            ", worse"
+        } else {
+            ", unchanged"
+        };
+        format!(
+            "{} {:.1} -> {:.1} px ({}{tag})",
+            self.keypoint,
+            self.before_px,
+            self.after_px,
+            self.factor()
+        )
+    }
+}
+
+/// The change of each keypoint (VP, left, right) of `target` under `method`, if it ran.
+pub fn keypoint_changes(target: &TargetResult, method: &str) -> Option<[KeypointChange; 3]> {
+    let m = target.method(method)?;
+    let r = ratio(&m.after_l1_px, &target.before_l1_px);
+    Some([0, 1, 2].map(|k| KeypointChange {
+        target: target.domain.clone(),
+        keypoint: KEYPOINT_SHORT[k].to_string(),
+        before_px: target.before_l1_px[k],
+        after_px: m.after_l1_px[k],
+        ratio: r[k],
+    }))
+}
+
+/// Every keypoint of every target whose mean L1 `method` did not lower, in target order.
+/// A target `method` did not run on contributes nothing here; [`improves_every_keypoint`]
+/// refuses it.
+pub fn not_improved(targets: &[TargetResult], method: &str) -> Vec<KeypointChange> {
+    targets
+        .iter()
+        .filter_map(|t| keypoint_changes(t, method))
+        .flat_map(|changes| changes.into_iter().filter(|c| !c.improved()))
+        .collect()
+}
+
+/// Whether `method` ran on every target (at least one) and lowered the mean L1 of each of its
+/// three keypoints.
+pub fn improves_every_keypoint(targets: &[TargetResult], method: &str) -> bool {
+    !targets.is_empty()
+        && targets.iter().all(|t| {
+            keypoint_changes(t, method).is_some_and(|c| c.iter().all(KeypointChange::improved))
+        })
+}
+
+/// One line per target: `late-green-corn: VP 37.1 -> 12.0 px (x0.32), left 28.9 -> 49.0 px
+/// (x1.70, worse), right ...`, or that `method` did not run there.
+pub fn keypoint_lines(targets: &[TargetResult], method: &str) -> Vec<String> {
+    targets
+        .iter()
+        .map(|t| match keypoint_changes(t, method) {
+            Some(changes) => format!(
+                "{}: {}",
+                t.domain,
+                changes
+                    .iter()
+                    .map(KeypointChange::describe)
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+            None => format!("{}: {method} did not run", t.domain),
+        })
+        .collect()
+}
+
+/// `yes`, or `no (late-green-corn left x1.70, orchard right x1.03)`: whether `method` lowered
+/// the mean L1 of every keypoint of every target, and where it did not.
+pub fn keypoint_verdict(targets: &[TargetResult], method: &str) -> String {
+    if improves_every_keypoint(targets, method) {
+        return "yes".into();
+    }
+    let mut reasons: Vec<String> = targets
+        .iter()
+        .filter(|t| t.method(method).is_none())
+        .map(|t| format!("{} not run", t.domain))
+        .collect();
+    reasons.extend(not_improved(targets, method).iter().map(|c| {
+        let unchanged = if c.worse() { "" } else { " unchanged" };
+        format!("{} {} {}{unchanged}", c.target, c.keypoint, c.factor())
+    }));
+    if targets.is_empty() {
+        reasons.push("no target".into());
+    }
+    format!("no ({})", reasons.join(", "))
 }
 
 fn method_label(method: &str) -> &str {
@@ -248,13 +387,13 @@ pub fn markdown(r: &DemoReport) -> String {
         }
         s.push('\n');
     }
+    s.push_str("Per keypoint, before -> after the paper's method (`geometric`), mean L1:\n\n");
+    for line in keypoint_lines(&r.targets, "geometric") {
+        s.push_str(&format!("- {line}\n"));
+    }
     s.push_str(&format!(
-        "The paper's method lowers the mean L1 on every target: **{}**.\n\n",
-        if r.geometric_improves_every_target {
-            "yes"
-        } else {
-            "no"
-        }
+        "\nEvery keypoint of every target improved under the paper's method: **{}**.\n\n",
+        keypoint_verdict(&r.targets, "geometric")
     ));
     s.push_str(&median_table(r));
 
@@ -431,13 +570,13 @@ pub fn summary_table(r: &DemoReport) -> String {
         }
         s.push('\n');
     }
+    s.push_str("geometric per keypoint, before -> after (mean L1):\n");
+    for line in keypoint_lines(&r.targets, "geometric") {
+        s.push_str(&format!("  {line}\n"));
+    }
     s.push_str(&format!(
-        "geometric improves every target: {}; total {}\n",
-        if r.geometric_improves_every_target {
-            "yes"
-        } else {
-            "no"
-        },
+        "every keypoint of every target improved (geometric): {}; total {}\n",
+        keypoint_verdict(&r.targets, "geometric"),
         fmt_duration(r.total_seconds)
     ));
     s
@@ -485,8 +624,34 @@ mod tests {
         }
     }
 
+    fn report(targets: Vec<TargetResult>) -> DemoReport {
+        DemoReport {
+            format: DEMO_REPORT_FORMAT.into(),
+            plan: Plan::new(Preset::Quick, 1),
+            threads: 2,
+            source: SourceSummary {
+                domain: "early-corn".into(),
+                train_samples: 8,
+                val_images: 2,
+                epochs: 1,
+                best_epoch: Some(1),
+                val_l1_px: Some([1.0, 2.0, 3.0]),
+                encoder: "builtin".into(),
+            },
+            geometric_improves_every_target: improves_every_target(&targets, "geometric"),
+            geometric_improves_every_keypoint: improves_every_keypoint(&targets, "geometric"),
+            geometric_not_improved: not_improved(&targets, "geometric"),
+            targets,
+            timings: vec![Timing {
+                phase: "synth".into(),
+                seconds: 1.25,
+            }],
+            total_seconds: 75.0,
+        }
+    }
+
     #[test]
-    fn improvement_flag_and_markdown_tables() {
+    fn mean_flag_and_markdown_tables() {
         let better = target("late-brown-corn", [10.0, 20.0, 30.0], [5.0, 10.0, 15.0]);
         let worse = target("orchard", [10.0, 20.0, 30.0], [10.0, 20.0, 31.0]);
         assert_eq!(better.methods[0].ratio, [0.5, 0.5, 0.5]);
@@ -503,32 +668,31 @@ mod tests {
             std::slice::from_ref(&better),
             "entropy"
         ));
-        let report = DemoReport {
-            format: DEMO_REPORT_FORMAT.into(),
-            plan: Plan::new(Preset::Quick, 1),
-            threads: 2,
-            source: SourceSummary {
-                domain: "early-corn".into(),
-                train_samples: 8,
-                val_images: 2,
-                epochs: 1,
-                best_epoch: Some(1),
-                val_l1_px: Some([1.0, 2.0, 3.0]),
-                encoder: "builtin".into(),
-            },
-            targets: vec![better, worse],
-            geometric_improves_every_target: false,
-            timings: vec![Timing {
-                phase: "synth".into(),
-                seconds: 1.25,
-            }],
-            total_seconds: 75.0,
-        };
+        let report = report(vec![better, worse]);
+        assert!(!report.geometric_improves_every_target);
         let md = markdown(&report);
         assert!(md.contains("| Source model, before adaptation | 10.00 | 20.00 | 30.00 | 20.00 |"));
         assert!(md.contains("| AdaCropFollow (geometric prior) | 5.00 | 10.00 | 15.00 | 10.00 |"));
         assert!(md.contains("| after / before (geometric) | 0.50 | 0.50 | 0.50 | 0.50 |"));
-        assert!(md.contains("lowers the mean L1 on every target: **no**"));
+        assert!(
+            md.contains(
+                "- late-brown-corn: VP 10.0 -> 5.0 px (x0.50), left 20.0 -> 10.0 px (x0.50), \
+                 right 30.0 -> 15.0 px (x0.50)\n"
+            ),
+            "{md}"
+        );
+        assert!(md.contains(
+            "- orchard: VP 10.0 -> 10.0 px (x1.00, unchanged), left 20.0 -> 20.0 px (x1.00, \
+             unchanged), right 30.0 -> 31.0 px (x1.03, worse)\n"
+        ));
+        assert!(
+            md.contains(
+                "Every keypoint of every target improved under the paper's method: **no (orchard \
+                 VP x1.00 unchanged, orchard left x1.00 unchanged, orchard right x1.03)**."
+            ),
+            "{md}"
+        );
+        assert!(!md.contains("lowers the mean L1"), "no mean verdict: {md}");
         assert!(
             md.contains("| late-brown-corn | 5.0 / 10.0 / 15.0 | 1.5 / 3.0 / 4.5 |"),
             "median table: {md}"
@@ -544,8 +708,104 @@ mod tests {
         );
         assert!(md.contains("| synth | 1.2 |") || md.contains("| synth | 1.3 |"));
         assert!(md.contains("1 min 15 s"));
+    }
+
+    /// A mean that falls while one keypoint gets worse: the mean flag says yes, the
+    /// per-keypoint verdict names the keypoint and its factor, in the report and on stdout.
+    #[test]
+    fn a_lower_mean_does_not_hide_a_worse_keypoint() -> Result<(), serde_json::Error> {
+        let green = target("late-green-corn", [37.1, 28.9, 40.0], [12.0, 49.0, 20.0]);
+        let brown = target("late-brown-corn", [100.0, 50.0, 40.0], [20.0, 25.0, 60.0]);
+        let targets = vec![green, brown];
+        // Means: 35.33 -> 27.0 and 63.33 -> 35.0, both lower.
+        assert!(improves_every_target(&targets, "geometric"));
+        assert!(!improves_every_keypoint(&targets, "geometric"));
+        let worse: Vec<(String, String)> = not_improved(&targets, "geometric")
+            .into_iter()
+            .map(|c| (c.target, c.keypoint))
+            .collect();
+        assert_eq!(
+            worse,
+            [
+                ("late-green-corn".to_string(), "left".to_string()),
+                ("late-brown-corn".to_string(), "right".to_string())
+            ]
+        );
+        let lines = keypoint_lines(&targets, "geometric");
+        assert_eq!(
+            lines,
+            [
+                "late-green-corn: VP 37.1 -> 12.0 px (x0.32), left 28.9 -> 49.0 px (x1.70, \
+                 worse), right 40.0 -> 20.0 px (x0.50)",
+                "late-brown-corn: VP 100.0 -> 20.0 px (x0.20), left 50.0 -> 25.0 px (x0.50), \
+                 right 40.0 -> 60.0 px (x1.50, worse)"
+            ]
+        );
+        let verdict = "no (late-green-corn left x1.70, late-brown-corn right x1.50)";
+        assert_eq!(keypoint_verdict(&targets, "geometric"), verdict);
+
+        let report = report(targets);
+        assert!(report.geometric_improves_every_target);
+        assert!(!report.geometric_improves_every_keypoint);
+        assert_eq!(report.geometric_not_improved.len(), 2);
+        let md = markdown(&report);
+        assert!(md.contains(&format!("- {}\n", lines[0])), "{md}");
+        assert!(md.contains(&format!("- {}\n", lines[1])), "{md}");
+        assert!(md.contains(&format!("under the paper's method: **{verdict}**.")));
         let summary = summary_table(&report);
-        assert_eq!(summary.lines().count(), 5, "{summary}");
-        assert!(summary.contains("5.0 / 10.0 / 15.0"));
+        // Title, column header, two targets, the per-keypoint header, two per-keypoint lines and
+        // the verdict.
+        assert_eq!(summary.lines().count(), 8, "{summary}");
+        assert!(summary.contains("12.0 / 49.0 / 20.0"), "{summary}");
+        assert!(summary.contains(&format!("  {}\n", lines[0])), "{summary}");
+        assert!(summary.contains(&format!("  {}\n", lines[1])), "{summary}");
+        assert!(
+            summary.contains(&format!(
+                "every keypoint of every target improved (geometric): {verdict}; total 1 min 15 s"
+            )),
+            "{summary}"
+        );
+        let json = serde_json::to_value(&report)?;
+        assert_eq!(json["geometric_improves_every_target"], true);
+        assert_eq!(json["geometric_improves_every_keypoint"], false);
+        assert_eq!(json["geometric_not_improved"][0]["keypoint"], "left");
+        assert_eq!(json["geometric_not_improved"][1]["ratio"], 1.5);
+        Ok(())
+    }
+
+    #[test]
+    fn every_keypoint_improved_is_yes_and_a_missing_method_is_named() {
+        let targets = vec![
+            target("late-green-corn", [10.0, 20.0, 30.0], [9.0, 19.0, 29.0]),
+            target("orchard", [10.0, 20.0, 30.0], [1.0, 2.0, 3.0]),
+        ];
+        assert!(improves_every_keypoint(&targets, "geometric"));
+        assert!(not_improved(&targets, "geometric").is_empty());
+        assert_eq!(keypoint_verdict(&targets, "geometric"), "yes");
+        let summary = summary_table(&report(targets.clone()));
+        assert!(
+            summary.contains("improved (geometric): yes; total"),
+            "{summary}"
+        );
+        // A method that did not run on a target is no success there.
+        let mut missing = targets;
+        missing[1].methods.clear();
+        assert!(!improves_every_keypoint(&missing, "geometric"));
+        assert_eq!(
+            keypoint_verdict(&missing, "geometric"),
+            "no (orchard not run)"
+        );
+        assert_eq!(
+            keypoint_lines(&missing, "geometric")[1],
+            "orchard: geometric did not run"
+        );
+        assert!(!improves_every_keypoint(&[], "geometric"));
+        assert_eq!(keypoint_verdict(&[], "geometric"), "no (no target)");
+        // An undefined ratio (a perfect source model) prints as x-.
+        let perfect = target("early-corn", [0.0, 20.0, 30.0], [1.0, 2.0, 3.0]);
+        assert_eq!(
+            keypoint_verdict(std::slice::from_ref(&perfect), "geometric"),
+            "no (early-corn VP x-)"
+        );
     }
 }
