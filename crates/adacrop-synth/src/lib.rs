@@ -19,6 +19,7 @@ pub mod color;
 pub mod domain;
 pub mod error;
 pub mod generate;
+mod math;
 pub mod random;
 mod render;
 mod scene;

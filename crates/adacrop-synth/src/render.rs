@@ -12,7 +12,8 @@ use rand::RngCore;
 use rand_chacha::ChaCha8Rng;
 
 use crate::color::{Lin, SrgbLut, mix3};
-use crate::scene::{Look, Scene, Tri, V3, dot};
+use crate::math::{V3, dot, fast_ceil, ifloor};
+use crate::scene::{Look, Scene, Tri};
 use crate::texture::{GroundTexture, fbm};
 
 /// Near clipping plane, metres in front of the camera.
@@ -156,7 +157,7 @@ fn fast_exp_neg(x: f32) -> f32 {
         return 0.0;
     }
     let t = x * std::f32::consts::LOG2_E;
-    let i = crate::texture::ifloor(t);
+    let i = ifloor(t);
     let f = t - i as f32;
     // 2^f on [0, 1): cubic fit.
     let p = 1.0 + f * (0.695_556_9 + f * (0.226_173_6 + f * 0.078_024_5));
@@ -377,13 +378,6 @@ fn draw_tri(t: &mut Target, tri: &Tri, v: &ViewF, fully_in_front: bool) {
     if n == 4 {
         raster(t, v, [out[0], out[2], out[3]]);
     }
-}
-
-/// `ceil` for non-negative values well inside the i32 range.
-#[inline]
-pub(crate) fn fast_ceil(x: f32) -> f32 {
-    let i = x as i32 as f32;
-    if i < x { i + 1.0 } else { i }
 }
 
 /// The sample columns `[lo, hi]` (inclusive, clamped to `0..w`) where the three edge functions

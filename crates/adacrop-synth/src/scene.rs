@@ -10,43 +10,7 @@ use rand_distr::{Distribution, Normal};
 
 use crate::color::{Lin, lin, mix3, mul3, scale3};
 use crate::domain::{CornPlant, Domain, MarkerPlant, Plant, Range, TreePlant};
-
-/// A 3D vector (f32).
-pub(crate) type V3 = [f32; 3];
-
-#[inline]
-pub(crate) fn add(a: V3, b: V3) -> V3 {
-    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
-}
-#[inline]
-pub(crate) fn sub(a: V3, b: V3) -> V3 {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-#[inline]
-pub(crate) fn mulv(a: V3, s: f32) -> V3 {
-    [a[0] * s, a[1] * s, a[2] * s]
-}
-#[inline]
-pub(crate) fn dot(a: V3, b: V3) -> f32 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-#[inline]
-pub(crate) fn cross(a: V3, b: V3) -> V3 {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
-}
-#[inline]
-pub(crate) fn normalize(a: V3) -> V3 {
-    let n = dot(a, a).sqrt();
-    if n > 0.0 {
-        mulv(a, 1.0 / n)
-    } else {
-        [0.0, 0.0, 1.0]
-    }
-}
+use crate::math::{V3, add, cross, dot, fast_ceil, mulv, normalize, sub};
 
 /// A triangle with per-vertex positions (world, metres) and shaded radiance (linear light).
 #[derive(Debug, Clone, Copy)]
@@ -295,7 +259,7 @@ impl ShadowMap {
             if empty || lo > hi {
                 continue;
             }
-            let x0 = crate::render::fast_ceil(lo) as usize;
+            let x0 = fast_ceil(lo) as usize;
             let x1 = hi as usize;
             if x0 <= x1 {
                 self.data[y * self.nx + x0..=y * self.nx + x1].fill(1.0);

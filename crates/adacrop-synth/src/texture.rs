@@ -5,6 +5,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::color::{Lin, lin, mix3};
 use crate::domain::Ground;
+use crate::math::ifloor;
 
 /// A 32-bit integer hash of a lattice point and a seed.
 pub(crate) fn hash3(x: i32, y: i32, seed: u32) -> u32 {
@@ -17,13 +18,6 @@ pub(crate) fn hash3(x: i32, y: i32, seed: u32) -> u32 {
     h = h.wrapping_mul(0xc2b2_ae35);
     h ^= h >> 16;
     h
-}
-
-/// `floor` for values well inside the i32 range, without the libm call.
-#[inline]
-pub(crate) fn ifloor(x: f32) -> i32 {
-    let i = x as i32;
-    if (i as f32) > x { i - 1 } else { i }
 }
 
 fn lattice(x: i32, y: i32, period: i32, seed: u32) -> f32 {

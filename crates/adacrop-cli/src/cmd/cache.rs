@@ -1,6 +1,5 @@
 //! `adacrop cache`: fill a dataset's frozen-encoder feature cache (with a progress bar) and
-//! report how many entries were computed vs already present. Also home of the shared
-//! `--encoder/--weights/--input-size` arguments ([`EncoderArgs`]).
+//! report how many entries were computed vs already present.
 
 use std::path::PathBuf;
 
@@ -9,60 +8,11 @@ use adacrop_model::backend::default_device;
 use adacrop_model::cache::{
     CacheDtype, EnsureOptions, default_cache_root, ensure_dataset_features_with,
 };
-use adacrop_model::encoder::{EncoderSpec, build_encoder};
+use adacrop_model::encoder::build_encoder;
 use anyhow::{Context, bail};
 
+use crate::cmd::args::EncoderArgs;
 use crate::progress::Bar;
-
-/// The encoder selection shared by every subcommand that takes `--encoder`
-/// (use with `#[command(flatten)]`).
-#[derive(Debug, Clone, clap::Args)]
-pub struct EncoderArgs {
-    /// Frozen encoder: `builtin` (weight-free) or `dinov2-small|base|large|giant[-reg]`.
-    #[arg(long, default_value = "builtin")]
-    pub encoder: String,
-    /// Weight file of a DINOv2 encoder (HF `model.safetensors` or torch-hub `.pth`).
-    #[arg(long)]
-    pub weights: Option<PathBuf>,
-    /// Encoder input size `HxW` in pixels, both multiples of 14 (default: the encoder's own).
-    #[arg(long, value_name = "HxW")]
-    pub input_size: Option<String>,
-}
-
-/// Parse `HxW` (e.g. `224x308`) into `(height, width)`, each a positive multiple of 14.
-pub fn parse_input_size(text: &str) -> anyhow::Result<(usize, usize)> {
-    let parsed = text.split_once(['x', 'X']).and_then(|(h, w)| {
-        Some((
-            h.trim().parse::<usize>().ok()?,
-            w.trim().parse::<usize>().ok()?,
-        ))
-    });
-    let Some((h, w)) = parsed else {
-        bail!("invalid --input-size `{text}`: expected HxW in pixels, e.g. 224x308");
-    };
-    if h == 0 || w == 0 || h % 14 != 0 || w % 14 != 0 {
-        bail!(
-            "invalid --input-size `{text}`: height and width must be positive multiples of 14 (e.g. 224x308)"
-        );
-    }
-    Ok((h, w))
-}
-
-impl EncoderArgs {
-    /// The validated encoder spec.
-    pub fn spec(&self) -> anyhow::Result<EncoderSpec> {
-        let input_size = self
-            .input_size
-            .as_deref()
-            .map(parse_input_size)
-            .transpose()?;
-        Ok(EncoderSpec {
-            name: self.encoder.clone(),
-            weights: self.weights.clone(),
-            input_size,
-        })
-    }
-}
 
 /// Arguments.
 #[derive(Debug, clap::Args)]
@@ -131,25 +81,4 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         result.cache.dir().display()
     );
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn input_sizes_parse_and_bad_ones_are_explained() {
-        assert_eq!(parse_input_size("224x308").ok(), Some((224, 308)));
-        assert_eq!(parse_input_size("14X28").ok(), Some((14, 28)));
-        for bad in ["224", "224x", "ax308", "225x308", "0x14"] {
-            let err = parse_input_size(bad)
-                .err()
-                .map(|e| e.to_string())
-                .unwrap_or_default();
-            assert!(
-                err.contains("--input-size") && err.contains(bad),
-                "{bad}: {err}"
-            );
-        }
-    }
 }

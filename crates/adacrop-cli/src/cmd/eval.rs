@@ -13,7 +13,8 @@ use adacrop_train::model::TrainedModel;
 use anyhow::Context;
 use serde::Serialize;
 
-use crate::cmd::predict::{EncoderArgs, write_overlays};
+use crate::cmd::args::{EncoderOverride, SplitChoice};
+use crate::cmd::predict::write_overlays;
 use crate::progress::Bar;
 
 /// Which metrics to print.
@@ -25,28 +26,6 @@ pub enum MetricChoice {
     Pck,
     /// Both.
     All,
-}
-
-/// Which split to evaluate.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum SplitChoice {
-    /// The `train` split.
-    Train,
-    /// The `adapt` split (if labelled).
-    Adapt,
-    /// The `val` split.
-    Val,
-}
-
-impl SplitChoice {
-    /// As the data crate's split.
-    pub fn split(self) -> Split {
-        match self {
-            SplitChoice::Train => Split::Train,
-            SplitChoice::Adapt => Split::Adapt,
-            SplitChoice::Val => Split::Val,
-        }
-    }
 }
 
 /// Arguments.
@@ -72,7 +51,7 @@ pub struct Args {
     pub overlays: Option<PathBuf>,
     /// Encoder override (must equal the checkpoint's encoder).
     #[command(flatten)]
-    pub encoder: EncoderArgs,
+    pub encoder: EncoderOverride,
 }
 
 /// The `--json` object (stable keys).

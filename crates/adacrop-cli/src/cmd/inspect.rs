@@ -13,7 +13,7 @@ use adacrop_model::encoder::{EncoderId, EncoderSpec, PATCH, build_encoder};
 use anyhow::Context;
 use serde::Serialize;
 
-use crate::cmd::cache::parse_input_size;
+use crate::cmd::args::parse_optional_input_size;
 
 /// Arguments of `adacrop inspect`.
 #[derive(Debug, clap::Args)]
@@ -27,7 +27,7 @@ pub struct Args {
     /// Weight file of a DINOv2 encoder.
     #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// Encoder input size `HxW` in pixels (multiples of 14).
+    /// Encoder input size `HxW` in pixels, both multiples of the patch size 14.
     #[arg(long, value_name = "HxW")]
     pub input_size: Option<String>,
     /// Print one JSON object instead of tables.
@@ -107,11 +107,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     .clone()
                     .unwrap_or_else(|| "builtin".to_string()),
                 weights: args.weights.clone(),
-                input_size: args
-                    .input_size
-                    .as_deref()
-                    .map(parse_input_size)
-                    .transpose()?,
+                input_size: parse_optional_input_size(args.input_size.as_deref())?,
             };
             let encoder = build_encoder(&spec, &device)
                 .with_context(|| format!("cannot build encoder `{}`", spec.name))?;

@@ -1,6 +1,8 @@
-//! One module per subcommand: each has an `Args` (clap) and a `run(Args)`.
+//! One module per subcommand: each has an `Args` (clap) and a `run(Args)`; `args` holds the
+//! arguments several subcommands share.
 
 pub mod adapt;
+pub mod args;
 pub mod cache;
 pub mod demo;
 pub mod eval;

@@ -5,65 +5,15 @@ use std::path::{Path, PathBuf};
 
 use adacrop_geometry::Rig;
 use adacrop_model::backend::default_device;
-use adacrop_model::encoder::EncoderSpec;
 use adacrop_train::config::ImageSelection;
 use adacrop_train::evaluate::{ImagePrediction, predict_files, predict_split};
 use adacrop_train::model::TrainedModel;
 use anyhow::Context;
 use serde::Serialize;
 
-use crate::cmd::eval::SplitChoice;
+use crate::cmd::args::{EncoderOverride, SplitChoice};
 use crate::draw::{BACKGROUND, Style, draw_triple, hstack, pad};
 use crate::progress::Bar;
-
-/// Optional encoder override shared by `eval` and `predict`: when given it must be the
-/// checkpoint's encoder (a different one is refused).
-#[derive(Debug, Clone, clap::Args)]
-pub struct EncoderArgs {
-    /// Encoder name (`builtin`, `dinov2-small`, ...); default: the checkpoint's.
-    #[arg(long, value_name = "NAME")]
-    pub encoder: Option<String>,
-    /// Encoder weights (DINOv2).
-    #[arg(long, value_name = "PATH", requires = "encoder")]
-    pub weights: Option<PathBuf>,
-    /// Encoder input size HxW (multiples of 14).
-    #[arg(long, value_name = "HxW", requires = "encoder")]
-    pub input_size: Option<String>,
-}
-
-impl EncoderArgs {
-    /// The encoder spec these flags name, if any.
-    pub fn spec(&self) -> anyhow::Result<Option<EncoderSpec>> {
-        let Some(name) = &self.encoder else {
-            return Ok(None);
-        };
-        let input_size = match &self.input_size {
-            None => None,
-            Some(text) => Some(parse_size(text)?),
-        };
-        Ok(Some(EncoderSpec {
-            name: name.clone(),
-            weights: self.weights.clone(),
-            input_size,
-        }))
-    }
-}
-
-/// Parse `HxW` (e.g. `224x308`).
-pub fn parse_size(text: &str) -> anyhow::Result<(usize, usize)> {
-    let (h, w) = text
-        .split_once(['x', 'X'])
-        .with_context(|| format!("--input-size `{text}`: expected HxW, e.g. 224x308"))?;
-    let h: usize = h
-        .trim()
-        .parse()
-        .with_context(|| format!("--input-size `{text}`: bad height"))?;
-    let w: usize = w
-        .trim()
-        .parse()
-        .with_context(|| format!("--input-size `{text}`: bad width"))?;
-    Ok((h, w))
-}
 
 /// Arguments.
 #[derive(Debug, clap::Args)]
@@ -89,7 +39,7 @@ pub struct Args {
     pub out: PathBuf,
     /// Encoder override (must equal the checkpoint's encoder).
     #[command(flatten)]
-    pub encoder: EncoderArgs,
+    pub encoder: EncoderOverride,
 }
 
 #[derive(Debug, Serialize)]
