@@ -1,10 +1,12 @@
-//! Project automation (`cargo xtask <task>`): `ci`, `tidy`, `bench`, `fixtures`, `seeds`.
+//! Project automation (`cargo xtask <task>`): `ci`, `tidy`, `bench`, `fixtures`, `seeds`,
+//! `fields`.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use anyhow::{Context, bail};
 
+mod fields;
 mod seeds;
 
 /// The README's test command; `.ci/run` and `cargo xtask ci` run exactly this.
@@ -31,6 +33,7 @@ fn main() -> anyhow::Result<()> {
         "bench" => bench(args.get(1).map(String::as_str).unwrap_or("all")),
         "fixtures" => fixtures(),
         "seeds" => seeds::run(&workspace_root(), &seeds::parse_args(&args[1..])?),
+        "fields" => fields::run(&workspace_root(), &fields::parse_args(&args[1..])?),
         _ => {
             eprintln!(
                 "usage: cargo xtask <task>\n\n\
@@ -38,7 +41,9 @@ fn main() -> anyhow::Result<()> {
                  tidy       check that every source file opens with a `//!` line\n  \
                  bench [synth|encoders|decoder|dinov2|adapt|all]  run the benchmarks (release)\n  \
                  fixtures   regenerate the DINOv2 reference fixtures (needs python3 with torch, transformers)\n  \
-                 seeds [--seeds 1,2,3] [--quick] [--out DIR]  run `adacrop demo` per seed (resumable) and summarise the spread of Table I",
+                 seeds [--seeds 1,2,3] [--quick] [--out DIR]  run `adacrop demo` per seed (resumable) and summarise the spread of Table I\n  \
+                 fields --seeds A..B [--count C] [--quick] [--out DIR] [--source RUN]  adapt one source model to random fields\n             \
+                 (`adacrop synth --domain random`) with paper, geometric, entropy and oracle (resumable); summarise per method and keypoint",
                 TEST_COMMAND.join(" ")
             );
             if task == "help" {
