@@ -712,8 +712,17 @@ pub fn run(root: &Path, opts: &FieldsOptions) -> anyhow::Result<()> {
     let target_dir = std::env::var_os("CARGO_TARGET_DIR")
         .map(PathBuf::from)
         .unwrap_or_else(|| root.join("target"));
-    let binary = target_dir.join("release").join("adacrop");
-    let outcome = sweep(root, &binary, opts)?;
+    // The sweep runs a private copy, so a rebuild of the workspace while it runs (it takes
+    // tens of minutes) cannot swap the binary between fields.
+    let built = target_dir.join("release").join("adacrop");
+    let binary = target_dir
+        .join("release")
+        .join(format!("adacrop-fields-{}", std::process::id()));
+    std::fs::copy(&built, &binary)
+        .with_context(|| format!("copying {} to {}", built.display(), binary.display()))?;
+    let outcome = sweep(root, &binary, opts);
+    let _ = std::fs::remove_file(&binary);
+    let outcome = outcome?;
     println!(
         "{} phase(s) run, {} skipped (finished earlier)",
         outcome.ran, outcome.skipped
@@ -1038,6 +1047,7 @@ pub fn sweep(root: &Path, binary: &Path, opts: &FieldsOptions) -> anyhow::Result
     // The fields.
     let seeds = opts.seeds();
     let mut fields = Vec::new();
+    let mut changes = Vec::new();
     for (i, &seed) in seeds.iter().enumerate() {
         let tag = format!("field {seed} ({}/{})", i + 1, seeds.len());
         let dir = out.join(format!("field-{seed}"));
@@ -1114,6 +1124,7 @@ pub fn sweep(root: &Path, binary: &Path, opts: &FieldsOptions) -> anyhow::Result
                         .map_err(|why| anyhow::anyhow!("{tag} {}: after adapt, {why}", spec.name))?
                 }
             };
+            changes.extend(crate::ranks::step_changes(&report));
             let (b, kept_step, after) = before_after(&report.eval, report.kept.as_ref())
                 .with_context(|| format!("{tag} {}", spec.name))?;
             match before {
@@ -1178,7 +1189,17 @@ pub fn sweep(root: &Path, binary: &Path, opts: &FieldsOptions) -> anyhow::Result
         wall_seconds: start.elapsed().as_secs_f64(),
     };
     write_json(&out.join("summary.json"), &summary)?;
-    let md = markdown(&summary);
+    let mut md = markdown(&summary);
+    let _ = write!(
+        md,
+        "\n## How well the label-free evidence ranks the true error\n\n\
+         Every adaptation step of every run above ({} steps), each against the step it started \
+         from: Spearman's rho between the change of a signal (log ratio) and the change of the \
+         true mean L1 of each keypoint (log ratio), and the fraction of steps where both moved \
+         the same way. rho near +1: the signal ranks the steps as the labels do.\n\n{}",
+        changes.len(),
+        crate::ranks::markdown(&crate::ranks::rank_signals(&changes))
+    );
     write_atomic(&out.join("summary.md"), md.as_bytes())?;
     let title = format!(
         "{} (seeds {}..{}): mean L1 on val, before vs after adaptation",

@@ -7,6 +7,7 @@ use std::process::Command;
 use anyhow::{Context, bail};
 
 mod fields;
+mod ranks;
 mod seeds;
 
 /// The README's test command; `.ci/run` and `cargo xtask ci` run exactly this.
