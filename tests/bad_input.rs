@@ -2,30 +2,39 @@
 //! malformed JSON, a NaN in the rig, a checkpoint from another encoder, an unwritable output
 //! folder. Each must exit with status 1 and one `error:` line naming the problem (no panic, no
 //! backtrace), and leave earlier outputs (the trained run, earlier overlays) byte-identical.
+//!
+//! One test per behaviour, each in a folder of its own holding a copy of the shared fixture (a
+//! tiny dataset and a run trained on it, built once while tests run): the commands write the
+//! feature cache into the dataset folder, so tests running in parallel must not share one.
 
 mod common;
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex, PoisonError, Weak};
 
 use common::*;
 
-struct Fixture {
+/// A tiny labelled dataset and a one-epoch run trained on it, which tests copy and never change.
+struct Shared {
     _tmp: tempfile::TempDir,
-    root: PathBuf,
     data: PathBuf,
     run: PathBuf,
-    config: PathBuf,
 }
 
-/// A tiny labelled dataset and a one-epoch run trained on it.
-fn fixture() -> Res<Fixture> {
+/// The shared fixture, built by the first test that asks and kept while any test holds it.
+fn shared() -> Res<Arc<Shared>> {
+    static SHARED: Mutex<Weak<Shared>> = Mutex::new(Weak::new());
+    let mut slot = SHARED.lock().unwrap_or_else(PoisonError::into_inner);
+    if let Some(shared) = slot.upgrade() {
+        return Ok(shared);
+    }
     let tmp = tempfile::tempdir()?;
-    let root = tmp.path().to_path_buf();
-    let data = root.join("data");
+    let data = tmp.path().join("data");
     synth("early-corn", 4, "val=2", 21, &data)?;
-    let config = root.join("train.json");
+    let config = tmp.path().join("train.json");
     tiny_train_config(&config, 1)?;
-    let run = root.join("run");
+    let run = tmp.path().join("run");
     ok(&[
         "train-source",
         "--data",
@@ -35,26 +44,75 @@ fn fixture() -> Res<Fixture> {
         "--out",
         s(&run),
     ])?;
+    let shared = Arc::new(Shared {
+        _tmp: tmp,
+        data,
+        run,
+    });
+    *slot = Arc::downgrade(&shared);
+    Ok(shared)
+}
+
+/// One test's folder: copies of the shared dataset and run, and the training config.
+struct Fixture {
+    _shared: Arc<Shared>,
+    _tmp: tempfile::TempDir,
+    root: PathBuf,
+    data: PathBuf,
+    run: PathBuf,
+    config: PathBuf,
+    /// The run's files as copied.
+    run_before: BTreeMap<PathBuf, Vec<u8>>,
+}
+
+impl Fixture {
+    /// The trained run is byte-identical to the copy the test started with.
+    fn run_is_intact(&self) -> R {
+        assert!(
+            snapshot(&self.run)? == self.run_before,
+            "the trained run changed"
+        );
+        Ok(())
+    }
+}
+
+/// A fresh folder holding copies of the shared dataset (`data/`) and run (`run/`), and the
+/// training config the run was trained with (`train.json`).
+fn fixture() -> Res<Fixture> {
+    let shared = shared()?;
+    let tmp = tempfile::tempdir()?;
+    let root = tmp.path().to_path_buf();
+    let data = copy_tree(&shared.data, &root.join("data"))?;
+    let run = copy_tree(&shared.run, &root.join("run"))?;
+    let config = root.join("train.json");
+    tiny_train_config(&config, 1)?;
+    let run_before = snapshot(&run)?;
     Ok(Fixture {
+        _shared: shared,
         _tmp: tmp,
         root,
         data,
         run,
         config,
+        run_before,
     })
 }
 
-/// A copy of the fixture's dataset at `root/name`.
-fn copy_data(f: &Fixture, name: &str) -> Res<PathBuf> {
-    let dst = f.root.join(name);
-    for (rel, bytes) in snapshot(&f.data)? {
+/// Copy every file under `src` to `dst` (created); returns `dst`.
+fn copy_tree(src: &Path, dst: &Path) -> Res<PathBuf> {
+    for (rel, bytes) in snapshot(src)? {
         let p = dst.join(rel);
         if let Some(parent) = p.parent() {
             std::fs::create_dir_all(parent)?;
         }
         std::fs::write(p, bytes)?;
     }
-    Ok(dst)
+    Ok(dst.to_path_buf())
+}
+
+/// A copy of the fixture's dataset at `root/name`.
+fn copy_data(f: &Fixture, name: &str) -> Res<PathBuf> {
+    copy_tree(&f.data, &f.root.join(name))
 }
 
 fn edit_json(path: &Path, edit: impl FnOnce(&str) -> String) -> R {
@@ -70,21 +128,55 @@ fn edit_json(path: &Path, edit: impl FnOnce(&str) -> String) -> R {
     Ok(())
 }
 
-#[test]
-fn every_bad_input_is_one_clear_line_and_keeps_earlier_outputs() -> R {
-    let f = fixture()?;
-    let run_before = snapshot(&f.run)?;
-    // An earlier overlay in the overlay folder that failing commands must not touch.
-    let overlays = f.root.join("overlays");
-    std::fs::create_dir_all(&overlays)?;
-    std::fs::write(overlays.join("earlier.png"), b"earlier output")?;
-
-    // 1. A corrupt PNG.
-    let corrupt = copy_data(&f, "corrupt")?;
+/// A corrupt PNG in the dataset.
+fn corrupt_data(f: &Fixture) -> Res<PathBuf> {
+    let corrupt = copy_data(f, "corrupt")?;
     std::fs::write(
         corrupt.join("left").join("000001.png"),
         b"\x89PNG\r\n\x1a\nnot really",
     )?;
+    Ok(corrupt)
+}
+
+/// The dataset without the right image of frame 000002.
+fn missing_right_data(f: &Fixture) -> Res<PathBuf> {
+    let missing = copy_data(f, "missing")?;
+    std::fs::remove_file(missing.join("right").join("000002.png"))?;
+    Ok(missing)
+}
+
+/// A rig file with `"fy": NaN`.
+fn nan_rig(f: &Fixture) -> Res<PathBuf> {
+    let rig = f.root.join("nan-rig.json");
+    let default_rig = r#"{"camera": {"width": 320, "height": 224, "fx": 177.0, "fy": 177.0, "cx": 160.0, "cy": 112.0, "baseline_m": 0.12},
+ "mount": {"height_m": 0.35, "tilt_down_deg": 5.0}, "field": {"row_spacing_m": 0.76, "robot_width_m": 0.32}}"#;
+    std::fs::write(&rig, default_rig.replace("\"fy\": 177.0", "\"fy\": NaN"))?;
+    Ok(rig)
+}
+
+/// A path below a regular file `a-file`: no folder can be created there (root ignores
+/// permissions, so an unwritable folder is made this way).
+fn below_a_file(f: &Fixture) -> Res<PathBuf> {
+    let file = f.root.join("a-file");
+    std::fs::write(&file, "x")?;
+    Ok(file.join("out"))
+}
+
+/// A target dataset for `adapt`.
+fn adapt_target(f: &Fixture) -> Res<PathBuf> {
+    let target = f.root.join("target");
+    synth("late-brown-corn", 4, "adapt=2,val=2", 22, &target)?;
+    Ok(target)
+}
+
+#[test]
+fn eval_names_a_corrupt_png_and_leaves_earlier_overlays() -> R {
+    let f = fixture()?;
+    // An earlier overlay in the overlay folder that the failing command must not touch.
+    let overlays = f.root.join("overlays");
+    std::fs::create_dir_all(&overlays)?;
+    std::fs::write(overlays.join("earlier.png"), b"earlier output")?;
+    let corrupt = corrupt_data(&f)?;
     let err = fails_cleanly(&[
         "eval",
         "--checkpoint",
@@ -97,6 +189,22 @@ fn every_bad_input_is_one_clear_line_and_keeps_earlier_outputs() -> R {
         s(&overlays),
     ])?;
     assert!(err.contains("000001"), "names the image: {err}");
+    assert_eq!(
+        std::fs::read(overlays.join("earlier.png"))?,
+        b"earlier output"
+    );
+    assert_eq!(
+        std::fs::read_dir(&overlays)?.count(),
+        1,
+        "no partial overlays"
+    );
+    f.run_is_intact()
+}
+
+#[test]
+fn train_source_names_a_corrupt_png_and_writes_no_checkpoint() -> R {
+    let f = fixture()?;
+    let corrupt = corrupt_data(&f)?;
     let err = fails_cleanly(&[
         "train-source",
         "--data",
@@ -111,10 +219,13 @@ fn every_bad_input_is_one_clear_line_and_keeps_earlier_outputs() -> R {
         !f.root.join("run-corrupt").join("checkpoint").exists(),
         "no checkpoint from a failed run"
     );
+    f.run_is_intact()
+}
 
-    // 2. A missing right image.
-    let missing = copy_data(&f, "missing")?;
-    std::fs::remove_file(missing.join("right").join("000002.png"))?;
+#[test]
+fn train_source_names_the_frame_and_side_of_a_missing_right_image() -> R {
+    let f = fixture()?;
+    let missing = missing_right_data(&f)?;
     let err = fails_cleanly(&[
         "train-source",
         "--data",
@@ -128,6 +239,13 @@ fn every_bad_input_is_one_clear_line_and_keeps_earlier_outputs() -> R {
         err.contains("000002") && err.contains("right"),
         "names the frame and side: {err}"
     );
+    f.run_is_intact()
+}
+
+#[test]
+fn show_names_the_frame_of_a_missing_right_image() -> R {
+    let f = fixture()?;
+    let missing = missing_right_data(&f)?;
     let err = fails_cleanly(&[
         "show",
         "--data",
@@ -136,14 +254,24 @@ fn every_bad_input_is_one_clear_line_and_keeps_earlier_outputs() -> R {
         s(&f.root.join("show")),
     ])?;
     assert!(err.contains("000002"), "{err}");
+    Ok(())
+}
 
-    // 3. Malformed JSON: the dataset, a training config, an adaptation config.
+#[test]
+fn eval_names_a_malformed_dataset_json() -> R {
+    let f = fixture()?;
     let malformed = copy_data(&f, "malformed")?;
     edit_json(&malformed.join("dataset.json"), |t| {
         t[..t.len() / 2].to_string()
     })?;
     let err = fails_cleanly(&["eval", "--checkpoint", s(&f.run), "--data", s(&malformed)])?;
     assert!(err.contains("dataset.json"), "names the file: {err}");
+    f.run_is_intact()
+}
+
+#[test]
+fn train_source_names_a_malformed_config() -> R {
+    let f = fixture()?;
     let bad_config = f.root.join("bad-config.json");
     std::fs::write(&bad_config, r#"{"epochs": 2, "batch_size": }"#)?;
     let err = fails_cleanly(&[
@@ -156,6 +284,12 @@ fn every_bad_input_is_one_clear_line_and_keeps_earlier_outputs() -> R {
         s(&f.root.join("run-bad-config")),
     ])?;
     assert!(err.contains("bad-config.json"), "names the file: {err}");
+    Ok(())
+}
+
+#[test]
+fn train_source_names_an_unknown_config_field() -> R {
+    let f = fixture()?;
     let typo = f.root.join("typo.json");
     std::fs::write(&typo, r#"{"epochs": 2, "bach_size": 4}"#)?;
     let err = fails_cleanly(&[
@@ -171,14 +305,22 @@ fn every_bad_input_is_one_clear_line_and_keeps_earlier_outputs() -> R {
         err.contains("bach_size"),
         "an unknown field is named: {err}"
     );
+    Ok(())
+}
 
-    // 4. A NaN in the rig: in a rig file and in a dataset's rig.
-    let rig = f.root.join("nan-rig.json");
-    let default_rig = r#"{"camera": {"width": 320, "height": 224, "fx": 177.0, "fy": 177.0, "cx": 160.0, "cy": 112.0, "baseline_m": 0.12},
- "mount": {"height_m": 0.35, "tilt_down_deg": 5.0}, "field": {"row_spacing_m": 0.76, "robot_width_m": 0.32}}"#;
-    std::fs::write(&rig, default_rig.replace("\"fy\": 177.0", "\"fy\": NaN"))?;
+#[test]
+fn prior_names_a_rig_file_with_a_nan() -> R {
+    let f = fixture()?;
+    let rig = nan_rig(&f)?;
     let err = fails_cleanly(&["prior", "--rig", s(&rig)])?;
     assert!(err.contains("nan-rig.json"), "names the rig file: {err}");
+    Ok(())
+}
+
+#[test]
+fn synth_names_a_rig_file_with_a_nan() -> R {
+    let f = fixture()?;
+    let rig = nan_rig(&f)?;
     let err = fails_cleanly(&[
         "synth",
         "--domain",
@@ -191,6 +333,12 @@ fn every_bad_input_is_one_clear_line_and_keeps_earlier_outputs() -> R {
         s(&f.root.join("nan-synth")),
     ])?;
     assert!(err.contains("nan-rig.json"), "names the rig file: {err}");
+    Ok(())
+}
+
+#[test]
+fn eval_names_a_dataset_whose_rig_holds_a_nan() -> R {
+    let f = fixture()?;
     let nan_data = copy_data(&f, "nan-data")?;
     edit_json(&nan_data.join("dataset.json"), |t| {
         t.replacen("\"fy\": 177.0", "\"fy\": NaN", 1)
@@ -200,8 +348,12 @@ fn every_bad_input_is_one_clear_line_and_keeps_earlier_outputs() -> R {
         err.contains("dataset.json"),
         "names the dataset file: {err}"
     );
+    f.run_is_intact()
+}
 
-    // 5. A checkpoint from another encoder (input size), and a run folder without a checkpoint.
+#[test]
+fn eval_refuses_an_encoder_other_than_the_checkpoints() -> R {
+    let f = fixture()?;
     let err = fails_cleanly(&[
         "eval",
         "--checkpoint",
@@ -214,16 +366,24 @@ fn every_bad_input_is_one_clear_line_and_keeps_earlier_outputs() -> R {
         "70x98",
     ])?;
     assert!(err.contains("encoder"), "{err}");
+    f.run_is_intact()
+}
+
+#[test]
+fn eval_refuses_a_run_folder_without_a_checkpoint() -> R {
+    let f = fixture()?;
     let other = f.root.join("other-run");
     std::fs::create_dir_all(other.join("checkpoint"))?;
     std::fs::write(other.join("checkpoint").join("checkpoint.json"), "{}")?;
     let err = fails_cleanly(&["eval", "--checkpoint", s(&other), "--data", s(&f.data)])?;
     assert!(err.contains("checkpoint"), "{err}");
+    Ok(())
+}
 
-    // 6. An unwritable output folder (a path below a regular file; root ignores permissions).
-    let file = f.root.join("a-file");
-    std::fs::write(&file, "x")?;
-    let below = file.join("out");
+#[test]
+fn synth_names_an_unwritable_output_folder() -> R {
+    let f = fixture()?;
+    let below = below_a_file(&f)?;
     let err = fails_cleanly(&[
         "synth",
         "--domain",
@@ -234,6 +394,13 @@ fn every_bad_input_is_one_clear_line_and_keeps_earlier_outputs() -> R {
         s(&below),
     ])?;
     assert!(err.contains("a-file"), "names the folder: {err}");
+    Ok(())
+}
+
+#[test]
+fn train_source_names_an_unwritable_output_folder() -> R {
+    let f = fixture()?;
+    let below = below_a_file(&f)?;
     let err = fails_cleanly(&[
         "train-source",
         "--data",
@@ -244,6 +411,13 @@ fn every_bad_input_is_one_clear_line_and_keeps_earlier_outputs() -> R {
         s(&below),
     ])?;
     assert!(err.contains("a-file"), "names the folder: {err}");
+    Ok(())
+}
+
+#[test]
+fn eval_names_an_unwritable_overlay_folder() -> R {
+    let f = fixture()?;
+    let below = below_a_file(&f)?;
     let err = fails_cleanly(&[
         "eval",
         "--checkpoint",
@@ -254,7 +428,12 @@ fn every_bad_input_is_one_clear_line_and_keeps_earlier_outputs() -> R {
         s(&below),
     ])?;
     assert!(err.contains("a-file"), "names the folder: {err}");
-    // A run folder that already holds a run is refused rather than overwritten.
+    f.run_is_intact()
+}
+
+#[test]
+fn train_source_refuses_a_folder_that_already_holds_a_run() -> R {
+    let f = fixture()?;
     let err = fails_cleanly(&[
         "train-source",
         "--data",
@@ -265,29 +444,14 @@ fn every_bad_input_is_one_clear_line_and_keeps_earlier_outputs() -> R {
         s(&f.run),
     ])?;
     assert!(err.contains("already holds a run"), "{err}");
-
-    // Earlier outputs are intact.
-    assert_eq!(snapshot(&f.run)?, run_before, "the trained run changed");
-    assert_eq!(
-        std::fs::read(overlays.join("earlier.png"))?,
-        b"earlier output"
-    );
-    assert_eq!(
-        std::fs::read_dir(&overlays)?.count(),
-        1,
-        "no partial overlays"
-    );
-    Ok(())
+    f.run_is_intact()
 }
 
 #[test]
-fn adapt_rejects_bad_input_cleanly() -> R {
+fn adapt_names_an_unknown_config_field() -> R {
     let f = fixture()?;
-    let run_before = snapshot(&f.run)?;
-    let target = f.root.join("target");
-    synth("late-brown-corn", 4, "adapt=2,val=2", 22, &target)?;
+    let target = adapt_target(&f)?;
     let out = f.root.join("adapted");
-    // Malformed adaptation config.
     let bad = f.root.join("bad-adapt.json");
     std::fs::write(
         &bad,
@@ -308,7 +472,14 @@ fn adapt_rejects_bad_input_cleanly() -> R {
         err.contains("epochs_per_iteraton"),
         "the unknown field is named: {err}"
     );
-    // A missing right image in the target.
+    f.run_is_intact()
+}
+
+#[test]
+fn adapt_names_a_missing_right_image_and_writes_no_checkpoint() -> R {
+    let f = fixture()?;
+    let target = adapt_target(&f)?;
+    let out = f.root.join("adapted");
     std::fs::remove_file(target.join("right").join("000001.png"))?;
     let good = f.root.join("adapt.json");
     tiny_adapt_config(&good)?;
@@ -328,6 +499,5 @@ fn adapt_rejects_bad_input_cleanly() -> R {
         !out.join("checkpoint").exists(),
         "no adapted checkpoint from a failed run"
     );
-    assert_eq!(snapshot(&f.run)?, run_before, "the source run changed");
-    Ok(())
+    f.run_is_intact()
 }

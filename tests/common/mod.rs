@@ -1,7 +1,8 @@
-//! Shared helpers of the top-level integration tests: run the real `adacrop` binary, check
-//! that a failure is one clear line, synthesise tiny datasets, hash output folders.
+//! Helpers shared by the integration tests that drive the real `adacrop` binary (`tests/*.rs`
+//! and, through `#[path]`, `crates/adacrop-cli/tests/*.rs`): run it, check that a failure is one
+//! clear line, synthesise tiny datasets, snapshot output folders.
 
-#![allow(dead_code)]
+#![allow(dead_code)] // each test file uses a different subset
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -32,6 +33,15 @@ pub fn ok(args: &[&str]) -> Res<String> {
         .into());
     }
     Ok(String::from_utf8(out.stdout)?)
+}
+
+/// Run and require failure; returns stderr.
+pub fn fails(args: &[&str]) -> Res<String> {
+    let out = adacrop(args)?;
+    if out.status.success() {
+        return Err(format!("adacrop {args:?} should have failed").into());
+    }
+    Ok(String::from_utf8_lossy(&out.stderr).into_owned())
 }
 
 /// Run and require a clean failure: a non-zero exit, and stderr exactly one line starting with

@@ -3,6 +3,7 @@
 //! plots, table, source bytes unchanged, resume after a stop, method and config errors, camera
 //! mismatch refused, monocular target.
 
+#[path = "../../../tests/common/mod.rs"]
 mod common;
 
 use std::path::{Path, PathBuf};

@@ -1,11 +1,12 @@
 //! Integration tests of `adacrop train-source`, `eval` and `predict` driving the real binary on
 //! a tiny synthetic early-corn set (6 frames, encoder input 56x84, 2 epochs).
 
+#[path = "../../../tests/common/mod.rs"]
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
-use common::{R, fails, ok, s};
+use common::{R, fails, ok, read_json, s};
 
 struct Trained {
     _tmp: tempfile::TempDir,
@@ -59,10 +60,6 @@ fn trained() -> Result<Trained, Box<dyn std::error::Error>> {
         data,
         run,
     })
-}
-
-fn read_json(path: &Path) -> Result<serde_json::Value, Box<dyn std::error::Error>> {
-    Ok(serde_json::from_str(&std::fs::read_to_string(path)?)?)
 }
 
 #[test]
