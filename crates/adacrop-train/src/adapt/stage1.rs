@@ -10,6 +10,22 @@ use adacrop_model::decoder::KeypointDecoder;
 use burn::tensor::{Tensor, TensorData};
 
 use crate::adapt::report::GateDecision;
+use adacrop_geometry::PseudoLabeler;
+use adacrop_model::codec::DecodedKeypoints;
+
+use super::Ctx;
+use super::config::BorderReference;
+use super::report::{self, AdaptReport, BorderCandidate, Stage1Report, Stage1Step};
+use super::stage2::{self, TargetPair};
+use super::target::{model_err, predict_rows};
+use crate::adapt::config::Method;
+use crate::error::TrainError;
+use crate::features::FeatureTable;
+use crate::source::{INFERENCE_BATCH, epoch_order};
+use crate::trainer::Trainer;
+use adacrop_model::decoder::TrainableParts;
+use burn::module::Module;
+use burn::tensor::Device;
 
 /// Euclidean distance of two points, px.
 pub fn distance(a: Keypoint, b: Keypoint) -> f64 {
@@ -287,6 +303,405 @@ pub fn stage1_terms(
         intercept_tether,
         pair_disparity,
     }
+}
+
+/// The source model's soft predictions (points and entropies) of every row `0..rows`
+/// (inference mode): the references of the stage-1 guards.
+pub(super) fn soft_references(
+    decoder: &KeypointDecoder,
+    codec: &HeatmapCodec,
+    table: &FeatureTable,
+    rows: usize,
+    device: &Device,
+) -> Result<Vec<SoftReference>, TrainError> {
+    let model = decoder.valid();
+    let items: Vec<(usize, bool)> = (0..rows).map(|i| (i, false)).collect();
+    let mut out = Vec::with_capacity(rows);
+    let to_vec = |t: burn::tensor::TensorData| {
+        t.convert::<f32>()
+            .try_into_vec::<f32>()
+            .map_err(|e| model_err(format!("{e:?}")))
+    };
+    for chunk in items.chunks(INFERENCE_BATCH) {
+        let (points, entropy) = soft_predictions(&model, codec, table.batch(chunk, device)?);
+        let points = to_vec(points.into_data())?;
+        let entropy = to_vec(entropy.into_data())?;
+        out.extend(
+            points
+                .chunks(6)
+                .zip(entropy.chunks(3))
+                .map(|(p, e)| SoftReference {
+                    points: [[p[0], p[1]], [p[2], p[3]], [p[4], p[5]]],
+                    entropy: [e[0], e[1], e[2]],
+                }),
+        );
+    }
+    Ok(out)
+}
+
+pub(super) fn stereo_predictions(
+    pairs: &[TargetPair],
+    predicted: &[DecodedKeypoints],
+) -> Vec<(KeypointTriple, KeypointTriple)> {
+    pairs
+        .iter()
+        .filter_map(|p| {
+            p.right
+                .map(|r| (predicted[p.left].keypoints, predicted[r].keypoints))
+        })
+        .collect()
+}
+
+pub(super) fn std_u(points: impl Iterator<Item = f64>) -> f64 {
+    let v: Vec<f64> = points.filter(|x| x.is_finite()).collect();
+    if v.len() < 2 {
+        return 0.0;
+    }
+    let mean = v.iter().sum::<f64>() / v.len() as f64;
+    (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / v.len() as f64).sqrt()
+}
+
+/// The gate and stage 1; `decoder` is updated when stage 1 runs.
+pub(super) fn run_stage1(
+    ctx: &Ctx<'_>,
+    labeler: &PseudoLabeler,
+    decoder: &mut KeypointDecoder,
+    pre_adabn: &KeypointDecoder,
+    kept: &str,
+    report: &mut AdaptReport,
+) -> Result<Stage1Report, TrainError> {
+    let config = ctx.config;
+    let codec = &ctx.source.codec;
+    let target = ctx.target;
+    let skipped = |status: String| Stage1Report {
+        status,
+        steps: Vec::new(),
+        after: None,
+        vp_spread_px: [0.0; 2],
+        vp_shift_px: 0.0,
+        border_candidates: Vec::new(),
+        seconds: 0.0,
+    };
+    if !target.stereo {
+        return Ok(skipped("skipped: monocular target".into()));
+    }
+    let predicted = predict_rows(decoder, codec, &target.table, ctx.rows(), &ctx.infer)?;
+    let mut gate = self::gate(
+        &stereo_predictions(&target.pairs, &predicted),
+        config.gate.vp_disparity_px,
+        config.gate.min_fraction,
+    );
+    let cam = &target.dataset.rig.camera;
+    let horizon_band = horizon_band(
+        cam.fy,
+        cam.cy,
+        target.dataset.rig.mount.tilt_down_deg,
+        config.stage1.max_pitch_deg,
+    );
+    if let Some(limit) = config.gate.horizon_fraction {
+        let rows: Vec<f64> = predicted
+            .iter()
+            .map(|p| p.keypoints.vanishing_point[1])
+            .collect();
+        let outside = outside_horizon_fraction(&rows, horizon_band);
+        gate.outside_horizon_fraction = Some(outside);
+        if !gate.adapt && gate.pairs > 0 && outside > limit {
+            gate.adapt = true;
+            report.notes.push(format!(
+                "gate: the VPs agree between the views ({:.1} % of pairs over {} px) but {:.1} % of \
+                 the VP rows lie outside the horizon band [{:.1}, {:.1}] px (more than {:.0} %): \
+                 stage 1 runs",
+                100.0 * gate.fraction,
+                gate.threshold_px,
+                100.0 * outside,
+                horizon_band[0],
+                horizon_band[1],
+                100.0 * limit
+            ));
+        }
+    }
+    report.gate = Some(gate.clone());
+    match config.method {
+        Method::None => return Ok(skipped("skipped: method none".into())),
+        Method::Oracle => {
+            return Ok(skipped(
+                "skipped: method oracle (stage 2 fine-tunes on the true labels)".into(),
+            ));
+        }
+        _ => {}
+    }
+    if !gate.adapt {
+        let msg = format!(
+            "stage 1 skipped: {:.1} % of the pairs ({} of {}) have a VP disparity over {} px, not more than {:.0} %",
+            100.0 * gate.fraction,
+            gate.over_threshold,
+            gate.pairs,
+            gate.threshold_px,
+            100.0 * gate.min_fraction
+        );
+        report.notes.push(msg.clone());
+        return Ok(skipped(msg));
+    }
+    if config.stage1.steps == 0 {
+        return Ok(skipped("skipped: stage1.steps is 0".into()));
+    }
+    let spread_before = std_u(
+        target
+            .pairs
+            .iter()
+            .map(|p| predicted[p.left].keypoints.vanishing_point[0]),
+    );
+    let adapted = soft_references(decoder, codec, &target.table, ctx.rows(), &ctx.infer)?;
+    let candidates: &[BorderReference] = match config.stage1.border_reference {
+        BorderReference::BestFit => &[BorderReference::Adapted, BorderReference::Source],
+        BorderReference::Adapted => &[BorderReference::Adapted],
+        BorderReference::Source => &[BorderReference::Source],
+    };
+    let judging = ctx.judges();
+    let run_candidate = |reference: BorderReference,
+                         protect: f64,
+                         report: &mut AdaptReport|
+     -> Result<Stage1Run, TrainError> {
+        let mut references = adapted.clone();
+        if reference == BorderReference::Source {
+            let before_adabn =
+                soft_references(pre_adabn, codec, &target.table, ctx.rows(), &ctx.infer)?;
+            take_border_points(&mut references, &before_adabn);
+        }
+        let (model, steps) =
+            train_stage1(ctx, decoder, &references, horizon_band, reference, protect)?;
+        let predicted = predict_rows(&model, codec, &target.table, ctx.rows(), &ctx.infer)?;
+        let label = if protect > 1.0 {
+            format!("{}, intercepts protected", reference.name())
+        } else {
+            reference.name().to_string()
+        };
+        let name = format!("stage 1 ({label})");
+        let fit = (candidates.len() > 1)
+            .then(|| stage2::prior_fit(labeler, &target.pairs, &predicted, &name));
+        let (worst_ratio, kept_by_evidence) = if judging {
+            let after = ctx.evidence_of(labeler, &model, &name, report)?;
+            let before = ctx.evidence_of(labeler, decoder, kept, report)?;
+            let rule = &ctx.config.stage2.evidence;
+            (
+                Some(rule.worst_ratio(&before, &after)),
+                rule.judge(&before, &after).kept,
+            )
+        } else {
+            (None, true)
+        };
+        Ok(Stage1Run {
+            model,
+            steps,
+            predicted,
+            kept_by_evidence,
+            candidate: BorderCandidate {
+                border_reference: label,
+                fit,
+                worst_ratio,
+                chosen: false,
+            },
+        })
+    };
+    let mut tried: Vec<Stage1Run> = Vec::new();
+    for &reference in candidates {
+        tried.push(run_candidate(reference, 1.0, report)?);
+    }
+    // Protection: where the evidence rejects every candidate (typically a VP that moved while an
+    // intercept got worse), stage 1 runs once more from each border reference with the border
+    // and intercept tethers `STAGE1_PROTECT` times stronger.
+    if judging && !tried.iter().any(|t| t.kept_by_evidence) {
+        report.notes.push(format!(
+            "stage 1: every candidate worse on a keypoint by the evidence; running again with the \
+             border and intercept tethers x{STAGE1_PROTECT}"
+        ));
+        for &reference in candidates {
+            tried.push(run_candidate(reference, STAGE1_PROTECT, report)?);
+        }
+    }
+    // With `stage2.keep = evidence`, the candidate whose worst keypoint changed least (or
+    // improved most) by the evidence wins; otherwise the lowest median prior misfit. The first
+    // candidate (`adapted`) on a tie or where nothing could be measured.
+    let score = |c: &BorderCandidate| {
+        c.worst_ratio
+            .or_else(|| c.fit.as_ref().and_then(|f| f.median_px))
+            .filter(|v| v.is_finite())
+            .unwrap_or(f64::INFINITY)
+    };
+    let mut chosen = 0;
+    for (i, t) in tried.iter().enumerate().skip(1) {
+        if score(&t.candidate) < score(&tried[chosen].candidate) {
+            chosen = i;
+        }
+    }
+    tried[chosen].candidate.chosen = true;
+    let border_candidates: Vec<BorderCandidate> = if tried.len() > 1 {
+        tried.iter().map(|t| t.candidate.clone()).collect()
+    } else {
+        Vec::new()
+    };
+    if let Some(choice) = report::border_choice(&border_candidates) {
+        report.notes.push(format!(
+            "stage 1: border reference chosen by the label-free evidence: {choice}"
+        ));
+    }
+    let Stage1Run {
+        model,
+        steps,
+        predicted: after_pred,
+        ..
+    } = tried.swap_remove(chosen);
+    *decoder = model;
+    let after = self::gate(
+        &stereo_predictions(&target.pairs, &after_pred),
+        config.gate.vp_disparity_px,
+        config.gate.min_fraction,
+    );
+    let spread_after = std_u(
+        target
+            .pairs
+            .iter()
+            .map(|p| after_pred[p.left].keypoints.vanishing_point[0]),
+    );
+    let shift: Vec<f64> = target
+        .pairs
+        .iter()
+        .map(|p| {
+            distance(
+                predicted[p.left].keypoints.vanishing_point,
+                after_pred[p.left].keypoints.vanishing_point,
+            )
+        })
+        .filter(|d| d.is_finite())
+        .collect();
+    Ok(Stage1Report {
+        status: "ran".into(),
+        steps,
+        border_candidates,
+        after: Some(after),
+        vp_spread_px: [spread_before, spread_after],
+        vp_shift_px: shift.iter().sum::<f64>() / shift.len().max(1) as f64,
+        seconds: 0.0,
+    })
+}
+
+/// One stage-1 run of a border-reference candidate: the trained model, its step log, its
+/// predictions on the adapt rows and its report entry.
+pub(super) struct Stage1Run {
+    model: KeypointDecoder,
+    steps: Vec<Stage1Step>,
+    predicted: Vec<DecodedKeypoints>,
+    /// Whether the evidence rule would keep it over the model stage 1 starts from (`true` when
+    /// the run does not judge).
+    kept_by_evidence: bool,
+    candidate: BorderCandidate,
+}
+
+/// How much stronger the border and intercept tethers are in stage 1's protected run.
+pub(super) const STAGE1_PROTECT: f64 = 10.0;
+
+/// Stage 1's optimiser steps from `start` with the tethers' `references` (one per feature
+/// row); returns the trained model and the per-step log.
+pub(super) fn train_stage1(
+    ctx: &Ctx<'_>,
+    start: &KeypointDecoder,
+    source: &[SoftReference],
+    horizon_band: [f64; 2],
+    reference: BorderReference,
+    protect: f64,
+) -> Result<(KeypointDecoder, Vec<Stage1Step>), TrainError> {
+    let config = ctx.config;
+    let codec = &ctx.source.codec;
+    let target = ctx.target;
+    let stereo: Vec<&TargetPair> = target.pairs.iter().filter(|p| p.right.is_some()).collect();
+    let n = stereo.len();
+    let batch = config.stage1.batch_pairs.min(n).max(1);
+    let per_epoch = n.div_ceil(batch);
+    let s1 = &config.stage1;
+    let mut trainer = Trainer::new(
+        start
+            .clone()
+            .with_trainable(TrainableParts::from(s1.parts))
+            .with_batch_statistics(s1.batch_statistics),
+        &s1.optimizer,
+        s1.schedule,
+        s1.steps,
+    );
+    let mut steps = Vec::with_capacity(s1.steps);
+    ctx.opts.progress.start(
+        s1.steps as u64,
+        &format!("stage 1 (stereo VP, border reference {})", reference.name()),
+    );
+    for step in 0..s1.steps {
+        let order = epoch_order(n, config.seed, step / per_epoch, false);
+        let chunk: Vec<usize> = order
+            .chunks(batch)
+            .nth(step % per_epoch)
+            .map(|c| c.iter().map(|x| x.0).collect())
+            .unwrap_or_default();
+        let left_rows: Vec<usize> = chunk.iter().map(|&i| stereo[i].left).collect();
+        let right_rows: Vec<usize> = chunk.iter().filter_map(|&i| stereo[i].right).collect();
+        let li: Vec<(usize, bool)> = left_rows.iter().map(|&r| (r, false)).collect();
+        let ri: Vec<(usize, bool)> = right_rows.iter().map(|&r| (r, false)).collect();
+        let fl = target.table.batch(&li, &ctx.device)?;
+        let fr = target.table.batch(&ri, &ctx.device)?;
+        let sl: Vec<SoftReference> = left_rows.iter().map(|&r| source[r]).collect();
+        let sr: Vec<SoftReference> = right_rows.iter().map(|&r| source[r]).collect();
+        let weights = Stage1Weights {
+            tether: s1.tether_weight,
+            sharpness: s1.sharpness_weight,
+            border_tether: s1.border_tether_weight * protect,
+            intercept_tether: s1.intercept_tether_weight * protect,
+            horizon: s1.horizon_weight,
+            horizon_band,
+        };
+        let mut terms = None;
+        let loss = trainer
+            .step(|m| {
+                let l = stage1_loss(m, codec, fl, fr, &sl, &sr, weights);
+                terms = Some((
+                    l.disparity.detach(),
+                    l.tether.detach(),
+                    l.sharpness.detach(),
+                    l.border_tether.detach(),
+                    l.horizon.detach(),
+                    l.intercept_tether.detach(),
+                    l.pair_disparity,
+                ));
+                l.total
+            })
+            .map_err(|e| match e {
+                TrainError::NonFiniteLoss { step, value } => TrainError::RunFolder(format!(
+                    "stage 1: the loss is not finite ({value}) at step {step}; aborted; the run's checkpoint/ keeps the last good (source) weights"
+                )),
+                other => other,
+            })?;
+        let (disparity, tether, sharpness, border, horizon, intercepts, per_pair) =
+            terms.ok_or(TrainError::NothingToTrain)?;
+        let per_pair: Vec<f32> = per_pair
+            .into_data()
+            .try_into_vec_as::<f32>()
+            .map_err(|e| model_err(format!("{e:?}")))?;
+        let over = per_pair
+            .iter()
+            .filter(|d| !(f64::from(**d) <= config.gate.vp_disparity_px))
+            .count();
+        steps.push(Stage1Step {
+            step: step + 1,
+            loss,
+            disparity_px: f64::from(disparity.into_scalar::<f32>()),
+            tether_px: f64::from(tether.into_scalar::<f32>()),
+            sharpness_nats: f64::from(sharpness.into_scalar::<f32>()),
+            border_tether_px: f64::from(border.into_scalar::<f32>()),
+            horizon_px: f64::from(horizon.into_scalar::<f32>()),
+            intercept_tether_px: f64::from(intercepts.into_scalar::<f32>()),
+            fraction_over_threshold: over as f64 / per_pair.len().max(1) as f64,
+        });
+        ctx.opts.progress.inc(1);
+        ctx.opts.progress.status(&format!("loss {loss:.3}"));
+    }
+    ctx.opts.progress.finish();
+    Ok((trainer.into_model(), steps))
 }
 
 #[cfg(test)]

@@ -11,6 +11,19 @@ use adacrop_model::codec::{DecodedKeypoints, HeatmapCodec};
 
 use crate::adapt::report::{FIT_CAP_PX, LabelCounts, StepFit};
 
+use adacrop_data::flip_triple_horizontal;
+use adacrop_model::decoder::{KeypointDecoder, TrainableParts};
+use burn::tensor::{Tensor, TensorData};
+
+use super::Ctx;
+use super::config::Method;
+use super::target::model_err;
+use crate::config::{ScheduleConfig, ScheduleKind};
+use crate::error::TrainError;
+use crate::loss::weighted_heatmap_mse;
+use crate::source::epoch_order;
+use crate::trainer::Trainer;
+
 /// One adapt pair: its images' feature rows and the IMU roll.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TargetPair {
@@ -337,6 +350,101 @@ pub fn label_errors(
     n.iter()
         .any(|&c| c > 0)
         .then(|| std::array::from_fn(|k| (n[k] > 0).then(|| sums[k] / n[k] as f64)))
+}
+
+/// The method's pseudo-label selection over the target pairs' predictions.
+pub(super) fn select(
+    ctx: &Ctx<'_>,
+    labeler: &PseudoLabeler,
+    predicted: &[DecodedKeypoints],
+) -> Selection {
+    let (config, target) = (ctx.config, ctx.target);
+    match config.method {
+        Method::Geometric => select_geometric(labeler, &target.pairs, predicted),
+        Method::Entropy => {
+            select_confident(&target.pairs, predicted, config.entropy.min_confidence)
+        }
+        Method::Oracle => select_oracle(&target.pairs, &target.truth),
+        Method::None => Selection::default(),
+    }
+}
+
+/// One stage-2 fine-tuning pass over `samples`; returns the mean loss per epoch.
+pub(super) fn run_stage2_iteration(
+    ctx: &Ctx<'_>,
+    decoder: &mut KeypointDecoder,
+    samples: &[Sample],
+    iteration: usize,
+) -> Result<Vec<f64>, TrainError> {
+    let s2 = &ctx.config.stage2;
+    let codec = &ctx.source.codec;
+    let width = codec.config().image_width;
+    let n = samples.len();
+    let per_epoch = n.div_ceil(s2.batch_size);
+    let mut trainer = Trainer::new(
+        decoder
+            .clone()
+            .with_trainable(TrainableParts::from(s2.parts))
+            .with_batch_statistics(s2.batch_statistics),
+        &s2.optimizer,
+        ScheduleConfig {
+            kind: ScheduleKind::Constant,
+            warmup_fraction: 0.0,
+            min_lr_ratio: 1.0,
+        },
+        per_epoch * s2.epochs_per_iteration,
+    );
+    let seed = ctx.config.seed ^ (iteration as u64).wrapping_mul(0xD1B5_4A32_D192_ED03);
+    let mut losses = Vec::with_capacity(s2.epochs_per_iteration);
+    ctx.opts.progress.start(
+        (per_epoch * s2.epochs_per_iteration) as u64,
+        &format!("stage 2 iteration {iteration} ({n} images)"),
+    );
+    for epoch in 0..s2.epochs_per_iteration {
+        let order = epoch_order(n, seed, epoch, s2.flip);
+        let mut sum = 0.0;
+        for chunk in order.chunks(s2.batch_size) {
+            let items: Vec<(usize, bool)> =
+                chunk.iter().map(|&(i, f)| (samples[i].row, f)).collect();
+            let labels: Vec<KeypointTriple> = chunk
+                .iter()
+                .map(|&(i, f)| {
+                    if f {
+                        flip_triple_horizontal(&samples[i].label, width)
+                    } else {
+                        samples[i].label
+                    }
+                })
+                .collect();
+            // Keypoints the selection did not label (a masked-out intercept) get weight 0.
+            let mask: Vec<f32> = chunk
+                .iter()
+                .flat_map(|&(i, f)| {
+                    let m = if f {
+                        samples[i].flipped_mask()
+                    } else {
+                        samples[i].mask
+                    };
+                    m.map(f32::from)
+                })
+                .collect();
+            let features = ctx.target.table.batch(&items, &ctx.device)?;
+            let (targets, weights) = codec
+                .encode_batch(&labels, &ctx.device)
+                .map_err(model_err)?;
+            let mask = Tensor::<2>::from_data(TensorData::new(mask, [chunk.len(), 3]), &ctx.device);
+            let weights = weights * mask;
+            sum += trainer.step(|m| weighted_heatmap_mse(m.forward(features), targets, weights))?;
+            ctx.opts.progress.inc(1);
+        }
+        losses.push(sum / per_epoch as f64);
+        ctx.opts
+            .progress
+            .status(&format!("loss {:.4}", sum / per_epoch as f64));
+    }
+    ctx.opts.progress.finish();
+    *decoder = trainer.into_model();
+    Ok(losses)
 }
 
 #[cfg(test)]
