@@ -17,7 +17,7 @@ struct Signal {
     value: fn(&Evidence, usize) -> Option<f64>,
 }
 
-const SIGNALS: [Signal; 5] = [
+const SIGNALS: [Signal; 6] = [
     Signal {
         name: "score (the keep rule's)",
         keypoints: &[0, 1, 2],
@@ -42,6 +42,11 @@ const SIGNALS: [Signal; 5] = [
         name: "base width",
         keypoints: &[1, 2],
         value: |e, _| Some(e.base_width_px),
+    },
+    Signal {
+        name: "canonical base width",
+        keypoints: &[1, 2],
+        value: |e, _| e.canonical_base_width_px,
     },
 ];
 
@@ -251,8 +256,9 @@ mod tests {
         Evidence {
             vp_disparity_px: Some(score[0]),
             flip_px: [0.0; 3],
-            intercept_disparity_px: Some([score[1], score[2]]),
-            base_width_px: 10.0,
+            intercept_disparity_px: Some([0.0; 2]),
+            base_width_px: score[1],
+            canonical_base_width_px: Some(0.0),
         }
     }
 
@@ -278,8 +284,8 @@ mod tests {
         // The prior fit moved the other way.
         let fit = rows.last().and_then(|r| r.per_keypoint[0]);
         assert_eq!(fit.and_then(|f| f.0), Some(-1.0));
-        // The base width never changed: no correlation.
-        assert_eq!(rows[4].per_keypoint[1].and_then(|f| f.0), None);
+        // The intercept disparity never changed: no correlation.
+        assert_eq!(rows[3].per_keypoint[1].and_then(|f| f.0), None);
         assert!(markdown(&rows).contains("| score (the keep rule's) | +1.00 / "));
     }
 }

@@ -16,14 +16,20 @@
 //!   is the prior's canonical intercept disparity (`fx B / Z` of the bottom row) at any lateral
 //!   offset and heading; the misfit is `|(u_L - u_R) - d_prior|`.
 //! * **Base width**: `|(u_right - u_left) - W_prior|` in the left image (the canonical base
-//!   width; heading and roll change it a little, so it is a weaker, shared signal).
+//!   width; heading and roll change it a little).
+//! * **Canonical base width**: the same test in the canonical frame, after the pair's attitude
+//!   (roll from the IMU, pitch and heading from the VP) is removed: the base-width term of the
+//!   geometric prior's misfit ([`PseudoLabeler::misfit`]), summed over the pair's images; a pair
+//!   that cannot be brought to the canonical frame counts as [`UNMAPPED_PX`].
 //!
-//! The per-keypoint **score** the keep rule compares is `vp_disparity + flip[VP]` for the VP and
-//! `intercept_disparity[i] + flip[i]` for each intercept ([`Evidence::score`]); a monocular target
-//! has no disparity terms and scores by flip consistency alone. How well each signal ranks the
-//! true per-keypoint error is measured on random fields in `docs/adaptation.md`.
+//! The per-keypoint **score** the keep rule compares ([`Evidence::score`]) uses the signals that
+//! ranked the true error best on random fields (Spearman's rho of the step-to-step changes,
+//! `cargo xtask fields`; docs/adaptation.md): the VP stereo disparity for the VP, and the two base
+//! widths (image + canonical) for each intercept. Flip consistency and the intercept disparity
+//! did not rank the error (rho near 0 and 0.2) and are recorded, not scored. A monocular target
+//! scores its VP by flip consistency and its intercepts by the image-frame base width.
 
-use adacrop_geometry::{GeometricPrior, KeypointTriple};
+use adacrop_geometry::{KeypointTriple, PseudoLabeler, StereoKeypoints};
 use serde::{Deserialize, Serialize};
 
 use super::stage2::TargetPair;
@@ -44,17 +50,21 @@ pub struct Evidence {
     pub intercept_disparity_px: Option<[f64; 2]>,
     /// Median `|(u_right - u_left) - W_prior|` in the left images.
     pub base_width_px: f64,
+    /// Median over the pairs of the canonical base-width misfit (`None`: monocular).
+    #[serde(default)]
+    pub canonical_base_width_px: Option<f64>,
 }
+
+/// What an adapt pair that cannot be brought to the canonical frame (no attitude from its VP)
+/// counts as in the canonical base width, px.
+pub const UNMAPPED_PX: f64 = 1000.0;
 
 impl Evidence {
     /// The per-keypoint score the keep rule compares (VP, left, right; px, lower is better).
     pub fn score(&self) -> [f64; 3] {
-        let disparity = self.intercept_disparity_px.unwrap_or([0.0; 2]);
-        [
-            self.vp_disparity_px.unwrap_or(0.0) + self.flip_px[0],
-            disparity[0] + self.flip_px[1],
-            disparity[1] + self.flip_px[2],
-        ]
+        let vp = self.vp_disparity_px.unwrap_or(self.flip_px[0]);
+        let width = self.base_width_px + self.canonical_base_width_px.unwrap_or(0.0);
+        [vp, width, width]
     }
 }
 
@@ -78,13 +88,15 @@ fn distance(a: [f64; 2], b: [f64; 2]) -> f64 {
 }
 
 /// The evidence of `plain[row]` (predictions of each adapt image) and `mirrored[row]` (the
-/// predictions of each mirrored image, already mirrored back: `flip_triple_horizontal`).
+/// predictions of each mirrored image, already mirrored back: `flip_triple_horizontal`), with
+/// the target's prior test `labeler`.
 pub fn evidence(
-    prior: &GeometricPrior,
+    labeler: &PseudoLabeler,
     pairs: &[TargetPair],
     plain: &[KeypointTriple],
     mirrored: &[KeypointTriple],
 ) -> Evidence {
+    let prior = labeler.prior();
     let mut flip: [Vec<f64>; 3] = Default::default();
     for (p, m) in plain.iter().zip(mirrored) {
         for (k, (a, b)) in p.to_array().iter().zip(m.to_array()).enumerate() {
@@ -94,6 +106,7 @@ pub fn evidence(
     let mut vp = Vec::new();
     let mut disparity: [Vec<f64>; 2] = Default::default();
     let mut width = Vec::new();
+    let mut canonical = Vec::new();
     for pair in pairs {
         let l = &plain[pair.left];
         width.push((l.right_intercept[0] - l.left_intercept[0] - prior.base_width_px).abs());
@@ -105,6 +118,17 @@ pub fn evidence(
             disparity[0].push((l.left_intercept[0] - r.left_intercept[0] - d).abs());
             disparity[1].push((l.right_intercept[0] - r.right_intercept[0] - d).abs());
         }
+        let stereo = StereoKeypoints {
+            left: *l,
+            right: Some(*r),
+        };
+        let misfit = labeler.misfit(&labeler.select(&stereo, pair.roll));
+        canonical.push(
+            misfit
+                .map(|m| m.base_width_px)
+                .filter(|w| w.is_finite())
+                .unwrap_or(UNMAPPED_PX),
+        );
     }
     let stereo = !vp.is_empty();
     Evidence {
@@ -113,6 +137,7 @@ pub fn evidence(
         intercept_disparity_px: (stereo && prior.intercept_disparity_px.is_some())
             .then(|| disparity.map(median)),
         base_width_px: median(width),
+        canonical_base_width_px: stereo.then(|| median(canonical)),
     }
 }
 
@@ -133,9 +158,9 @@ pub struct EvidenceRule {
 impl Default for EvidenceRule {
     fn default() -> Self {
         Self {
-            max_worse: 0.05,
-            min_better: 0.05,
-            slack_px: 1.0,
+            max_worse: 0.0,
+            min_better: 0.15,
+            slack_px: 0.5,
         }
     }
 }
@@ -223,10 +248,11 @@ pub struct StepDecision {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use adacrop_geometry::{GeometricPrior, PseudoLabelTolerances, Rig};
 
-    fn prior() -> GeometricPrior {
-        let rig = adacrop_geometry::Rig::default_rig();
-        GeometricPrior::from_rig(&rig).unwrap_or_else(|e| panic!("{e}"))
+    fn labeler() -> PseudoLabeler {
+        PseudoLabeler::new(&Rig::default_rig(), PseudoLabelTolerances::default())
+            .unwrap_or_else(|e| panic!("{e}"))
     }
 
     fn triple(vp: [f64; 2], l: f64, r: f64) -> KeypointTriple {
@@ -241,8 +267,6 @@ mod tests {
         adacrop_data::flip_triple_horizontal(t, 320)
     }
 
-    /// `n` stereo pairs whose right images are the left ones shifted by the prior's disparity at
-    /// the bottom row and `vp_shift` at the VP.
     fn pairs(n: usize) -> Vec<TargetPair> {
         (0..n)
             .map(|i| TargetPair {
@@ -254,6 +278,9 @@ mod tests {
             .collect()
     }
 
+    /// `n` stereo pairs at the canonical attitude: the left images' intercepts `W` apart at
+    /// lateral offsets of a few px, the right images' shifted by the prior's disparity, plus
+    /// `vp_shift` at the right VP and `intercept_error` at the right intercepts.
     fn stereo(
         prior: &GeometricPrior,
         n: usize,
@@ -262,12 +289,13 @@ mod tests {
     ) -> Vec<KeypointTriple> {
         let d = prior.intercept_disparity_px.unwrap_or(0.0);
         let w = prior.base_width_px;
+        let vp = prior.left.vanishing_point;
         (0..n)
             .flat_map(|i| {
                 let l = 160.0 - w / 2.0 + i as f64;
-                let left = triple([160.0, 96.5], l, l + w);
+                let left = triple(vp, l, l + w);
                 let right = triple(
-                    [160.0 + vp_shift, 96.5],
+                    [vp[0] + vp_shift, vp[1]],
                     l - d + intercept_error[0],
                     l + w - d + intercept_error[1],
                 );
@@ -278,24 +306,25 @@ mod tests {
 
     #[test]
     fn consistent_predictions_have_no_misfit() {
-        let prior = prior();
+        let labeler = labeler();
         let p = pairs(5);
-        let plain = stereo(&prior, 5, 0.0, [0.0; 2]);
-        let mirrored: Vec<_> = plain.clone();
-        let e = evidence(&prior, &p, &plain, &mirrored);
+        let plain = stereo(labeler.prior(), 5, 0.0, [0.0; 2]);
+        let e = evidence(&labeler, &p, &plain, &plain);
         assert!(e.vp_disparity_px.is_some_and(|v| v < 1e-9));
         let d = e.intercept_disparity_px.unwrap_or([f64::NAN; 2]);
         assert!(d[0] < 1e-9 && d[1] < 1e-9, "{d:?}");
         assert!(e.base_width_px < 1e-9);
-        assert!(e.score().iter().all(|s| s.abs() < 1e-9), "{:?}", e.score());
+        assert!(e.canonical_base_width_px.is_some_and(|w| w < 0.5), "{e:?}");
+        assert!(e.score().iter().all(|s| s.abs() < 0.5), "{:?}", e.score());
     }
 
     #[test]
     fn each_signal_measures_its_own_keypoint() {
-        let prior = prior();
+        let labeler = labeler();
         let p = pairs(5);
-        // VP disparity 6 px; the right image's right intercept 9 px off its disparity.
-        let plain = stereo(&prior, 5, 6.0, [0.0, 9.0]);
+        // VP disparity 6 px; the right image's right intercept 9 px off its disparity (so that
+        // image's base width is 9 px off too).
+        let plain = stereo(labeler.prior(), 5, 6.0, [0.0, 9.0]);
         // Flip: the mirrored model puts the VP 4 px to the side, the left intercept 3 px.
         let mirrored: Vec<_> = plain
             .iter()
@@ -306,35 +335,44 @@ mod tests {
                 mirror(&m)
             })
             .collect();
-        let e = evidence(&prior, &p, &plain, &mirrored);
+        let e = evidence(&labeler, &p, &plain, &mirrored);
         assert!((e.vp_disparity_px.unwrap_or(0.0) - 6.0).abs() < 1e-9);
         let d = e.intercept_disparity_px.unwrap_or([f64::NAN; 2]);
         assert!(d[0].abs() < 1e-9 && (d[1] - 9.0).abs() < 1e-9, "{d:?}");
         assert!((e.flip_px[0] - 4.0).abs() < 1e-9, "{:?}", e.flip_px);
         assert!((e.flip_px[1] - 3.0).abs() < 1e-9, "{:?}", e.flip_px);
         assert!(e.flip_px[2].abs() < 1e-9, "{:?}", e.flip_px);
+        // The left images' widths are right; the right images' are 9 px off in the canonical
+        // frame too (their small VP shift barely changes the attitude).
+        assert!(e.base_width_px.abs() < 1e-9);
+        let canonical = e.canonical_base_width_px.unwrap_or(f64::NAN);
+        assert!((canonical - 9.0).abs() < 1.5, "{canonical}");
         let s = e.score();
-        assert!((s[0] - 10.0).abs() < 1e-9 && (s[1] - 3.0).abs() < 1e-9);
-        assert!((s[2] - 9.0).abs() < 1e-9);
+        assert!((s[0] - 6.0).abs() < 1e-9, "{s:?}");
+        assert_eq!(s[1], s[2]);
+        assert!((s[1] - canonical).abs() < 1e-9);
     }
 
     #[test]
-    fn a_wrong_vp_does_not_inflate_the_intercept_signals() {
-        let prior = prior();
+    fn a_wrong_vp_does_not_inflate_the_image_frame_intercept_signals() {
+        let labeler = labeler();
         let p = pairs(4);
-        let mut plain = stereo(&prior, 4, 0.0, [0.0; 2]);
+        let mut plain = stereo(labeler.prior(), 4, 0.0, [0.0; 2]);
         for t in &mut plain {
-            t.vanishing_point = [40.0, 10.0];
+            t.vanishing_point[0] -= 60.0;
         }
-        let e = evidence(&prior, &p, &plain, &plain);
+        let e = evidence(&labeler, &p, &plain, &plain);
         let d = e.intercept_disparity_px.unwrap_or([f64::NAN; 2]);
         assert!(d[0] < 1e-9 && d[1] < 1e-9);
-        assert!(e.score()[1] < 1e-9 && e.score()[2] < 1e-9);
+        assert!(e.base_width_px < 1e-9);
+        // The canonical width goes through the attitude the VP implies: a 60 px VP error is a
+        // heading of ~19 deg, which the canonical frame reads as a base-width error.
+        assert!(e.canonical_base_width_px.is_some_and(|w| w > 1.0), "{e:?}");
     }
 
     #[test]
-    fn monocular_targets_score_by_flip_alone() {
-        let prior = prior();
+    fn monocular_targets_score_by_flip_and_the_image_frame_width() {
+        let labeler = labeler();
         let p: Vec<TargetPair> = (0..3)
             .map(|i| TargetPair {
                 frame: i,
@@ -343,40 +381,68 @@ mod tests {
                 roll: 0.0,
             })
             .collect();
-        let plain = vec![triple([160.0, 96.0], 20.0, 290.0); 3];
-        let mirrored = vec![triple([162.0, 96.0], 20.0, 290.0); 3];
-        let e = evidence(&prior, &p, &plain, &mirrored);
+        let w = labeler.prior().base_width_px;
+        let plain = vec![triple([160.0, 96.0], 20.0, 20.0 + w + 4.0); 3];
+        let mirrored: Vec<_> = plain
+            .iter()
+            .map(|t| {
+                let mut m = *t;
+                m.vanishing_point[0] += 2.0;
+                m
+            })
+            .collect();
+        let e = evidence(&labeler, &p, &plain, &mirrored);
         assert_eq!(e.vp_disparity_px, None);
         assert_eq!(e.intercept_disparity_px, None);
-        assert_eq!(e.score(), [2.0, 0.0, 0.0]);
+        assert_eq!(e.canonical_base_width_px, None);
+        let s = e.score();
+        assert!(
+            (s[0] - 2.0).abs() < 1e-9 && (s[1] - 4.0).abs() < 1e-9,
+            "{s:?}"
+        );
     }
 
-    fn with_scores(s: [f64; 3]) -> Evidence {
+    fn with_scores(vp: f64, width: f64) -> Evidence {
         Evidence {
-            vp_disparity_px: Some(s[0]),
+            vp_disparity_px: Some(vp),
             flip_px: [0.0; 3],
-            intercept_disparity_px: Some([s[1], s[2]]),
-            base_width_px: 0.0,
+            intercept_disparity_px: Some([0.0; 2]),
+            base_width_px: width,
+            canonical_base_width_px: Some(0.0),
         }
     }
 
     #[test]
     fn the_rule_keeps_only_a_step_better_on_one_keypoint_and_worse_on_none() {
         let rule = EvidenceRule::default();
-        let before = with_scores([40.0, 20.0, 20.0]);
+        let before = with_scores(40.0, 20.0);
         // Better VP, intercepts unchanged: kept.
-        let v = rule.judge(&before, &with_scores([10.0, 20.0, 20.0]));
+        let v = rule.judge(&before, &with_scores(10.0, 20.0));
         assert!(v.kept, "{}", v.why);
         assert!(v.why.contains("VP"), "{}", v.why);
-        // Much better VP, but the left intercept 30 % worse: rejected, and the reason names it.
-        let v = rule.judge(&before, &with_scores([5.0, 26.0, 20.0]));
+        // Much better VP, but the intercepts' width 30 % worse: undone, and the reason names it.
+        let v = rule.judge(&before, &with_scores(5.0, 26.0));
         assert!(!v.kept);
-        assert!(v.why.contains("left"), "{}", v.why);
-        // Changes inside the slack are no change: nothing better, rejected.
-        let v = rule.judge(&before, &with_scores([39.5, 19.6, 20.4]));
+        assert!(
+            v.why.contains("left") && v.why.contains("right"),
+            "{}",
+            v.why
+        );
+        // Any rise beyond the slack is worse (`max_worse` 0): undone.
+        let v = rule.judge(&before, &with_scores(10.0, 20.6));
+        assert!(!v.kept, "{}", v.why);
+        // Changes inside the slack are no change: nothing better, undone.
+        let v = rule.judge(&before, &with_scores(39.7, 19.8));
+        assert!(!v.kept, "{}", v.why);
+        assert!(v.why.contains("no keypoint better"), "{}", v.why);
+        // Better by less than `min_better` (15 %) is not better.
+        let v = rule.judge(&before, &with_scores(35.0, 20.0));
         assert!(!v.kept, "{}", v.why);
         // A non-finite score is never kept.
-        let v = rule.judge(&before, &with_scores([f64::NAN, 1.0, 1.0]));
+        let v = rule.judge(&before, &with_scores(f64::NAN, 1.0));
         assert!(!v.kept);
+        // The worst ratio over the keypoints.
+        let r = rule.worst_ratio(&before, &with_scores(10.0, 30.0));
+        assert!((r - 1.5).abs() < 1e-12, "{r}");
     }
 }

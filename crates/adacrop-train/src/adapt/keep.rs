@@ -140,7 +140,7 @@ impl Ctx<'_> {
             .iter()
             .map(|p| flip_triple_horizontal(&p.keypoints, width))
             .collect();
-        let e = evidence::evidence(labeler.prior(), &self.target.pairs, &plain, &mirrored);
+        let e = evidence::evidence(labeler, &self.target.pairs, &plain, &mirrored);
         report.evidence.push(StepEvidence {
             step: step.to_string(),
             evidence: e,

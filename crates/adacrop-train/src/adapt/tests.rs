@@ -25,6 +25,16 @@ use crate::trainer::{Trainer, seeded};
 
 type R = Result<(), Box<dyn std::error::Error>>;
 
+/// The fixture tests run one at a time: two training runs sharing rayon's pool at once can split
+/// its parallel reductions differently, and these tests compare exact weights and counts.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    ONE_AT_A_TIME
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
 fn synth(dir: &Path, domain: &str, frames: usize, seed: u64, splits: &str) -> R {
     let synth = Synthesizer::new(
         Domain::resolve(domain)?,
@@ -152,6 +162,7 @@ fn dir_bytes(dir: &Path) -> Result<Vec<(String, Vec<u8>)>, std::io::Error> {
 /// One fixture for the end-to-end tests (training the source takes a few seconds).
 #[test]
 fn adapt_end_to_end_on_a_tiny_target() -> R {
+    let _serial = one_at_a_time();
     let fx = Fixture::new()?;
     let source_ckpt = fx.source().join("checkpoint");
     let before = dir_bytes(&source_ckpt)?;
@@ -378,6 +389,7 @@ fn adapt_end_to_end_on_a_tiny_target() -> R {
 /// keeps the source weights byte for byte.
 #[test]
 fn the_evidence_rule_keeps_the_source_unless_a_step_beats_it() -> R {
+    let _serial = one_at_a_time();
     let fx = Fixture::new()?;
     let mut c = tiny_config(Method::Geometric);
     c.stage2.keep = super::KeepRule::Evidence;
@@ -388,11 +400,10 @@ fn the_evidence_rule_keeps_the_source_unless_a_step_beats_it() -> R {
     assert_eq!(steps[..2], ["AdaBN", "stage 1"], "{steps:?}");
     assert!(r.decisions.iter().all(|d| !d.verdict.kept));
     assert!(r.decisions.iter().all(|d| d.predecessor == "before"));
-    assert!(
-        r.decisions
-            .iter()
-            .all(|d| d.verdict.why.contains("no keypoint better"))
-    );
+    // Each undone step says why: nothing better, or a keypoint worse.
+    assert!(r.decisions.iter().all(|d| {
+        d.verdict.why.contains("no keypoint better") || d.verdict.why.contains("worse")
+    }));
     assert_eq!(r.kept.as_ref().map(|k| k.step.as_str()), Some("before"));
     let weights = |dir: PathBuf| std::fs::read(dir.join("decoder.safetensors"));
     let run = AdaptRun::new(fx.root.join("strict"));
