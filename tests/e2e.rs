@@ -88,7 +88,7 @@ fn synth_train_eval_adapt_eval() -> R {
         "the 4 val frames are evaluated (not the adapt frames)"
     );
     for l1 in before {
-        assert!(l1.is_finite() && l1 >= 0.0 && l1 < 2000.0, "before L1 {l1}");
+        assert!((0.0..2000.0).contains(&l1), "before L1 {l1}");
     }
     let mut pngs: Vec<_> = std::fs::read_dir(&overlays)?
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -130,7 +130,7 @@ fn synth_train_eval_adapt_eval() -> R {
         for it in iterations {
             let images = it["counts"]["images"].as_u64().ok_or("images")?;
             assert!(
-                images >= 1 && images <= 12,
+                (1..=12).contains(&images),
                 "pseudo-labelled images {images} of 12"
             );
         }

@@ -45,26 +45,26 @@ impl adacrop_data::Progress for Bar {
     }
 
     fn inc(&self, n: u64) {
-        if let Ok(slot) = self.bar.lock() {
-            if let Some(pb) = slot.as_ref() {
-                pb.inc(n);
-            }
+        if let Ok(slot) = self.bar.lock()
+            && let Some(pb) = slot.as_ref()
+        {
+            pb.inc(n);
         }
     }
 
     fn status(&self, status: &str) {
-        if let Ok(slot) = self.bar.lock() {
-            if let Some(pb) = slot.as_ref() {
-                pb.set_prefix(status.to_string());
-            }
+        if let Ok(slot) = self.bar.lock()
+            && let Some(pb) = slot.as_ref()
+        {
+            pb.set_prefix(status.to_string());
         }
     }
 
     fn finish(&self) {
-        if let Ok(mut slot) = self.bar.lock() {
-            if let Some(pb) = slot.take() {
-                pb.finish();
-            }
+        if let Ok(mut slot) = self.bar.lock()
+            && let Some(pb) = slot.take()
+        {
+            pb.finish();
         }
     }
 }

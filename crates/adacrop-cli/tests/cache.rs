@@ -159,8 +159,11 @@ fn bad_arguments_are_clear_errors() -> TestResult {
     Ok(())
 }
 
+/// `(tensor name, f32 values)` pairs.
+type Tensors = Vec<(String, Vec<f32>)>;
+
 /// Every `(tensor name, f32 values)` of a cache folder, sorted by name.
-fn cache_contents(root: &Path) -> Result<Vec<(String, Vec<f32>)>, Box<dyn std::error::Error>> {
+fn cache_contents(root: &Path) -> Result<Tensors, Box<dyn std::error::Error>> {
     use adacrop_model::cache::{CacheDtype, FeatureCache, FeatureKey};
     use adacrop_model::encoder::{EncoderSpec, build_encoder};
     let encoder = build_encoder(

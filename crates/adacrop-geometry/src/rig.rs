@@ -380,8 +380,11 @@ enum FieldKind {
     OptionalNumber,
 }
 
-/// The rig schema: section, then (dotted name, key, kind) for each field.
-const RIG_SCHEMA: [(&str, &[(&str, &str, FieldKind)]); 3] = [
+/// One field of the rig schema: dotted name, key, kind.
+type SchemaField = (&'static str, &'static str, FieldKind);
+
+/// The rig schema: section, then its fields.
+const RIG_SCHEMA: [(&str, &[SchemaField]); 3] = [
     (
         "camera",
         &[
@@ -528,7 +531,8 @@ mod tests {
     #[test]
     fn every_value_error_names_its_field() {
         use serde_json::json;
-        let cases: Vec<(&str, Box<dyn FnOnce(&mut Rig)>)> = vec![
+        type Edit = Box<dyn FnOnce(&mut Rig)>;
+        let cases: Vec<(&str, Edit)> = vec![
             ("camera.width", Box::new(|r| r.camera.width = 1)),
             ("camera.height", Box::new(|r| r.camera.height = 0)),
             ("camera.fx", Box::new(|r| r.camera.fx = -177.0)),

@@ -455,7 +455,7 @@ fn main() {
         profile_layers(reps, grids[0]);
     }
     println!("\nPyTorch (benches/decoder_torch.py), same machine, same run:");
-    let Some(torch) = torch_results(quick, &grids, &batches) else {
+    let Some(torch) = torch_results(quick, grids, batches) else {
         println!("  skipped");
         return;
     };

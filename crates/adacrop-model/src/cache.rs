@@ -401,9 +401,11 @@ fn shard_number(name: &str) -> Option<u64> {
         .ok()
 }
 
-/// The tensors a shard's safetensors header lists, as `name -> (offset in the file, bytes)`,
-/// reading only the header.
-fn shard_header(path: &Path) -> Result<HashMap<String, (u64, u64)>, CacheError> {
+/// A shard's tensors as listed by its safetensors header: `name -> (offset in the file, bytes)`.
+type ShardHeader = HashMap<String, (u64, u64)>;
+
+/// The tensors a shard's safetensors header lists, reading only the header.
+fn shard_header(path: &Path) -> Result<ShardHeader, CacheError> {
     let bad = |message: String| CacheError::Safetensors {
         path: path.to_path_buf(),
         message,
@@ -572,7 +574,7 @@ impl FeatureCache {
         // that cannot be parsed (or a shard gone meanwhile) drops the shard's entries; any
         // other I/O error is an error, so that a passing fault never deletes a good shard.
         let listed: HashSet<&String> = index.entries.values().map(|e| &e.shard).collect();
-        let mut headers: HashMap<String, Option<HashMap<String, (u64, u64)>>> = HashMap::new();
+        let mut headers: HashMap<String, Option<ShardHeader>> = HashMap::new();
         for shard in listed.into_iter().filter(|s| shards.contains_key(*s)) {
             let header = match shard_header(&dir.join(shard)) {
                 Ok(header) => Some(header),
@@ -976,6 +978,9 @@ pub fn ensure_dataset_features(
     ensure_dataset_features_with(dataset_dir, frames, encoder, &options, progress)
 }
 
+/// A frame's id, its left image's path and content hash, and its right image's (if any).
+type HashedFrame = (String, PathBuf, String, Option<(PathBuf, String)>);
+
 /// [`ensure_dataset_features`] with explicit options.
 pub fn ensure_dataset_features_with(
     dataset_dir: &Path,
@@ -990,7 +995,7 @@ pub fn ensure_dataset_features_with(
         .unwrap_or_else(|| default_cache_root(dataset_dir));
     let cache = FeatureCache::open(&root, &encoder.id(), options.dtype)?;
     progress.start(frames.len() as u64, "hashing");
-    let hashed: Vec<(String, PathBuf, String, Option<(PathBuf, String)>)> = frames
+    let hashed: Vec<HashedFrame> = frames
         .par_iter()
         .map(|frame| {
             let left = Dataset::image_path(dataset_dir, &frame.left);

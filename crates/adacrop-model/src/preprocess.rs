@@ -250,13 +250,9 @@ mod tests {
         let img = RgbImage::from_fn(8, 2, |x, _| image::Rgb([(x * 10) as u8, 0, 0]));
         let out = resize_planar(&img, 4, 2)?;
         // Interior outputs: the tent of half-width 2 centred at 2x+0.5 averages to the centre.
-        for x in 1..3 {
+        for (x, &got) in out.iter().enumerate().take(3).skip(1) {
             let expected = (2.0 * x as f32 + 0.5) * 10.0 / 255.0;
-            assert!(
-                (out[x] - expected).abs() < 1e-5,
-                "x={x}: {} vs {expected}",
-                out[x]
-            );
+            assert!((got - expected).abs() < 1e-5, "x={x}: {got} vs {expected}");
         }
         Ok(())
     }

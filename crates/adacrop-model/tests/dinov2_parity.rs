@@ -22,10 +22,11 @@ fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/dinov2")
 }
 
+/// Shape and f32 data of each tensor, by name.
+type Tensors = HashMap<String, (Vec<usize>, Vec<f32>)>;
+
 /// `(name, shape, f32 data)` of a safetensors file's f32 tensors.
-fn read_f32(
-    path: &Path,
-) -> Result<HashMap<String, (Vec<usize>, Vec<f32>)>, Box<dyn std::error::Error>> {
+fn read_f32(path: &Path) -> Result<Tensors, Box<dyn std::error::Error>> {
     let bytes = std::fs::read(path)?;
     let st = SafeTensors::deserialize(&bytes)?;
     let mut out = HashMap::new();

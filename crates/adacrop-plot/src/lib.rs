@@ -83,9 +83,10 @@ pub enum PlotError {
     Write {
         /// The PNG's path.
         path: PathBuf,
-        /// What went wrong.
+        /// What went wrong (boxed: a data error is large, and every plot call returns this
+        /// type).
         #[source]
-        source: adacrop_data::DataError,
+        source: Box<adacrop_data::DataError>,
     },
 }
 
@@ -110,7 +111,7 @@ fn check_panel_count(count: usize) -> Result<(), PlotError> {
 fn write_png(path: &std::path::Path, image: &image::RgbImage) -> Result<(), PlotError> {
     adacrop_data::write_png_atomic(path, image).map_err(|source| PlotError::Write {
         path: path.to_path_buf(),
-        source,
+        source: Box::new(source),
     })
 }
 

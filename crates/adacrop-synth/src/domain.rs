@@ -267,10 +267,10 @@ pub fn available_domains() -> Vec<String> {
         if let Ok(entries) = std::fs::read_dir(&dir) {
             for e in entries.flatten() {
                 let p = e.path();
-                if p.extension().is_some_and(|x| x == "json") {
-                    if let Some(stem) = p.file_stem() {
-                        names.push(stem.to_string_lossy().into_owned());
-                    }
+                if p.extension().is_some_and(|x| x == "json")
+                    && let Some(stem) = p.file_stem()
+                {
+                    names.push(stem.to_string_lossy().into_owned());
                 }
             }
         }

@@ -83,12 +83,12 @@ impl PoseRanges {
                 )));
             }
         }
-        if let Some(o) = self.max_offset_m {
-            if !o.is_finite() || o < 0.0 {
-                return Err(SynthError::Request(format!(
-                    "lateral offset bound must be >= 0 m, got {o}"
-                )));
-            }
+        if let Some(o) = self.max_offset_m
+            && (!o.is_finite() || o < 0.0)
+        {
+            return Err(SynthError::Request(format!(
+                "lateral offset bound must be >= 0 m, got {o}"
+            )));
         }
         Ok(())
     }
@@ -382,13 +382,13 @@ pub fn generate(
     }
     let splits = spec.splits.assign(spec.frames)?;
     let physical = synth.rig.field.max_lateral_offset_m();
-    if let Some(m) = spec.poses.max_offset_m {
-        if !(m <= physical) {
-            return Err(SynthError::Request(format!(
-                "--max-offset-m {m} is beyond the physical bound {physical:.3} m of this rig \
-                 (row spacing / 2 - robot width / 2, where a wheel touches a row)"
-            )));
-        }
+    if let Some(m) = spec.poses.max_offset_m
+        && !(m <= physical)
+    {
+        return Err(SynthError::Request(format!(
+            "--max-offset-m {m} is beyond the physical bound {physical:.3} m of this rig \
+             (row spacing / 2 - robot width / 2, where a wheel touches a row)"
+        )));
     }
     let stereo = synth.rig.camera.is_stereo();
     // A dataset.json already there describes the images about to be replaced: remove it first,

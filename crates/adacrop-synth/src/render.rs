@@ -185,8 +185,8 @@ fn sky(look: &Look, d: V3) -> Lin {
     }
     let cs = dot(dn, look.sun).max(0.0);
     let glow = 0.15 * cs.powi(8) + 3.0 * cs.powi(512);
-    for ch in 0..3 {
-        c[ch] += look.sun_rad[ch] * glow;
+    for (channel, sun) in c.iter_mut().zip(look.sun_rad) {
+        *channel += sun * glow;
     }
     c
 }

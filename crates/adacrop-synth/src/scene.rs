@@ -342,9 +342,10 @@ impl Builder<'_> {
         self.tris.push(Tri { p, c });
     }
 
-    fn quad(&mut self, a: V3, b: V3, c: V3, d: V3, ca: Lin, cb: Lin, cc: Lin, cd: Lin) {
-        self.tri([a, b, c], [ca, cb, cc]);
-        self.tri([a, c, d], [ca, cc, cd]);
+    /// The quad `p[0] p[1] p[2] p[3]` (in order around it) with colours `c`, as two triangles.
+    fn quad(&mut self, p: [V3; 4], c: [Lin; 4]) {
+        self.tri([p[0], p[1], p[2]], [c[0], c[1], c[2]]);
+        self.tri([p[0], p[2], p[3]], [c[0], c[2], c[3]]);
     }
 
     /// A curved ribbon leaf from `base`: azimuth `psi`, base elevation `rise`, total downward turn
@@ -392,7 +393,7 @@ impl Builder<'_> {
             let sb = self.look.shade(mulv(prev_c, 0.92), n0, b[2], true);
             let sc = self.look.shade(mulv(col, 0.92), n1, c[2], true);
             let sd = self.look.shade(col, n1, d[2], true);
-            self.quad(a, b, c, d, sa, sb, sc, sd);
+            self.quad([a, b, c, d], [sa, sb, sc, sd]);
             prev = p;
             prev_w = w;
             prev_c = col;
@@ -425,7 +426,7 @@ impl Builder<'_> {
             let c1 = self.look.shade(albedo, d1, p1[2], false);
             let c2 = self.look.shade(albedo, d1, p2[2], false);
             let c3 = self.look.shade(albedo, d0, p3[2], false);
-            self.quad(p0, p1, p2, p3, c0, c1, c2, c3);
+            self.quad([p0, p1, p2, p3], [c0, c1, c2, c3]);
         }
     }
 }
@@ -641,8 +642,8 @@ fn blob(
             let c = (i + 1) * segs + (j + 1) % segs;
             let d = (i + 1) * segs + j;
             b.quad(
-                verts[a], verts[bb], verts[c], verts[d], shaded[a], shaded[bb], shaded[c],
-                shaded[d],
+                [verts[a], verts[bb], verts[c], verts[d]],
+                [shaded[a], shaded[bb], shaded[c], shaded[d]],
             );
         }
     }
@@ -655,14 +656,13 @@ fn marker(b: &mut Builder, m: &MarkerPlant, x: f32, y: f32) {
     let len = m.length_m as f32;
     let col = b.look.shade_ground(lin(m.color), 1.0);
     b.quad(
-        [x - hw, y, 0.0],
-        [x + hw, y, 0.0],
-        [x + hw, y + len, 0.0],
-        [x - hw, y + len, 0.0],
-        col,
-        col,
-        col,
-        col,
+        [
+            [x - hw, y, 0.0],
+            [x + hw, y, 0.0],
+            [x + hw, y + len, 0.0],
+            [x - hw, y + len, 0.0],
+        ],
+        [col; 4],
     );
 }
 
@@ -703,7 +703,7 @@ pub(crate) fn build(domain: &Domain, row_spacing: f64, look: &Look, rng: &mut Ch
             };
             let x = row_x + dx;
             // Rows beyond the corridor's neighbours are mostly occluded: coarser detail.
-            let outer = if i < -2 || i > 1 { 2.0 } else { 1.0 };
+            let outer = if (-2..=1).contains(&i) { 1.0 } else { 2.0 };
             let dist = outer * (here * here + x * x).sqrt();
             b.begin();
             match &domain.plant {
@@ -851,14 +851,13 @@ pub(crate) fn build(domain: &Domain, row_spacing: f64, look: &Look, rng: &mut Ch
                     let hi_c = look.shade(cl, [-row_x.signum(), 0.0, 0.3], top, true);
                     b.begin();
                     b.quad(
-                        [row_x, y, z_lo],
-                        [row_x, y + len * 1.05, z_lo],
-                        [row_x, y + len * 1.05, top],
-                        [row_x, y, top],
-                        lo_c,
-                        lo_c,
-                        hi_c,
-                        hi_c,
+                        [
+                            [row_x, y, z_lo],
+                            [row_x, y + len * 1.05, z_lo],
+                            [row_x, y + len * 1.05, top],
+                            [row_x, y, top],
+                        ],
+                        [lo_c, lo_c, hi_c, hi_c],
                     );
                     b.end();
                     y += len;

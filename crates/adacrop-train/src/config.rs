@@ -388,13 +388,13 @@ impl SourceTrainConfig {
         if self.encoder.name.is_empty() {
             return Err(invalid("encoder.name", "must not be empty"));
         }
-        if let Some([h, w]) = self.encoder.input_size {
-            if h == 0 || w == 0 || h % PATCH != 0 || w % PATCH != 0 {
-                return Err(invalid(
-                    "encoder.input_size",
-                    format!("must be positive multiples of {PATCH}, got [{h}, {w}]"),
-                ));
-            }
+        if let Some([h, w]) = self.encoder.input_size
+            && (h == 0 || w == 0 || !h.is_multiple_of(PATCH) || !w.is_multiple_of(PATCH))
+        {
+            return Err(invalid(
+                "encoder.input_size",
+                format!("must be positive multiples of {PATCH}, got [{h}, {w}]"),
+            ));
         }
         if self.epochs == 0 {
             return Err(invalid("epochs", "must be at least 1"));

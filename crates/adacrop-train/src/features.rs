@@ -48,17 +48,17 @@ pub fn split_images(
                 keypoints: left_kp,
             });
         }
-        if selection == ImageSelection::LeftAndRight {
-            if let Some(right) = &frame.right {
-                let right_kp = frame.keypoints.and_then(|k| k.right);
-                if !labelled_only || right_kp.is_some() {
-                    out.push(ImageRef {
-                        frame: index,
-                        side: Side::Right,
-                        path: right.clone(),
-                        keypoints: right_kp,
-                    });
-                }
+        if selection == ImageSelection::LeftAndRight
+            && let Some(right) = &frame.right
+        {
+            let right_kp = frame.keypoints.and_then(|k| k.right);
+            if !labelled_only || right_kp.is_some() {
+                out.push(ImageRef {
+                    frame: index,
+                    side: Side::Right,
+                    path: right.clone(),
+                    keypoints: right_kp,
+                });
             }
         }
     }
@@ -77,7 +77,8 @@ pub struct FeatureTable {
 enum Store {
     Memory(HashMap<(usize, bool), Vec<f32>>),
     Cache {
-        cache: FeatureCache,
+        /// Boxed: a cache handle is far larger than the in-memory variant.
+        cache: Box<FeatureCache>,
         /// Per image: its content hash.
         hashes: Vec<String>,
     },
@@ -192,7 +193,7 @@ impl FeatureTable {
             dim: encoder.dim(),
             grid,
             store: Store::Cache {
-                cache: features.cache,
+                cache: Box::new(features.cache),
                 hashes,
             },
         })

@@ -353,11 +353,11 @@ fn recompute_best(log: &mut TrainLog) {
     log.best_epoch = None;
     log.best_val_mean_l1_px = None;
     for r in &log.epochs {
-        if let Some(v) = r.val_mean_l1_px {
-            if log.best_val_mean_l1_px.is_none_or(|b| v < b) {
-                log.best_epoch = Some(r.epoch);
-                log.best_val_mean_l1_px = Some(v);
-            }
+        if let Some(v) = r.val_mean_l1_px
+            && log.best_val_mean_l1_px.is_none_or(|b| v < b)
+        {
+            log.best_epoch = Some(r.epoch);
+            log.best_val_mean_l1_px = Some(v);
         }
     }
 }

@@ -77,7 +77,7 @@ pub fn parse_input_size(text: &str) -> anyhow::Result<(usize, usize)> {
     let Some((h, w)) = parsed else {
         bail!("invalid --input-size `{text}`: expected HxW in pixels, e.g. 224x308");
     };
-    if h == 0 || w == 0 || h % PATCH != 0 || w % PATCH != 0 {
+    if h == 0 || w == 0 || !h.is_multiple_of(PATCH) || !w.is_multiple_of(PATCH) {
         bail!(
             "invalid --input-size `{text}`: height and width must be positive multiples of \
              {PATCH} (e.g. 224x308)"

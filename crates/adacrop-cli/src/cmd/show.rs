@@ -79,10 +79,10 @@ impl FrameRange {
                 }
             }
         };
-        if let Some(end) = range.end {
-            if end <= range.start {
-                bail!("--frames {text:?} is empty (use A..B with A < B)");
-            }
+        if let Some(end) = range.end
+            && end <= range.start
+        {
+            bail!("--frames {text:?} is empty (use A..B with A < B)");
         }
         Ok(range)
     }

@@ -133,26 +133,37 @@ impl Clock {
     }
 }
 
-fn synthesize(
-    domain_name: &str,
-    rig: &Rig,
+/// One dataset the demo renders.
+struct SynthJob<'a> {
+    /// Domain name.
+    domain: &'a str,
+    /// The rig it is seen with.
+    rig: &'a Rig,
+    /// Frames in all.
     frames: usize,
-    splits: &str,
+    /// The split plan, e.g. `val=30`.
+    splits: String,
+    /// Seed of the dataset.
     seed: u64,
+}
+
+fn synthesize(
+    job: &SynthJob,
     supersample: usize,
     out: &Path,
     progress: &dyn Progress,
 ) -> anyhow::Result<adacrop_data::Dataset> {
+    let domain_name = job.domain;
     let domain = Domain::resolve(domain_name)?;
-    let synth = Synthesizer::new(domain, rig, RenderOptions { supersample })?;
+    let synth = Synthesizer::new(domain, job.rig, RenderOptions { supersample })?;
     let spec = GenerateSpec {
-        frames,
-        seed,
-        splits: SplitPlan::parse(splits)?,
+        frames: job.frames,
+        seed: job.seed,
+        splits: SplitPlan::parse(&job.splits)?,
         poses: PoseRanges::default(),
     };
-    Ok(adacrop_synth::generate(&synth, &spec, out, progress)
-        .with_context(|| format!("rendering {domain_name} into {}", out.display()))?)
+    adacrop_synth::generate(&synth, &spec, out, progress)
+        .with_context(|| format!("rendering {domain_name} into {}", out.display()))
 }
 
 fn target_rig(plan: &plan::TargetPlan) -> anyhow::Result<Rig> {
@@ -193,16 +204,14 @@ pub fn run_demo(
             plan.source_domain, plan.source_frames
         ),
         || {
-            synthesize(
-                plan.source_domain,
-                &source_rig,
-                plan.source_frames,
-                &format!("val={}", plan.source_val),
-                plan.seed,
-                plan.supersample,
-                &source_dir,
-                progress,
-            )
+            let job = SynthJob {
+                domain: plan.source_domain,
+                rig: &source_rig,
+                frames: plan.source_frames,
+                splits: format!("val={}", plan.source_val),
+                seed: plan.seed,
+            };
+            synthesize(&job, plan.supersample, &source_dir, progress)
         },
     )?;
     let mut target_rigs = Vec::new();
@@ -214,16 +223,14 @@ pub fn run_demo(
                 t.domain, plan.target_adapt, plan.target_val
             ),
             || {
-                synthesize(
-                    t.domain,
-                    &rig,
-                    plan.target_adapt + plan.target_val,
-                    &format!("adapt={},val={}", plan.target_adapt, plan.target_val),
-                    plan.seed.wrapping_mul(1000).wrapping_add(k as u64 + 1),
-                    plan.supersample,
-                    &folder.data(t.domain),
-                    progress,
-                )
+                let job = SynthJob {
+                    domain: t.domain,
+                    rig: &rig,
+                    frames: plan.target_adapt + plan.target_val,
+                    splits: format!("adapt={},val={}", plan.target_adapt, plan.target_val),
+                    seed: plan.seed.wrapping_mul(1000).wrapping_add(k as u64 + 1),
+                };
+                synthesize(&job, plan.supersample, &folder.data(t.domain), progress)
             },
         )?;
         target_rigs.push(dataset.rig);
@@ -418,7 +425,7 @@ pub fn run_demo(
         timings: clock.timings.clone(),
         total_seconds: clock.start.elapsed().as_secs_f64(),
     };
-    write_report(&folder, &report)?;
+    write_report(folder, &report)?;
     Ok(report)
 }
 

@@ -17,16 +17,16 @@
 //!   a constant row offset `s` and the padding ring of `G` keeps products from crossing image
 //!   borders.
 //!
-//! On **flex** ([`kernels`]) the forward pass and both gradients run on one zero-padded,
+//! On **flex** (`kernels`) the forward pass and both gradients run on one zero-padded,
 //! channels-last copy per operand, where the three taps of a kernel row are adjacent rows, so
 //! each product is three GEMMs the `gemm` crate reads in place (no im2col buffer; flex's own
 //! `conv2d` builds tiled im2col copies).
 //! The up-sampled convolution (`up_conv3x3`, the first convolution of each decoder block)
-//! runs at the input's resolution instead ([`upconv`]): the channel mixing commutes with the
+//! runs at the input's resolution instead (`upconv`): the channel mixing commutes with the
 //! up-sampling, so its three products multiply at a quarter of the pixels.
 //!
 //! On other backends (wgpu) the forward is the backend's `conv2d` and the gradients are the two
-//! formulas above written with backend tensor ops ([`input_grad`], [`weight_grad`]).
+//! formulas above written with backend tensor ops (`input_grad`, `weight_grad`).
 //!
 //! Both formulas are the textbook identities of convolution backpropagation; the tests compare
 //! them (and the flex kernels) with burn's own `conv2d` and its gradients.
@@ -133,9 +133,9 @@ impl Conv3x3Backend for burn::backend::Cube {}
 /// The backward pass of [`Conv3x3Backend::conv3x3`] and [`Conv3x3Backend::up_conv3x3`]: the
 /// forward keeps what the backward will need ([`Conv3x3Grads::Saved`]), and the backward
 /// computes the gradients with respect to the input and the weight, each only when asked for.
-/// On other backends (wgpu) they are the generic formulas ([`input_grad`], [`weight_grad`]);
-/// flex runs the kernels of [`kernels`] and [`upconv`] and keeps the forward's GEMM operand for
-/// the weight gradient rather than building it again.
+/// On other backends (wgpu) they are the generic formulas (`input_grad`, `weight_grad`);
+/// flex runs the kernels of the `kernels` and `upconv` modules and keeps the forward's GEMM
+/// operand for the weight gradient rather than building it again.
 pub trait Conv3x3Grads: Backend {
     /// What the backward step keeps of the forward.
     type Saved: Clone + Send + std::fmt::Debug + 'static;
@@ -507,7 +507,7 @@ fn tracked_conv<B: Backend + Conv3x3Backend + Conv3x3Grads, C: CheckpointStrateg
 
 /// Bilinear x2 up-sampling (half-pixel centres, PyTorch `align_corners=False`) of `x`
 /// `[N, Cin, h, w]` followed by a 3x3 convolution with `weight` `[Cout, Cin, 3, 3]` ->
-/// `[N, Cout, 2h, 2w]`, as one op (on flex computed at the input's resolution, [`upconv`]: a
+/// `[N, Cout, 2h, 2w]`, as one op (on flex computed at the input's resolution, `upconv`: a
 /// quarter of the multiply-adds of convolving the up-sampled batch).
 pub fn up_conv3x3(x: Tensor<4>, weight: Tensor<4>) -> Tensor<4> {
     Tensor::from_dispatch(<Dispatch as Conv3x3Backend>::up_conv3x3(

@@ -374,7 +374,7 @@ impl BuiltinEncoder {
     /// If `images.len() != n * 3 * H * W` for the given `(H, W)` or a size is not a multiple of 14.
     pub fn encode_planar(images: &[f32], n: usize, height: usize, width: usize) -> Vec<f32> {
         assert!(
-            height % PATCH == 0 && width % PATCH == 0 && height > 0 && width > 0,
+            height.is_multiple_of(PATCH) && width.is_multiple_of(PATCH) && height > 0 && width > 0,
             "builtin encoder: input {height}x{width} is not a multiple of {PATCH}"
         );
         let per = 3 * height * width;

@@ -125,10 +125,13 @@ pub fn build_encoder(
     spec: &EncoderSpec,
     device: &Device,
 ) -> Result<Box<dyn Encoder>, EncoderError> {
-    if let Some((height, width)) = spec.input_size {
-        if height == 0 || width == 0 || height % PATCH != 0 || width % PATCH != 0 {
-            return Err(EncoderError::BadInputSize { height, width });
-        }
+    if let Some((height, width)) = spec.input_size
+        && (height == 0
+            || width == 0
+            || !height.is_multiple_of(PATCH)
+            || !width.is_multiple_of(PATCH))
+    {
+        return Err(EncoderError::BadInputSize { height, width });
     }
     match spec.name.as_str() {
         "builtin" => {

@@ -209,10 +209,10 @@ pub(crate) fn resolve(
     }
     agree("num_channels", cfg.num_channels, facts.channels)?;
     let dim = agree("hidden_size", cfg.hidden_size, facts.dim)?;
-    if let Some(p) = cfg.patch_size.map(IntOrPair::pair) {
-        if p != (facts.patch, facts.patch) {
-            return Err(mismatch("patch_size", format!("{p:?}"), facts.patch));
-        }
+    if let Some(p) = cfg.patch_size.map(IntOrPair::pair)
+        && p != (facts.patch, facts.patch)
+    {
+        return Err(mismatch("patch_size", format!("{p:?}"), facts.patch));
     }
     let patch = facts.patch;
     let grid_tokens = facts.pos_tokens.saturating_sub(1);
