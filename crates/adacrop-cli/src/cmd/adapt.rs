@@ -265,5 +265,8 @@ fn print_summary(run: &AdaptRun, report: &AdaptReport) {
             p.after, p.mean_l1_px[0], p.mean_l1_px[1], p.mean_l1_px[2]
         );
     }
+    if let Some(k) = &report.kept {
+        println!("checkpoint/ holds the weights after: {}", k.step);
+    }
     println!("run folder: {}", run.root.display());
 }
