@@ -1320,7 +1320,12 @@ mod tests {
         FieldResult {
             seed,
             name: format!("random-{seed}"),
-            kind: if seed % 2 == 0 { "orchard" } else { "corn" }.to_string(),
+            kind: if seed.is_multiple_of(2) {
+                "orchard"
+            } else {
+                "corn"
+            }
+            .to_string(),
             description: "a drawn field".to_string(),
             before_l1_px: before,
             seconds: 10.0 * seed as f64,

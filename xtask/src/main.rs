@@ -38,7 +38,7 @@ fn main() -> anyhow::Result<()> {
         _ => {
             eprintln!(
                 "usage: cargo xtask <task>\n\n\
-                 tasks:\n  ci         fmt check, tidy, the README's test command ({}), a check of the wgpu feature\n  \
+                 tasks:\n  ci         fmt check, tidy, the README's test command ({}), clippy and rustdoc with warnings as errors, a check of the wgpu feature\n  \
                  tidy       check that every source file opens with a `//!` line\n  \
                  bench [synth|encoders|decoder|dinov2|adapt|all]  run the benchmarks (release)\n  \
                  fixtures   regenerate the DINOv2 reference fixtures (needs python3 with torch, transformers)\n  \
@@ -80,6 +80,22 @@ fn ci() -> anyhow::Result<()> {
     cargo(&["fmt", "--all", "--", "--check"])?;
     report_tidy(&tidy(&workspace_root())?)?;
     cargo(TEST_COMMAND)?;
+    cargo(&[
+        "clippy",
+        "--release",
+        "--workspace",
+        "--all-targets",
+        "--",
+        "-D",
+        "warnings",
+    ])?;
+    // Warnings as errors in the API docs, for this child only.
+    let status = std::process::Command::new(env!("CARGO"))
+        .args(["doc", "--release", "--no-deps", "--workspace"])
+        .env("RUSTDOCFLAGS", "-D warnings")
+        .status()
+        .context("running cargo doc")?;
+    anyhow::ensure!(status.success(), "cargo doc failed");
     // The optional GPU backend: nothing else builds it, so type-check it here (as `.ci/run`).
     cargo(&[
         "check",

@@ -19,7 +19,7 @@ impl AdaptRun {
     pub fn new(root: impl Into<PathBuf>) -> Self {
         Self { root: root.into() }
     }
-    /// `inputs.json` ([`RunInputs`]: SHA-256 of the source weights, the target's and the
+    /// `inputs.json` ([`crate::runlog::RunInputs`]: SHA-256 of the source weights, the target's and the
     /// evaluation set's `dataset.json`; checked by `--resume`).
     pub fn inputs(&self) -> PathBuf {
         self.root.join("inputs.json")
