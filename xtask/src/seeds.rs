@@ -298,7 +298,8 @@ pub fn summarize(reports: &[(u64, Value)]) -> anyhow::Result<Summary> {
                 "improved_seeds": improved,
             }));
         }
-        // The comparison: the paper's method against the confidence baseline, per seed.
+        // The paper's method against the confidence baseline: in how many seeds `geometric`
+        // ends below `entropy`, per keypoint.
         let position = |name: &str| methods.iter().position(|m| m == name);
         let mut versus = Value::Null;
         if let (Some(g), Some(e)) = (position("geometric"), position("entropy")) {

@@ -197,7 +197,8 @@ mod tests {
             160.0 - 177.0 * 0.70 / z0,
             epsilon = 1e-9
         );
-        // The numbers: ~49 px and ~92 px beyond the left border.
+        // docs/geometry.md's worked example: ~49 px (left image) and ~92 px (right image)
+        // beyond the left border.
         assert!((k.left.left_intercept[0] + 49.0).abs() < 1.0);
         assert!((right.left_intercept[0] + 92.0).abs() < 1.0);
         Ok(())

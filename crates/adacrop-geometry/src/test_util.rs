@@ -1,4 +1,5 @@
-//! Shared helpers of the unit tests: seeded random poses inside the sweep ranges.
+//! Shared helpers of the unit tests: seeded random poses inside the sweep ranges of
+//! docs/geometry.md.
 
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
