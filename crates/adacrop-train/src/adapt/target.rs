@@ -106,19 +106,7 @@ pub fn prepare_target(
         )));
     }
     let stereo = pairs.iter().any(|p| p.right.is_some());
-    let infer = default_device();
-    let encoder = build_encoder(&model.meta.encoder_spec, &infer).map_err(model_err)?;
-    model.check_encoder(&encoder.id())?;
-    let images = load_images(&dataset, dir, &refs, progress)?;
-    let image_refs: Vec<&image::RgbImage> = images.iter().collect();
-    let table = FeatureTable::encode(
-        encoder.as_ref(),
-        &image_refs,
-        true,
-        INFERENCE_BATCH,
-        &infer,
-        progress,
-    )?;
+    let table = encode_images(model, &dataset, dir, &refs, true, progress)?;
     Ok(PreparedTarget {
         dataset,
         pairs,
@@ -146,20 +134,33 @@ pub fn prepare_eval(
             dir.display()
         )));
     }
+    let table = encode_images(model, &dataset, dir, &refs, false, progress)?;
+    Ok(PreparedEval { refs, table })
+}
+
+/// The images `refs` of `dataset` (in `dir`) encoded with the checkpoint's own encoder (plain,
+/// and mirrored too when `flipped`).
+fn encode_images(
+    model: &TrainedModel,
+    dataset: &Dataset,
+    dir: &Path,
+    refs: &[ImageRef],
+    flipped: bool,
+    progress: &dyn Progress,
+) -> Result<FeatureTable, TrainError> {
     let infer = default_device();
     let encoder = build_encoder(&model.meta.encoder_spec, &infer).map_err(model_err)?;
     model.check_encoder(&encoder.id())?;
-    let images = load_images(&dataset, dir, &refs, progress)?;
+    let images = load_images(dataset, dir, refs, progress)?;
     let image_refs: Vec<&image::RgbImage> = images.iter().collect();
-    let table = FeatureTable::encode(
+    FeatureTable::encode(
         encoder.as_ref(),
         &image_refs,
-        false,
+        flipped,
         INFERENCE_BATCH,
         &infer,
         progress,
-    )?;
-    Ok(PreparedEval { refs, table })
+    )
 }
 
 /// Decoded predictions of every row `0..rows` of `table`.
