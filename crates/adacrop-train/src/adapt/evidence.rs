@@ -22,12 +22,16 @@
 //!   geometric prior's misfit ([`PseudoLabeler::misfit`]), summed over the pair's images; a pair
 //!   that cannot be brought to the canonical frame counts as [`UNMAPPED_PX`].
 //!
-//! The per-keypoint **score** the keep rule compares ([`Evidence::score`]) uses the signals that
-//! ranked the true error best on random fields (Spearman's rho of the step-to-step changes,
-//! `cargo xtask fields`; docs/adaptation.md): the VP stereo disparity for the VP, and the two base
-//! widths (image + canonical) for each intercept. Flip consistency and the intercept disparity
-//! did not rank the error (rho near 0 and 0.2) and are recorded, not scored. A monocular target
-//! scores its VP by flip consistency and its intercepts by the image-frame base width.
+//! The per-keypoint **score** that says whether a step is *better* ([`Evidence::score`]) is the VP
+//! stereo disparity for the VP and the sum of the two base widths (image + canonical) for each
+//! intercept. Whether a step is *worse* is decided per **signal** ([`Evidence::signals`]): each of
+//! a keypoint's signals — for an intercept the image base width, the canonical base width and
+//! that intercept's own disparity — vetoes the step when it rises. A sum alone lets one width fall
+//! while the other rises, and a width shared by both intercepts lets a step that helps one
+//! intercept hurt the other; the veto per signal and per side closes both. Flip consistency did
+//! not rank the true error on random fields (`cargo xtask fields`, docs/results.md) and is
+//! recorded, not used. A monocular target judges its VP by flip consistency and its intercepts
+//! by the image-frame base width.
 
 use adacrop_geometry::{KeypointTriple, PseudoLabeler, StereoKeypoints};
 use serde::{Deserialize, Serialize};
@@ -65,6 +69,27 @@ impl Evidence {
         let vp = self.vp_disparity_px.unwrap_or(self.flip_px[0]);
         let width = self.base_width_px + self.canonical_base_width_px.unwrap_or(0.0);
         [vp, width, width]
+    }
+
+    /// The signals that can veto a step for keypoint `k` (0 VP, 1 left, 2 right): name and
+    /// value (px, lower is better). The VP: its stereo disparity (flip consistency when
+    /// monocular). An intercept: the image and canonical base widths and its own intercept
+    /// disparity, where the target has them.
+    pub fn signals(&self, k: usize) -> Vec<(&'static str, f64)> {
+        if k == 0 {
+            return vec![match self.vp_disparity_px {
+                Some(d) => ("stereo disparity", d),
+                None => ("flip consistency", self.flip_px[0]),
+            }];
+        }
+        let mut out = vec![("base width", self.base_width_px)];
+        if let Some(w) = self.canonical_base_width_px {
+            out.push(("canonical base width", w));
+        }
+        if let Some(d) = self.intercept_disparity_px {
+            out.push(("intercept disparity", d[k - 1]));
+        }
+        out
     }
 }
 
@@ -145,8 +170,8 @@ pub fn evidence(
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EvidenceRule {
-    /// A step is rejected when any keypoint's score rises by more than this fraction of its
-    /// predecessor's (and by more than `slack_px`).
+    /// A step is rejected when any veto signal of any keypoint ([`Evidence::signals`]) rises by
+    /// more than this fraction of its predecessor's value (and by more than `slack_px`).
     pub max_worse: f64,
     /// A step is kept only when at least one keypoint's score falls by at least this fraction.
     pub min_better: f64,
@@ -176,34 +201,46 @@ pub struct Verdict {
 }
 
 impl EvidenceRule {
-    /// The largest ratio over the keypoints of a step's score to its predecessor's (each
-    /// denominator at least `slack_px`): below 1 every keypoint got better by the evidence.
+    /// The largest ratio over the keypoints and their veto signals of a step's value to its
+    /// predecessor's (each denominator at least `slack_px`): below 1 every signal of every
+    /// keypoint got better by the evidence.
     pub fn worst_ratio(&self, before: &Evidence, after: &Evidence) -> f64 {
-        let (b, a) = (before.score(), after.score());
         (0..3)
-            .map(|k| a[k].max(0.0) / b[k].max(self.slack_px))
+            .flat_map(|k| before.signals(k).into_iter().zip(after.signals(k)))
+            .map(|((_, b), (_, a))| a.max(0.0) / b.max(self.slack_px))
             .fold(f64::NEG_INFINITY, |m, r| {
                 if r.is_nan() { f64::INFINITY } else { m.max(r) }
             })
     }
 
-    /// Compare a step's evidence (`after`) with its predecessor's (`before`).
+    /// Whether a value that went from `before` to `after` rose beyond the rule's tolerance.
+    fn rose(&self, before: f64, after: f64) -> bool {
+        let change = after - before;
+        change > self.slack_px && change / before.max(self.slack_px) > self.max_worse
+    }
+
+    /// Compare a step's evidence (`after`) with its predecessor's (`before`): rejected when any
+    /// veto signal of any keypoint rose, kept when besides at least one keypoint's score fell by
+    /// `min_better`.
     pub fn judge(&self, before: &Evidence, after: &Evidence) -> Verdict {
         let (b, a) = (before.score(), after.score());
         let mut worse = Vec::new();
         let mut better = Vec::new();
         for k in 0..3 {
-            let change = a[k] - b[k];
             if !a[k].is_finite() {
                 worse.push(format!("{} not finite", KEYPOINTS[k]));
                 continue;
             }
-            let rel = change / b[k].max(self.slack_px);
-            let text = format!("{} {:.1} -> {:.1} px", KEYPOINTS[k], b[k], a[k]);
-            if change > self.slack_px && rel > self.max_worse {
-                worse.push(text);
-            } else if -change > self.slack_px && -rel >= self.min_better {
-                better.push(text);
+            for ((name, vb), (_, va)) in before.signals(k).into_iter().zip(after.signals(k)) {
+                if !va.is_finite() {
+                    worse.push(format!("{} {name} not finite", KEYPOINTS[k]));
+                } else if self.rose(vb, va) {
+                    worse.push(format!("{} {name} {vb:.1} -> {va:.1} px", KEYPOINTS[k]));
+                }
+            }
+            let change = a[k] - b[k];
+            if -change > self.slack_px && -change / b[k].max(self.slack_px) >= self.min_better {
+                better.push(format!("{} {:.1} -> {:.1} px", KEYPOINTS[k], b[k], a[k]));
             }
         }
         if !worse.is_empty() {
@@ -444,5 +481,41 @@ mod tests {
         // The worst ratio over the keypoints.
         let r = rule.worst_ratio(&before, &with_scores(10.0, 30.0));
         assert!((r - 1.5).abs() < 1e-12, "{r}");
+    }
+
+    fn intercepts(width: f64, canonical: f64, disparity: [f64; 2]) -> Evidence {
+        Evidence {
+            vp_disparity_px: Some(10.0),
+            flip_px: [0.0; 3],
+            intercept_disparity_px: Some(disparity),
+            base_width_px: width,
+            canonical_base_width_px: Some(canonical),
+        }
+    }
+
+    #[test]
+    fn each_signal_and_each_side_can_veto_a_step() {
+        let rule = EvidenceRule::default();
+        let before = intercepts(150.0, 450.0, [18.0, 18.0]);
+        // The sum of the widths falls a lot (600 -> 440), but the image width rises: undone.
+        let after = intercepts(190.0, 250.0, [18.0, 18.0]);
+        assert!(after.score()[1] < 0.8 * before.score()[1]);
+        let v = rule.judge(&before, &after);
+        assert!(!v.kept, "{}", v.why);
+        assert!(v.why.contains("left base width 150.0 -> 190.0"), "{}", v.why);
+        // Both widths fall, the left intercept's disparity falls, the right one's rises: undone,
+        // and only the right intercept is named.
+        let after = intercepts(120.0, 300.0, [12.0, 20.0]);
+        let v = rule.judge(&before, &after);
+        assert!(!v.kept, "{}", v.why);
+        assert!(v.why.contains("right intercept disparity"), "{}", v.why);
+        assert!(!v.why.contains("left"), "{}", v.why);
+        // Every signal falls or stays within the slack: kept.
+        let after = intercepts(120.0, 300.0, [12.0, 18.3]);
+        let v = rule.judge(&before, &after);
+        assert!(v.kept, "{}", v.why);
+        // The worst ratio is over the signals: the right disparity's 20 / 18.
+        let r = rule.worst_ratio(&before, &intercepts(120.0, 300.0, [12.0, 20.0]));
+        assert!((r - 20.0 / 18.0).abs() < 1e-12, "{r}");
     }
 }
