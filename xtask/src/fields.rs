@@ -30,6 +30,9 @@ pub const SEED: u64 = 1;
 /// The keypoints, in the order of every `[f64; 3]`.
 pub const KEYPOINTS: [&str; 3] = ["VP", "left", "right"];
 
+/// Dataset, training and adaptation sizes (the demo's, [`adacrop_demo::Preset::sizes`]).
+pub use adacrop_demo::Sizes;
+
 /// Which sizes the sweep uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -51,61 +54,12 @@ impl Preset {
             Preset::Default => "default",
         }
     }
-}
 
-/// Dataset, training and adaptation sizes (the demo's, `crates/adacrop-cli/src/demo/plan.rs`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Sizes {
-    /// Source frames in total (`source_val` of them `val`).
-    pub source_frames: usize,
-    /// Labelled source val frames.
-    pub source_val: usize,
-    /// Target `adapt` frames per field.
-    pub target_adapt: usize,
-    /// Labelled target `val` frames per field (the after / before figures are measured on them).
-    pub target_val: usize,
-    /// Renderer supersampling per axis.
-    pub supersample: usize,
-    /// Source training epochs.
-    pub epochs: usize,
-    /// Stage-1 optimiser steps.
-    pub stage1_steps: usize,
-    /// Stereo pairs per stage-1 step.
-    pub stage1_batch_pairs: usize,
-    /// Stage-2 iterations.
-    pub stage2_iterations: usize,
-    /// Stage-2 epochs per iteration.
-    pub stage2_epochs: usize,
-}
-
-impl Sizes {
-    /// The sizes of `preset`.
-    pub fn of(preset: Preset) -> Self {
-        match preset {
-            Preset::Default => Sizes {
-                source_frames: 230,
-                source_val: 30,
-                target_adapt: 96,
-                target_val: 48,
-                supersample: 2,
-                epochs: 16,
-                stage1_steps: 8,
-                stage1_batch_pairs: 32,
-                stage2_iterations: 5,
-                stage2_epochs: 1,
-            },
-            Preset::Quick => Sizes {
-                source_frames: 60,
-                source_val: 12,
-                target_adapt: 16,
-                target_val: 8,
-                supersample: 1,
-                epochs: 8,
-                stage1_steps: 4,
-                stage1_batch_pairs: 16,
-                stage2_iterations: 3,
-                stage2_epochs: 1,
-            },
+    /// The sizes of this preset: the demo's for `quick` and `default`.
+    pub fn sizes(self) -> Sizes {
+        match self {
+            Preset::Default => adacrop_demo::Preset::Default.sizes(),
+            Preset::Quick => adacrop_demo::Preset::Quick.sizes(),
             Preset::Tiny => Sizes {
                 source_frames: 24,
                 source_val: 8,
@@ -922,7 +876,7 @@ pub fn sweep(root: &Path, binary: &Path, opts: &FieldsOptions) -> anyhow::Result
         binary.display()
     );
     let start = Instant::now();
-    let sizes = Sizes::of(opts.preset);
+    let sizes = opts.preset.sizes();
     let out = absolute(root, &opts.out);
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let plan = SweepPlan {
@@ -1380,7 +1334,7 @@ mod tests {
             format: SUMMARY_FORMAT.to_string(),
             command: "cargo xtask fields --seeds 1..3".to_string(),
             preset: Preset::Default,
-            sizes: Sizes::of(Preset::Default),
+            sizes: Preset::Default.sizes(),
             seed_range: [1, 3],
             count: 3,
             source: SourceInfo {

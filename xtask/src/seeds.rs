@@ -7,6 +7,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+use adacrop_demo::{DemoReport, Preset};
 use anyhow::{Context, bail};
 use serde_json::{Value, json};
 
@@ -109,20 +110,26 @@ pub fn run(root: &Path, opts: &SeedsOptions) -> anyhow::Result<()> {
         }
         let text = std::fs::read_to_string(&report)
             .with_context(|| format!("reading {}", report.display()))?;
-        let value: Value =
+        let demo: DemoReport =
             serde_json::from_str(&text).with_context(|| format!("parsing {}", report.display()))?;
         // A report left in the folder by another sweep (another preset, or copied from another
         // seed) must not be averaged in.
-        let want_preset = if opts.quick { "quick" } else { "default" };
-        let (preset, report_seed) = (&value["plan"]["preset"], &value["plan"]["seed"]);
-        if preset.as_str() != Some(want_preset) || report_seed.as_u64() != Some(seed) {
+        let want_preset = if opts.quick {
+            Preset::Quick
+        } else {
+            Preset::Default
+        };
+        let (preset, report_seed) = (demo.plan.preset, demo.plan.seed);
+        if preset != want_preset || report_seed != seed {
             bail!(
-                "{} is of preset {preset} and seed {report_seed}, not of preset {want_preset:?} and \
-                 seed {seed}: remove it or choose another --out",
-                report.display()
+                "{} is of preset {:?} and seed {report_seed}, not of preset {:?} and seed {seed}: \
+                 remove it or choose another --out",
+                report.display(),
+                preset.name(),
+                want_preset.name()
             );
         }
-        reports.push((seed, value));
+        reports.push((seed, demo));
     }
     let summary = summarize(&reports)?;
     write_atomic(&out.join("summary.md"), summary.markdown.as_bytes())?;
@@ -160,74 +167,29 @@ fn mean_sd(values: &[f64]) -> (f64, Option<f64>) {
     (mean, sd)
 }
 
-fn triple(v: &Value, field: &str, context: &str) -> anyhow::Result<[f64; 3]> {
-    let a = v
-        .get(field)
-        .and_then(Value::as_array)
-        .with_context(|| format!("{context}: no `{field}` array"))?;
-    match a.as_slice() {
-        [x, y, z] => {
-            let f = |e: &Value| {
-                e.as_f64()
-                    .with_context(|| format!("{context}: `{field}` holds a non-number"))
-            };
-            Ok([f(x)?, f(y)?, f(z)?])
-        }
-        _ => bail!("{context}: `{field}` does not have 3 entries"),
-    }
-}
-
-/// The `targets` array of a demo report.
-fn targets_of(r: &Value, seed: u64) -> anyhow::Result<&[Value]> {
-    r.get("targets")
-        .and_then(Value::as_array)
-        .map(Vec::as_slice)
-        .with_context(|| format!("seed {seed}: report has no `targets`"))
-}
-
 /// Summarise demo `report.json`s (`adacrop-demo-report/1`), given with their seeds. Every
 /// report must have the same targets and methods, in the same order.
-pub fn summarize(reports: &[(u64, Value)]) -> anyhow::Result<Summary> {
-    let Some((_, first)) = reports.first() else {
+pub fn summarize(reports: &[(u64, DemoReport)]) -> anyhow::Result<Summary> {
+    let Some((first_seed, first)) = reports.first() else {
         bail!("no demo report to summarise");
     };
-    let layout = |r: &Value, seed: u64| -> anyhow::Result<Vec<(String, Vec<String>)>> {
-        targets_of(r, seed)?
+    let layout = |r: &DemoReport| -> Vec<(String, Vec<String>)> {
+        r.targets
             .iter()
             .map(|t| {
-                let domain = t.get("domain").and_then(Value::as_str).unwrap_or("?");
-                let methods = t
-                    .get("methods")
-                    .and_then(Value::as_array)
-                    .map(|ms| {
-                        ms.iter()
-                            .map(|m| {
-                                m.get("method")
-                                    .and_then(Value::as_str)
-                                    .unwrap_or("?")
-                                    .to_string()
-                            })
-                            .collect()
-                    })
-                    .unwrap_or_default();
-                Ok((domain.to_string(), methods))
+                let methods = t.methods.iter().map(|m| m.method.clone()).collect();
+                (t.domain.clone(), methods)
             })
             .collect()
     };
-    let expected = layout(first, reports[0].0)?;
+    let expected = layout(first);
     for (seed, r) in reports {
-        if layout(r, *seed)? != expected {
-            bail!(
-                "seed {seed}: its targets or methods differ from seed {}'s",
-                reports[0].0
-            );
+        if layout(r) != expected {
+            bail!("seed {seed}: its targets or methods differ from seed {first_seed}'s");
         }
     }
     let seeds: Vec<u64> = reports.iter().map(|(s, _)| *s).collect();
-    let preset = first
-        .pointer("/plan/preset")
-        .and_then(Value::as_str)
-        .unwrap_or("?");
+    let preset = first.plan.preset.name();
     let mut md = String::new();
     let seed_list = seeds
         .iter()
@@ -258,19 +220,20 @@ pub fn summarize(reports: &[(u64, Value)]) -> anyhow::Result<Summary> {
     };
     let mut json_targets = Vec::new();
     for (k, (domain, methods)) in expected.iter().enumerate() {
-        let mut befores = Vec::new();
-        for (seed, r) in reports {
-            let t = &targets_of(r, *seed)?[k];
-            befores.push(triple(t, "before_l1_px", &format!("seed {seed} {domain}"))?);
-        }
+        let befores: Vec<[f64; 3]> = reports
+            .iter()
+            .map(|(_, r)| r.targets[k].before_l1_px)
+            .collect();
         let mut json_methods = Vec::new();
         for (j, method) in methods.iter().enumerate() {
-            let mut ratios: Vec<[f64; 3]> = Vec::new();
-            for ((seed, r), before) in reports.iter().zip(&befores) {
-                let m = &targets_of(r, *seed)?[k]["methods"][j];
-                let after = triple(m, "after_l1_px", &format!("seed {seed} {domain} {method}"))?;
-                ratios.push([0, 1, 2].map(|i| after[i] / before[i]));
-            }
+            let ratios: Vec<[f64; 3]> = reports
+                .iter()
+                .zip(&befores)
+                .map(|((_, r), before)| {
+                    let after = r.targets[k].methods[j].after_l1_px;
+                    [0, 1, 2].map(|i| after[i] / before[i])
+                })
+                .collect();
             let per_kp: Vec<Vec<f64>> = (0..3)
                 .map(|i| ratios.iter().map(|r| r[i]).collect())
                 .collect();
@@ -304,11 +267,9 @@ pub fn summarize(reports: &[(u64, Value)]) -> anyhow::Result<Summary> {
         let mut versus = Value::Null;
         if let (Some(g), Some(e)) = (position("geometric"), position("entropy")) {
             let mut wins = [0usize; 3];
-            for (seed, r) in reports {
-                let ms = &targets_of(r, *seed)?[k]["methods"];
-                let ctx = format!("seed {seed} {domain}");
-                let ga = triple(&ms[g], "after_l1_px", &ctx)?;
-                let ea = triple(&ms[e], "after_l1_px", &ctx)?;
+            for (_, r) in reports {
+                let ms = &r.targets[k].methods;
+                let (ga, ea) = (ms[g].after_l1_px, ms[e].after_l1_px);
                 for i in 0..3 {
                     wins[i] += usize::from(ga[i] < ea[i]);
                 }
@@ -332,11 +293,7 @@ pub fn summarize(reports: &[(u64, Value)]) -> anyhow::Result<Summary> {
     }
     let every: Vec<u64> = reports
         .iter()
-        .filter(|(_, r)| {
-            r.get("geometric_improves_every_target")
-                .and_then(Value::as_bool)
-                .unwrap_or(false)
-        })
+        .filter(|(_, r)| r.geometric_improves_every_target)
         .map(|(s, _)| *s)
         .collect();
     writeln!(
@@ -373,20 +330,53 @@ pub fn summarize(reports: &[(u64, Value)]) -> anyhow::Result<Summary> {
 mod tests {
     use super::*;
 
-    fn report(before: [f64; 3], geometric: [f64; 3], entropy: [f64; 3], every: bool) -> Value {
-        json!({
-            "format": "adacrop-demo-report/1",
-            "plan": { "preset": "default" },
-            "targets": [{
-                "domain": "late-brown-corn",
-                "before_l1_px": before,
-                "methods": [
-                    { "method": "geometric", "after_l1_px": geometric },
-                    { "method": "entropy", "after_l1_px": entropy }
-                ]
+    use adacrop_demo::report::{MethodResult, SourceSummary, TargetResult, ratio};
+    use adacrop_demo::{DEMO_REPORT_FORMAT, Plan};
+
+    /// A default-preset report of one target (late-brown-corn) with `geometric` and `entropy`.
+    fn report(before: [f64; 3], geometric: [f64; 3], entropy: [f64; 3], every: bool) -> DemoReport {
+        let method = |name: &str, after: [f64; 3]| MethodResult {
+            method: name.into(),
+            run: format!("runs/late-brown-corn-{name}"),
+            after_l1_px: after,
+            after_median_l1_px: after,
+            ratio: ratio(&after, &before),
+            gate: None,
+            stage1: None,
+            stage1_final_disparity_px: None,
+            border_reference: None,
+            iterations: Vec::new(),
+            stopped: None,
+            seconds: 1.0,
+        };
+        DemoReport {
+            format: DEMO_REPORT_FORMAT.into(),
+            plan: Plan::new(Preset::Default, 1),
+            threads: 2,
+            source: SourceSummary {
+                domain: "early-corn".into(),
+                train_samples: 8,
+                val_images: 2,
+                epochs: 1,
+                best_epoch: Some(1),
+                val_l1_px: Some([1.0, 2.0, 3.0]),
+                encoder: "builtin".into(),
+            },
+            targets: vec![TargetResult {
+                domain: "late-brown-corn".into(),
+                row_spacing_m: 0.76,
+                adapt_pairs: 4,
+                val_images: 2,
+                before_l1_px: before,
+                before_median_l1_px: before,
+                methods: vec![method("geometric", geometric), method("entropy", entropy)],
             }],
-            "geometric_improves_every_target": every
-        })
+            geometric_improves_every_target: every,
+            geometric_improves_every_keypoint: false,
+            geometric_not_improved: Vec::new(),
+            timings: Vec::new(),
+            total_seconds: 1.0,
+        }
     }
 
     #[test]
@@ -468,7 +458,7 @@ mod tests {
         );
         assert!(s.json["targets"][0]["methods"][0]["sd"][0].is_null());
         let mut other = report([10.0, 10.0, 10.0], [5.0, 5.0, 5.0], [1.0, 1.0, 1.0], false);
-        other["targets"][0]["domain"] = json!("orchard");
+        other.targets[0].domain = "orchard".into();
         let err = summarize(&[one[0].clone(), (8, other)])
             .err()
             .context("reports with different targets must be refused")?;

@@ -1,7 +1,6 @@
 //! The `adacrop` command-line tool: parse and validate arguments, then call the libraries.
 
 mod cmd;
-mod draw;
 mod progress;
 
 use std::process::ExitCode;

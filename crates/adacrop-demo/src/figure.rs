@@ -1,17 +1,17 @@
 //! `figure.png`, the analogue of the paper's Fig. 3: for each target a few val images, each
 //! shown three times side by side — the labels, the source model's prediction before
 //! adaptation, and the prediction after adaptation — with keypoints and row lines drawn by
-//! [`crate::draw`], the column captions above (`labels`, `source model`, `adapted`) and the
+//! [`adacrop_plot::draw`], the column captions above (`labels`, `source model`, `adapted`) and the
 //! target's name left of each row (text by [`adacrop_plot::draw_text`]).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
+use adacrop_data::DataError;
+use adacrop_plot::draw::{BACKGROUND, Style, draw_triple, grid, pad};
 use adacrop_plot::{draw_text, text_width};
 use adacrop_train::evaluate::ImagePrediction;
-use anyhow::Context;
 use image::RgbImage;
-
-use crate::draw::{BACKGROUND, Style, draw_triple, grid, pad};
+use thiserror::Error;
 
 /// Padding around each image, so row lines leaving the image stay visible for a few pixels.
 pub const TILE_PAD: u32 = 12;
@@ -25,6 +25,35 @@ const CAPTION_PX: f32 = 18.0;
 const NAME_PX: f32 = 16.0;
 /// Colour of the captions and names (on [`BACKGROUND`]).
 const TEXT: [u8; 3] = [235, 235, 235];
+
+/// Why the figure could not be composed or written.
+#[derive(Debug, Error)]
+pub enum FigureError {
+    /// A row's before and after predictions are of different images.
+    #[error("figure: before/after predictions of different images ({before} vs {after})")]
+    DifferentImages {
+        /// The image of the prediction before adaptation.
+        before: String,
+        /// The image of the prediction after adaptation.
+        after: String,
+    },
+    /// A val image could not be read.
+    #[error("figure: {}", path.display())]
+    Read {
+        /// The image file.
+        path: PathBuf,
+        /// The cause (boxed: with the path beside it, a data error would make every figure
+        /// result large).
+        #[source]
+        source: Box<DataError>,
+    },
+    /// No panel holds an image.
+    #[error("figure: no image to draw")]
+    Empty,
+    /// The PNG could not be written.
+    #[error(transparent)]
+    Write(DataError),
+}
 
 /// One target's images for the figure: the dataset folder, and per chosen val image its
 /// prediction before and after adaptation (same image, same label).
@@ -54,16 +83,18 @@ fn row(
     data: &Path,
     before: &ImagePrediction,
     after: &ImagePrediction,
-) -> anyhow::Result<Vec<RgbImage>> {
-    anyhow::ensure!(
-        before.image == after.image,
-        "figure: before/after predictions of different images ({} vs {})",
-        before.image,
-        after.image
-    );
+) -> Result<Vec<RgbImage>, FigureError> {
+    if before.image != after.image {
+        return Err(FigureError::DifferentImages {
+            before: before.image.clone(),
+            after: after.image.clone(),
+        });
+    }
     let path = data.join(&before.image);
-    let image =
-        adacrop_data::read_rgb(&path).with_context(|| format!("figure: {}", path.display()))?;
+    let image = adacrop_data::read_rgb(&path).map_err(|source| FigureError::Read {
+        path: path.clone(),
+        source: Box::new(source),
+    })?;
     let origin = (TILE_PAD as i32, TILE_PAD as i32);
     let mut labelled = pad(&image, TILE_PAD, BACKGROUND);
     if let Some(label) = &before.label {
@@ -80,7 +111,7 @@ fn row(
 
 /// Compose the figure (rows grouped by target, in order), with the column captions above the
 /// first row and each row's target name at its left.
-pub fn compose(panels: &[TargetPanel<'_>]) -> anyhow::Result<RgbImage> {
+pub fn compose(panels: &[TargetPanel<'_>]) -> Result<RgbImage, FigureError> {
     let mut rows = Vec::new();
     let mut names = Vec::new();
     for panel in panels {
@@ -89,7 +120,9 @@ pub fn compose(panels: &[TargetPanel<'_>]) -> anyhow::Result<RgbImage> {
             names.push(panel.name);
         }
     }
-    anyhow::ensure!(!rows.is_empty(), "figure: no image to draw");
+    if rows.is_empty() {
+        return Err(FigureError::Empty);
+    }
     let body = grid(&rows, GAP, BACKGROUND);
     let name_width = names
         .iter()
@@ -121,9 +154,9 @@ pub fn compose(panels: &[TargetPanel<'_>]) -> anyhow::Result<RgbImage> {
 }
 
 /// Compose and write the figure to `path` (atomically).
-pub fn write(path: &Path, panels: &[TargetPanel<'_>]) -> anyhow::Result<(u32, u32)> {
+pub fn write(path: &Path, panels: &[TargetPanel<'_>]) -> Result<(u32, u32), FigureError> {
     let figure = compose(panels)?;
-    adacrop_data::write_png_atomic(path, &figure)?;
+    adacrop_data::write_png_atomic(path, &figure).map_err(FigureError::Write)?;
     Ok(figure.dimensions())
 }
 
@@ -158,7 +191,7 @@ mod tests {
     }
 
     #[test]
-    fn captions_and_target_names_are_drawn() -> anyhow::Result<()> {
+    fn captions_and_target_names_are_drawn() -> Result<(), Box<dyn std::error::Error>> {
         let dir = tempfile::tempdir()?;
         let image = RgbImage::from_pixel(40, 30, image::Rgb([0, 90, 0]));
         adacrop_data::write_png_atomic(&dir.path().join("a.png"), &image)?;

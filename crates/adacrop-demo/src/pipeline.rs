@@ -1,12 +1,8 @@
-//! The `adacrop demo` pipeline: synthesise the source field and three target fields, train the
-//! source model, evaluate it on each target, adapt to each target with every planned method,
-//! evaluate again, and write the report, the figure and the plots into one self-contained
-//! folder. Each step is a library call (`adacrop_synth::generate`, `train_source`,
-//! `evaluate_split`, `adapt`); this module only sequences them and measures their time.
-
-pub mod figure;
-pub mod plan;
-pub mod report;
+//! Running the demo: synthesise the source field and three target fields, train the source
+//! model, evaluate it on each target, adapt to each target with every planned method, evaluate
+//! again, and write the report, the figure and the plots into one self-contained folder. Each
+//! step is a library call (`adacrop_synth::generate`, `train_source`, `evaluate_split`,
+//! `adapt`); this module only sequences them and measures their time.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -21,110 +17,64 @@ use adacrop_train::metrics::{KeypointMetrics, Metrics};
 use adacrop_train::model::TrainedModel;
 use adacrop_train::runlog::RunFolder;
 use adacrop_train::source::{SourceOptions, train_source};
-use anyhow::Context;
 
-use plan::{ORCHARD_RIG_JSON, Plan};
-use report::{
-    DEMO_REPORT_FORMAT, DemoReport, IterationDigest, MethodResult, SourceSummary, TargetResult,
-    Timing, improves_every_keypoint, improves_every_target, not_improved, ratio,
+use crate::error::DemoError;
+use crate::figure;
+use crate::folder::DemoFolder;
+use crate::plan::{ORCHARD_RIG_JSON, Plan, TargetPlan};
+use crate::plots::{plot_adapt_report, plot_train_log};
+use crate::report::{
+    self, DEMO_REPORT_FORMAT, DemoReport, IterationDigest, MethodResult, SourceSummary,
+    TargetResult, Timing, improves_every_keypoint, improves_every_target, not_improved, ratio,
 };
 
-/// Marker file of a demo folder: a folder holding it may be cleared by the next demo run.
-pub const MARKER: &str = "demo.json";
-
-/// The entries a demo run writes into its folder (and removes from an earlier demo's folder).
-pub const OUTPUTS: [&str; 6] = [
-    "data",
-    "runs",
-    "figure.png",
-    "report.md",
-    "report.json",
-    MARKER,
-];
-
-/// Layout of a demo folder.
-#[derive(Debug, Clone)]
-pub struct DemoFolder {
-    /// The folder (`runs/demo` by default).
-    pub root: PathBuf,
+/// A phase of the demo starting or ending, as [`run_demo`] reports it to its caller (the CLI
+/// prints `[3/12] train-source on early-corn (16 epochs)` and `done in 151.4 s`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Phase<'a> {
+    /// Phase `step` of `steps` (1-based) starts.
+    Started {
+        /// 1-based index of the phase.
+        step: usize,
+        /// Phases in the whole run.
+        steps: usize,
+        /// What the phase does.
+        name: &'a str,
+    },
+    /// The phase that started last is done.
+    Finished {
+        /// What the phase did.
+        name: &'a str,
+        /// Its wall time, seconds.
+        seconds: f64,
+    },
 }
 
-impl DemoFolder {
-    /// The dataset folder of `domain`.
-    pub fn data(&self, domain: &str) -> PathBuf {
-        self.root.join("data").join(domain)
-    }
-    /// The source training run.
-    pub fn source_run(&self) -> PathBuf {
-        self.root.join("runs").join("source")
-    }
-    /// The adaptation run of `domain` with `method`.
-    pub fn adapt_run(&self, domain: &str, method: &str) -> PathBuf {
-        self.root.join("runs").join(format!("{domain}-{method}"))
-    }
-    /// `report.json`.
-    pub fn report_json(&self) -> PathBuf {
-        self.root.join("report.json")
-    }
-    /// `report.md`.
-    pub fn report_md(&self) -> PathBuf {
-        self.root.join("report.md")
-    }
-    /// `figure.png`.
-    pub fn figure(&self) -> PathBuf {
-        self.root.join("figure.png")
-    }
-}
-
-/// Make `root` ready for a fresh run: create it, or clear the outputs of an earlier demo
-/// (recognised by [`MARKER`]); refuse a non-empty folder that is not a demo folder.
-pub fn prepare_folder(root: &Path) -> anyhow::Result<DemoFolder> {
-    if root.exists() {
-        anyhow::ensure!(root.is_dir(), "--out {}: not a folder", root.display());
-        let mut entries = std::fs::read_dir(root)
-            .with_context(|| format!("--out {}: cannot list the folder", root.display()))?;
-        let empty = entries.next().is_none();
-        if !empty {
-            anyhow::ensure!(
-                root.join(MARKER).is_file(),
-                "--out {}: the folder holds files but no {MARKER} (not a demo folder); choose another --out",
-                root.display()
-            );
-            for name in OUTPUTS {
-                let p = root.join(name);
-                if p.is_dir() {
-                    std::fs::remove_dir_all(&p)
-                        .with_context(|| format!("clearing the earlier demo's {}", p.display()))?;
-                } else if p.exists() {
-                    std::fs::remove_file(&p)
-                        .with_context(|| format!("clearing the earlier demo's {}", p.display()))?;
-                }
-            }
-        }
-    }
-    std::fs::create_dir_all(root)
-        .with_context(|| format!("--out {}: cannot create", root.display()))?;
-    Ok(DemoFolder {
-        root: root.to_path_buf(),
-    })
-}
-
-/// Wall-clock bookkeeping of the phases, printed as they finish.
-struct Clock {
+/// Wall-clock bookkeeping of the phases, reported as they start and finish.
+struct Clock<'a> {
     start: Instant,
     timings: Vec<Timing>,
     step: usize,
     steps: usize,
+    on_phase: &'a mut dyn FnMut(Phase<'_>),
 }
 
-impl Clock {
-    fn phase<T>(&mut self, name: &str, f: impl FnOnce() -> anyhow::Result<T>) -> anyhow::Result<T> {
+impl Clock<'_> {
+    fn phase<T>(
+        &mut self,
+        name: &str,
+        f: impl FnOnce() -> Result<T, DemoError>,
+    ) -> Result<T, DemoError> {
         self.step += 1;
-        eprintln!("[{}/{}] {name}", self.step, self.steps);
+        (self.on_phase)(Phase::Started {
+            step: self.step,
+            steps: self.steps,
+            name,
+        });
         let t = Instant::now();
         let out = f()?;
         let seconds = t.elapsed().as_secs_f64();
-        eprintln!("      done in {seconds:.1} s");
+        (self.on_phase)(Phase::Finished { name, seconds });
         self.timings.push(Timing {
             phase: name.to_string(),
             seconds,
@@ -152,7 +102,7 @@ fn synthesize(
     supersample: usize,
     out: &Path,
     progress: &dyn Progress,
-) -> anyhow::Result<adacrop_data::Dataset> {
+) -> Result<adacrop_data::Dataset, DemoError> {
     let domain_name = job.domain;
     let domain = Domain::resolve(domain_name)?;
     let synth = Synthesizer::new(domain, job.rig, RenderOptions { supersample })?;
@@ -162,56 +112,69 @@ fn synthesize(
         splits: SplitPlan::parse(&job.splits)?,
         poses: PoseRanges::default(),
     };
-    adacrop_synth::generate(&synth, &spec, out, progress)
-        .with_context(|| format!("rendering {domain_name} into {}", out.display()))
+    adacrop_synth::generate(&synth, &spec, out, progress).map_err(|source| DemoError::Render {
+        domain: domain_name.to_string(),
+        path: out.to_path_buf(),
+        source,
+    })
 }
 
-fn target_rig(plan: &plan::TargetPlan) -> anyhow::Result<Rig> {
-    Ok(match plan.rig {
+fn target_rig(plan: &TargetPlan) -> Result<Rig, DemoError> {
+    Ok(match plan.rig.as_deref() {
         Some(name) if name.ends_with("orchard.json") => Rig::from_json_str(ORCHARD_RIG_JSON, name)?,
         Some(name) => Rig::from_json_file(Path::new(name))?,
         None => Rig::default_rig(),
     })
 }
 
-/// Run the whole demo into `folder` (from [`prepare_folder`]) with `plan`; `progress` renders each phase. Returns the
-/// report (also written as `report.json` and `report.md`).
+/// Write `bytes` to `path` atomically.
+fn write_file(path: &Path, bytes: &[u8]) -> Result<(), DemoError> {
+    adacrop_data::write_atomic(path, bytes).map_err(|source| DemoError::Write {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+/// Run the whole demo into `folder` (from [`crate::prepare_folder`]) with `plan`. `progress`
+/// renders the progress within each phase, `on_phase` hears each phase start and finish.
+/// Returns the report (also written as `report.json` and `report.md`).
 pub fn run_demo(
     plan: &Plan,
     folder: &DemoFolder,
     progress: &dyn Progress,
-) -> anyhow::Result<DemoReport> {
-    let root = folder.root.as_path();
-    adacrop_data::write_atomic(
-        &root.join(MARKER),
+    on_phase: &mut dyn FnMut(Phase<'_>),
+) -> Result<DemoReport, DemoError> {
+    write_file(
+        &folder.marker(),
         serde_json::to_string_pretty(plan)?.as_bytes(),
-    )
-    .with_context(|| format!("writing {}", root.join(MARKER).display()))?;
+    )?;
     let n_targets = plan.targets.len();
     let mut clock = Clock {
         start: Instant::now(),
         timings: Vec::new(),
         step: 0,
         steps: 1 + n_targets + 1 + 1 + n_targets * plan.methods.len() + 1,
+        on_phase,
     };
     let source_rig = Rig::default_rig();
 
     // 1. Data.
-    let source_dir = folder.data(plan.source_domain);
+    let sizes = &plan.sizes;
+    let source_dir = folder.data(&plan.source_domain);
     clock.phase(
         &format!(
             "synth {} (source, {} frames)",
-            plan.source_domain, plan.source_frames
+            plan.source_domain, sizes.source_frames
         ),
         || {
             let job = SynthJob {
-                domain: plan.source_domain,
+                domain: &plan.source_domain,
                 rig: &source_rig,
-                frames: plan.source_frames,
-                splits: format!("val={}", plan.source_val),
+                frames: sizes.source_frames,
+                splits: format!("val={}", sizes.source_val),
                 seed: plan.seed,
             };
-            synthesize(&job, plan.supersample, &source_dir, progress)
+            synthesize(&job, sizes.supersample, &source_dir, progress)
         },
     )?;
     let mut target_rigs = Vec::new();
@@ -220,17 +183,17 @@ pub fn run_demo(
         let dataset = clock.phase(
             &format!(
                 "synth {} (target, {} adapt + {} val)",
-                t.domain, plan.target_adapt, plan.target_val
+                t.domain, sizes.target_adapt, sizes.target_val
             ),
             || {
                 let job = SynthJob {
-                    domain: t.domain,
+                    domain: &t.domain,
                     rig: &rig,
-                    frames: plan.target_adapt + plan.target_val,
-                    splits: format!("adapt={},val={}", plan.target_adapt, plan.target_val),
+                    frames: sizes.target_adapt + sizes.target_val,
+                    splits: format!("adapt={},val={}", sizes.target_adapt, sizes.target_val),
                     seed: plan.seed.wrapping_mul(1000).wrapping_add(k as u64 + 1),
                 };
-                synthesize(&job, plan.supersample, &folder.data(t.domain), progress)
+                synthesize(&job, sizes.supersample, &folder.data(&t.domain), progress)
             },
         )?;
         target_rigs.push(dataset.rig);
@@ -242,7 +205,7 @@ pub fn run_demo(
     let log = clock.phase(
         &format!(
             "train-source on {} ({} epochs)",
-            plan.source_domain, plan.epochs
+            plan.source_domain, sizes.epochs
         ),
         || {
             let options = SourceOptions {
@@ -254,29 +217,31 @@ pub fn run_demo(
             };
             let mut plot_error = None;
             let log = train_source(&train_config, &options, &mut |run, log| {
-                if let Err(e) = crate::cmd::train_source::plot_log(&run.plot(), log) {
+                if let Err(e) = plot_train_log(&run.plot(), log) {
                     plot_error = Some(e);
                 }
             })?;
-            if let Some(e) = plot_error {
-                return Err(e.context("drawing the source loss plot"));
+            if let Some(source) = plot_error {
+                return Err(DemoError::Plot {
+                    what: "the source loss plot",
+                    source,
+                });
             }
             Ok(log)
         },
     )?;
-    let source_model = TrainedModel::load(&source_run, &default_device()).with_context(|| {
-        format!(
-            "loading {}",
-            RunFolder::new(&source_run).checkpoint().display()
-        )
-    })?;
+    let source_model =
+        TrainedModel::load(&source_run, &default_device()).map_err(|source| DemoError::Load {
+            path: RunFolder::new(&source_run).checkpoint(),
+            source: Box::new(source),
+        })?;
     let best = log
         .epochs
         .iter()
         .find(|e| Some(e.epoch) == log.best_epoch)
         .and_then(|e| e.val_l1_px);
     let source = SourceSummary {
-        domain: plan.source_domain.to_string(),
+        domain: plan.source_domain.clone(),
         train_samples: log.train_samples,
         val_images: log.val_images,
         epochs: log.epochs.len(),
@@ -292,27 +257,27 @@ pub fn run_demo(
             .map(|t| {
                 Ok(evaluate_split(
                     &source_model,
-                    &folder.data(t.domain),
+                    &folder.data(&t.domain),
                     Split::Val,
                     None,
                     progress,
                 )?)
             })
-            .collect::<anyhow::Result<Vec<_>>>()
+            .collect::<Result<Vec<_>, DemoError>>()
     })?;
 
     // 4. Adaptation, then eval of each adapted model.
     let mut targets = Vec::new();
     let mut geometric_evals: Vec<Option<Evaluation>> = Vec::new();
     for (k, t) in plan.targets.iter().enumerate() {
-        let data = folder.data(t.domain);
+        let data = folder.data(&t.domain);
         let mut methods = Vec::new();
         let mut geometric_eval = None;
-        for &method_name in &plan.methods {
+        for method_name in &plan.methods {
             let method = Method::parse(method_name)
-                .with_context(|| format!("unknown adaptation method `{method_name}`"))?;
+                .ok_or_else(|| DemoError::UnknownMethod(method_name.clone()))?;
             let config = plan.adapt_config(method);
-            let out = folder.adapt_run(t.domain, method_name);
+            let out = folder.adapt_run(&t.domain, method_name);
             let (report, eval, seconds) = clock.phase(
                 &format!("adapt to {} ({method_name}) and eval", t.domain),
                 || {
@@ -329,12 +294,15 @@ pub fn run_demo(
                     };
                     let mut plot_error = None;
                     let report = adapt(&config, &options, &mut |run, report| {
-                        if let Err(e) = crate::cmd::adapt::plot_report(run, report) {
+                        if let Err(e) = plot_adapt_report(run, report) {
                             plot_error = Some(e);
                         }
                     })?;
-                    if let Some(e) = plot_error {
-                        return Err(e.context("drawing the adaptation plots"));
+                    if let Some(source) = plot_error {
+                        return Err(DemoError::Plot {
+                            what: "the adaptation plots",
+                            source,
+                        });
                     }
                     let seconds = t0.elapsed().as_secs_f64();
                     let adapted = TrainedModel::load(&out, &default_device())?;
@@ -345,13 +313,13 @@ pub fn run_demo(
             let before_l1 = per_keypoint(&before[k].metrics, |m| m.mean_l1_px)?;
             let after = per_keypoint(&eval.metrics, |m| m.mean_l1_px)?;
             methods.push(MethodResult {
-                method: method_name.to_string(),
+                method: method_name.clone(),
                 run: format!("runs/{}-{method_name}", t.domain),
                 after_l1_px: after,
                 after_median_l1_px: per_keypoint(&eval.metrics, |m| m.median_l1_px)?,
                 ratio: ratio(&after, &before_l1),
                 gate: report.gate.clone(),
-                stage1: report.stage1.as_ref().map(|s| s.status.clone()),
+                stage1: report.stage1.as_ref().map(|s| s.status.to_string()),
                 stage1_final_disparity_px: report
                     .stage1
                     .as_ref()
@@ -377,9 +345,9 @@ pub fn run_demo(
             }
         }
         targets.push(TargetResult {
-            domain: t.domain.to_string(),
+            domain: t.domain.clone(),
             row_spacing_m: target_rigs[k].field.row_spacing_m,
-            adapt_pairs: plan.target_adapt,
+            adapt_pairs: sizes.target_adapt,
             val_images: before[k].metrics.images,
             before_l1_px: per_keypoint(&before[k].metrics, |m| m.mean_l1_px)?,
             before_median_l1_px: per_keypoint(&before[k].metrics, |m| m.median_l1_px)?,
@@ -391,7 +359,11 @@ pub fn run_demo(
     // 5. Figure.
     let figure_path = folder.figure();
     clock.phase("figure.png", || {
-        let datas: Vec<PathBuf> = plan.targets.iter().map(|t| folder.data(t.domain)).collect();
+        let datas: Vec<PathBuf> = plan
+            .targets
+            .iter()
+            .map(|t| folder.data(&t.domain))
+            .collect();
         let mut panels = Vec::new();
         for (k, data) in datas.iter().enumerate() {
             let after = geometric_evals[k].as_ref().unwrap_or(&before[k]);
@@ -401,12 +373,13 @@ pub fn run_demo(
                 .filter_map(|i| Some((before[k].predictions.get(i)?, after.predictions.get(i)?)))
                 .collect();
             panels.push(figure::TargetPanel {
-                name: plan.targets[k].domain,
+                name: &plan.targets[k].domain,
                 data,
                 images,
             });
         }
-        figure::write(&figure_path, &panels).map(|_| ())
+        figure::write(&figure_path, &panels)?;
+        Ok(())
     })?;
 
     // 6. Report.
@@ -430,22 +403,19 @@ pub fn run_demo(
 }
 
 /// Write `report.json` and `report.md` atomically.
-pub fn write_report(folder: &DemoFolder, report: &DemoReport) -> anyhow::Result<()> {
+pub fn write_report(folder: &DemoFolder, report: &DemoReport) -> Result<(), DemoError> {
     let json = serde_json::to_string_pretty(report)?;
-    adacrop_data::write_atomic(&folder.report_json(), json.as_bytes())
-        .with_context(|| format!("writing {}", folder.report_json().display()))?;
-    adacrop_data::write_atomic(&folder.report_md(), report::markdown(report).as_bytes())
-        .with_context(|| format!("writing {}", folder.report_md().display()))?;
-    Ok(())
+    write_file(&folder.report_json(), json.as_bytes())?;
+    write_file(&folder.report_md(), report::markdown(report).as_bytes())
 }
 
 /// One statistic of each of the three keypoints (VP, left, right) of an evaluation.
 fn per_keypoint(
     metrics: &Metrics,
     stat: impl Fn(&KeypointMetrics) -> f64,
-) -> anyhow::Result<[f64; 3]> {
+) -> Result<[f64; 3], DemoError> {
     match metrics.keypoints.as_slice() {
         [a, b, c] => Ok([stat(a), stat(b), stat(c)]),
-        v => anyhow::bail!("expected 3 keypoint metrics, got {}", v.len()),
+        v => Err(DemoError::KeypointCount(v.len())),
     }
 }

@@ -4,10 +4,10 @@
 use adacrop_train::SourceTrainConfig;
 use adacrop_train::adapt::{AdaptConfig, Method};
 use adacrop_train::config::EncoderSection;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// Which size of demo to run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Preset {
     /// A first look (under 3 minutes on 2 cores).
@@ -27,27 +27,54 @@ impl Preset {
             Preset::Full => "full",
         }
     }
+
+    /// The dataset, training and adaptation sizes of this preset.
+    pub fn sizes(self) -> Sizes {
+        match self {
+            Preset::Default => Sizes {
+                source_frames: 230,
+                source_val: 30,
+                target_adapt: 96,
+                target_val: 48,
+                supersample: 2,
+                epochs: 16,
+                stage1_steps: 8,
+                stage1_batch_pairs: 32,
+                stage2_iterations: 5,
+                stage2_epochs: 1,
+            },
+            Preset::Quick => Sizes {
+                source_frames: 60,
+                source_val: 12,
+                target_adapt: 16,
+                target_val: 8,
+                supersample: 1,
+                epochs: 8,
+                stage1_steps: 4,
+                stage1_batch_pairs: 16,
+                stage2_iterations: 3,
+                stage2_epochs: 1,
+            },
+            Preset::Full => Sizes {
+                source_frames: 1000,
+                source_val: 100,
+                target_adapt: 300,
+                target_val: 50,
+                supersample: 2,
+                epochs: 30,
+                stage1_steps: 30,
+                stage1_batch_pairs: 64,
+                stage2_iterations: 5,
+                stage2_epochs: 3,
+            },
+        }
+    }
 }
 
-/// One target field of the demo.
-#[derive(Debug, Clone, Serialize)]
-pub struct TargetPlan {
-    /// Shipped domain name (also the dataset folder name under `data/`).
-    pub domain: &'static str,
-    /// Rig of the target (`None`: the default rig). The orchard uses `configs/rigs/orchard.json`
-    /// (higher, more tilted camera; its domain file sets the 5 m row spacing).
-    pub rig: Option<&'static str>,
-}
-
-/// Everything that decides what a demo run computes.
-#[derive(Debug, Clone, Serialize)]
-pub struct Plan {
-    /// The preset the sizes come from.
-    pub preset: Preset,
-    /// Seed of every dataset, of training and of adaptation.
-    pub seed: u64,
-    /// The source domain.
-    pub source_domain: &'static str,
+/// Dataset, training and adaptation sizes of a run (a [`Preset`]'s, or `cargo xtask fields`'
+/// own smallest sizes).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Sizes {
     /// Source frames in total (`source_val` of them are `val`, the rest `train`).
     pub source_frames: usize,
     /// Labelled source val frames.
@@ -68,8 +95,34 @@ pub struct Plan {
     pub stage2_iterations: usize,
     /// Stage-2 epochs per iteration.
     pub stage2_epochs: usize,
+}
+
+/// One target field of the demo.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TargetPlan {
+    /// Shipped domain name (also the dataset folder name under `data/`).
+    pub domain: String,
+    /// Rig of the target (`None`: the default rig). The orchard uses `configs/rigs/orchard.json`
+    /// (higher, more tilted camera; its domain file sets the 5 m row spacing), compiled in as
+    /// [`ORCHARD_RIG_JSON`].
+    pub rig: Option<String>,
+}
+
+/// Everything that decides what a demo run computes. Serialised (as `demo.json` and the
+/// report's `plan`) with the sizes' fields beside the others, in declaration order.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Plan {
+    /// The preset the sizes come from.
+    pub preset: Preset,
+    /// Seed of every dataset, of training and of adaptation.
+    pub seed: u64,
+    /// The source domain.
+    pub source_domain: String,
+    /// The preset's sizes.
+    #[serde(flatten)]
+    pub sizes: Sizes,
     /// Adaptation methods run on every target, in order.
-    pub methods: Vec<&'static str>,
+    pub methods: Vec<String>,
     /// The targets.
     pub targets: Vec<TargetPlan>,
     /// Val images per target in `figure.png`.
@@ -83,66 +136,26 @@ pub use adacrop_synth::ORCHARD_RIG_JSON;
 impl Plan {
     /// The sizes of `preset`, with `seed`.
     pub fn new(preset: Preset, seed: u64) -> Self {
-        let targets = vec![
-            TargetPlan {
-                domain: "late-green-corn",
-                rig: None,
-            },
-            TargetPlan {
-                domain: "late-brown-corn",
-                rig: None,
-            },
-            TargetPlan {
-                domain: "orchard",
-                rig: Some("configs/rigs/orchard.json"),
-            },
-        ];
-        let methods = vec!["geometric", "entropy", "oracle"];
-        let base = Plan {
+        let target = |domain: &str, rig: Option<&str>| TargetPlan {
+            domain: domain.to_string(),
+            rig: rig.map(str::to_string),
+        };
+        Plan {
             preset,
             seed,
-            source_domain: "early-corn",
-            source_frames: 230,
-            source_val: 30,
-            target_adapt: 96,
-            target_val: 48,
-            supersample: 2,
-            epochs: 16,
-            stage1_steps: 8,
-            stage1_batch_pairs: 32,
-            stage2_iterations: 5,
-            stage2_epochs: 1,
-            methods,
-            targets,
-            figure_images: 3,
-        };
-        match preset {
-            Preset::Default => base,
-            Preset::Quick => Plan {
-                source_frames: 60,
-                source_val: 12,
-                target_adapt: 16,
-                target_val: 8,
-                supersample: 1,
-                epochs: 8,
-                stage1_steps: 4,
-                stage1_batch_pairs: 16,
-                stage2_iterations: 3,
-                stage2_epochs: 1,
-                figure_images: 2,
-                ..base
-            },
-            Preset::Full => Plan {
-                source_frames: 1000,
-                source_val: 100,
-                target_adapt: 300,
-                target_val: 50,
-                epochs: 30,
-                stage1_steps: 30,
-                stage1_batch_pairs: 64,
-                stage2_iterations: 5,
-                stage2_epochs: 3,
-                ..base
+            source_domain: "early-corn".to_string(),
+            sizes: preset.sizes(),
+            methods: ["geometric", "entropy", "oracle"]
+                .map(String::from)
+                .to_vec(),
+            targets: vec![
+                target("late-green-corn", None),
+                target("late-brown-corn", None),
+                target("orchard", Some("configs/rigs/orchard.json")),
+            ],
+            figure_images: match preset {
+                Preset::Quick => 2,
+                Preset::Default | Preset::Full => 3,
             },
         }
     }
@@ -152,7 +165,7 @@ impl Plan {
     pub fn train_config(&self) -> SourceTrainConfig {
         SourceTrainConfig {
             encoder: EncoderSection::default(),
-            epochs: self.epochs,
+            epochs: self.sizes.epochs,
             seed: self.seed,
             ..SourceTrainConfig::default()
         }
@@ -166,10 +179,11 @@ impl Plan {
             seed: self.seed,
             ..AdaptConfig::default()
         };
-        c.stage1.steps = self.stage1_steps;
-        c.stage1.batch_pairs = self.stage1_batch_pairs;
-        c.stage2.iterations = self.stage2_iterations;
-        c.stage2.epochs_per_iteration = self.stage2_epochs;
+        let s = &self.sizes;
+        c.stage1.steps = s.stage1_steps;
+        c.stage1.batch_pairs = s.stage1_batch_pairs;
+        c.stage2.iterations = s.stage2_iterations;
+        c.stage2.epochs_per_iteration = s.stage2_epochs;
         c
     }
 }
@@ -183,12 +197,13 @@ mod tests {
         let q = Plan::new(Preset::Quick, 1);
         let d = Plan::new(Preset::Default, 1);
         let f = Plan::new(Preset::Full, 1);
-        assert!(q.source_frames < d.source_frames && d.source_frames < f.source_frames);
-        assert!(q.target_adapt < d.target_adapt && d.target_adapt < f.target_adapt);
-        assert_eq!(f.target_adapt, 300, "paper-scale adaptation set");
-        assert_eq!(f.target_val, 50, "paper-scale labelled val set");
+        let (qs, ds, fs) = (&q.sizes, &d.sizes, &f.sizes);
+        assert!(qs.source_frames < ds.source_frames && ds.source_frames < fs.source_frames);
+        assert!(qs.target_adapt < ds.target_adapt && ds.target_adapt < fs.target_adapt);
+        assert_eq!(fs.target_adapt, 300, "paper-scale adaptation set");
+        assert_eq!(fs.target_val, 50, "paper-scale labelled val set");
         for p in [&q, &d, &f] {
-            assert!(p.source_val < p.source_frames);
+            assert!(p.sizes.source_val < p.sizes.source_frames);
             p.train_config()
                 .validate()
                 .map_err(|e| e.to_string())
@@ -197,10 +212,32 @@ mod tests {
                 let method = Method::parse(m).unwrap_or_else(|| panic!("method {m}"));
                 let c = p.adapt_config(method);
                 assert_eq!(c.method, method);
-                assert_eq!(c.stage2.iterations, p.stage2_iterations);
+                assert_eq!(c.stage2.iterations, p.sizes.stage2_iterations);
                 c.validate().unwrap_or_else(|e| panic!("{e}"));
             }
         }
+    }
+
+    /// `demo.json` and the report's `plan`: the sizes sit beside the other fields, in order, and
+    /// read back into the same plan.
+    #[test]
+    fn plan_json_is_flat_and_reads_back() -> Result<(), serde_json::Error> {
+        let plan = Plan::new(Preset::Quick, 7);
+        let json = serde_json::to_string(&plan)?;
+        assert_eq!(
+            json,
+            "{\"preset\":\"quick\",\"seed\":7,\"source_domain\":\"early-corn\",\
+             \"source_frames\":60,\"source_val\":12,\"target_adapt\":16,\"target_val\":8,\
+             \"supersample\":1,\"epochs\":8,\"stage1_steps\":4,\"stage1_batch_pairs\":16,\
+             \"stage2_iterations\":3,\"stage2_epochs\":1,\
+             \"methods\":[\"geometric\",\"entropy\",\"oracle\"],\
+             \"targets\":[{\"domain\":\"late-green-corn\",\"rig\":null},\
+             {\"domain\":\"late-brown-corn\",\"rig\":null},\
+             {\"domain\":\"orchard\",\"rig\":\"configs/rigs/orchard.json\"}],\
+             \"figure_images\":2}"
+        );
+        assert_eq!(serde_json::from_str::<Plan>(&json)?, plan);
+        Ok(())
     }
 
     #[test]

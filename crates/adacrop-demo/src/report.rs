@@ -4,15 +4,15 @@
 
 use adacrop_train::adapt::{GateDecision, LabelCounts};
 use adacrop_train::metrics::KEYPOINT_LABELS;
-use serde::Serialize;
+use serde::{Deserialize, Deserializer, Serialize};
 
-use super::plan::Plan;
+use crate::plan::Plan;
 
 /// Format tag of the demo's `report.json`.
 pub const DEMO_REPORT_FORMAT: &str = "adacrop-demo-report/1";
 
 /// The source model as trained by the demo.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct SourceSummary {
     /// Source domain.
     pub domain: String,
@@ -31,7 +31,7 @@ pub struct SourceSummary {
 }
 
 /// One stage-2 iteration's pseudo-labels.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct IterationDigest {
     /// 1-based iteration.
     pub iteration: usize,
@@ -40,7 +40,7 @@ pub struct IterationDigest {
 }
 
 /// One adaptation method on one target.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct MethodResult {
     /// `geometric`, `entropy` or `oracle`.
     pub method: String,
@@ -50,7 +50,8 @@ pub struct MethodResult {
     pub after_l1_px: [f64; 3],
     /// Median L1 per keypoint after adaptation, px (robust to a few far-off intercepts).
     pub after_median_l1_px: [f64; 3],
-    /// `after / before` per keypoint.
+    /// `after / before` per keypoint (NaN, written as `null`, where `before` is 0).
+    #[serde(deserialize_with = "triple_null_as_nan")]
     pub ratio: [f64; 3],
     /// The stage-1 gate on the source model (`null` where it does not apply, e.g. `oracle`).
     pub gate: Option<GateDecision>,
@@ -71,7 +72,7 @@ pub struct MethodResult {
 }
 
 /// One target field.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TargetResult {
     /// Domain name.
     pub domain: String,
@@ -97,7 +98,7 @@ impl TargetResult {
 }
 
 /// The wall time of one phase.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Timing {
     /// What ran.
     pub phase: String,
@@ -106,7 +107,7 @@ pub struct Timing {
 }
 
 /// `report.json`.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct DemoReport {
     /// Always [`DEMO_REPORT_FORMAT`].
     pub format: String,
@@ -131,6 +132,16 @@ pub struct DemoReport {
     pub timings: Vec<Timing>,
     /// Wall time of the whole demo, seconds.
     pub total_seconds: f64,
+}
+
+/// A number serde_json wrote as `null` (it has no NaN) read back as NaN.
+fn null_as_nan<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
+/// [`null_as_nan`] for each keypoint.
+fn triple_null_as_nan<'de, D: Deserializer<'de>>(d: D) -> Result<[f64; 3], D::Error> {
+    Ok(<[Option<f64>; 3]>::deserialize(d)?.map(|x| x.unwrap_or(f64::NAN)))
 }
 
 fn mean3(x: &[f64; 3]) -> f64 {
@@ -161,7 +172,7 @@ pub fn improves_every_target(targets: &[TargetResult], method: &str) -> bool {
 pub const KEYPOINT_SHORT: [&str; 3] = ["VP", "left", "right"];
 
 /// How one keypoint's mean L1 on one target changed under one method.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct KeypointChange {
     /// The target's domain.
     pub target: String,
@@ -171,7 +182,8 @@ pub struct KeypointChange {
     pub before_px: f64,
     /// Mean L1 after adaptation, px.
     pub after_px: f64,
-    /// `after / before` (NaN where `before` is 0).
+    /// `after / before` (NaN, written as `null`, where `before` is 0).
+    #[serde(deserialize_with = "null_as_nan")]
     pub ratio: f64,
 }
 
@@ -340,15 +352,15 @@ pub fn markdown(r: &DemoReport) -> String {
          labelled `val` frames each. Source training {} epochs; stage 1 {} steps of {} pairs; \
          stage 2 {} iterations of {} epochs.\n\n",
         p.source_domain,
-        p.source_frames,
-        p.source_val,
-        p.target_adapt,
-        p.target_val,
-        p.epochs,
-        p.stage1_steps,
-        p.stage1_batch_pairs,
-        p.stage2_iterations,
-        p.stage2_epochs
+        p.sizes.source_frames,
+        p.sizes.source_val,
+        p.sizes.target_adapt,
+        p.sizes.target_val,
+        p.sizes.epochs,
+        p.sizes.stage1_steps,
+        p.sizes.stage1_batch_pairs,
+        p.sizes.stage2_iterations,
+        p.sizes.stage2_epochs
     ));
     s.push_str("## Source model\n\n");
     match (r.source.best_epoch, r.source.val_l1_px) {
@@ -442,7 +454,7 @@ pub fn markdown(r: &DemoReport) -> String {
          `geometric` is usually one the network does not see on this target: its two \
          predictions never pass the stereo disparity test.\n\n",
     );
-    let iterations = p.stage2_iterations;
+    let iterations = p.sizes.stage2_iterations;
     s.push_str("| Target | Method |");
     for k in 1..=iterations {
         s.push_str(&format!(" it. {k} |"));
@@ -586,8 +598,8 @@ pub fn summary_table(r: &DemoReport) -> String {
 
 #[cfg(test)]
 mod tests {
-    use super::super::plan::{Plan, Preset};
     use super::*;
+    use crate::plan::{Plan, Preset};
 
     fn target(domain: &str, before: [f64; 3], after: [f64; 3]) -> TargetResult {
         TargetResult {
@@ -809,5 +821,36 @@ mod tests {
             keypoint_verdict(std::slice::from_ref(&perfect), "geometric"),
             "no (early-corn VP x-)"
         );
+    }
+
+    /// `report.json` reads back into the same report, a NaN ratio (written as `null`) included.
+    #[test]
+    fn report_json_reads_back() -> Result<(), serde_json::Error> {
+        let perfect = target("early-corn", [0.0, 20.0, 30.0], [1.0, 2.0, 3.0]);
+        let report = report(vec![
+            perfect,
+            target("orchard", [10.0, 20.0, 30.0], [10.0, 20.0, 31.0]),
+        ]);
+        assert!(report.targets[0].methods[0].ratio[0].is_nan());
+        let json = serde_json::to_string_pretty(&report)?;
+        assert!(json.contains("null"), "NaN is written as null");
+        let back: DemoReport = serde_json::from_str(&json)?;
+        assert!(back.targets[0].methods[0].ratio[0].is_nan());
+        assert!(back.geometric_not_improved[0].ratio.is_nan());
+        let names = |r: &DemoReport| -> Vec<(String, String)> {
+            r.geometric_not_improved
+                .iter()
+                .map(|c| (c.target.clone(), c.keypoint.clone()))
+                .collect()
+        };
+        assert_eq!(names(&back), names(&report));
+        assert_eq!(back.plan, report.plan);
+        // serde_json reads a float back to within an ulp.
+        let (a, b) = (&back.targets[1].methods[0], &report.targets[1].methods[0]);
+        for k in 0..3 {
+            assert!((a.after_median_l1_px[k] - b.after_median_l1_px[k]).abs() < 1e-12);
+        }
+        assert_eq!(a.iterations[0].counts, b.iterations[0].counts);
+        Ok(())
     }
 }

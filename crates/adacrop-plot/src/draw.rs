@@ -1,13 +1,11 @@
 //! Drawing keypoints and row lines on images (with imageproc), and composing pictures: padding,
-//! side-by-side pairs and grids. Used by `adacrop show` and by the eval/predict overlays.
+//! side-by-side pairs and grids. Used by `adacrop show`, the predict overlays and the demo's
+//! figure.
 //!
 //! Coordinates follow `docs/geometry.md`: a keypoint `[u, v]` is in image pixels with pixel
 //! centres at integers. Every drawing call takes `origin`, the canvas position of the image's
 //! pixel `(0, 0)`, so the same labels can be drawn on a padded or tiled canvas; anything outside
 //! the canvas is clipped.
-
-// Some helpers are only used by the eval/predict overlays.
-#![allow(dead_code)]
 
 use adacrop_geometry::{Keypoint, KeypointTriple};
 use image::{Rgb, RgbImage};

@@ -1,6 +1,7 @@
 //! Plots a person can read on their own: PNG line panels (training and adaptation curves) and
 //! before/after scatter panels, each with a title, named axes, tick labels and a legend, and
-//! text drawn onto images (figure captions).
+//! text drawn onto images (figure captions); [`draw`] draws keypoints and row lines on images and
+//! composes pictures (padding, side-by-side pairs, grids).
 //!
 //! All text is set in DejaVu Sans, embedded in the binary (from the `dejavu` crate; the font's
 //! licence is the Bitstream Vera licence, with the DejaVu changes in the public domain) and
@@ -25,6 +26,7 @@
 
 mod axis;
 mod canvas;
+pub mod draw;
 mod font;
 mod lines;
 mod scatter;

@@ -4,7 +4,7 @@
 
 use std::path::PathBuf;
 
-use adacrop_plot::{Panel, Series, line_panels};
+use adacrop_demo::plots::plot_adapt_report;
 use adacrop_train::adapt::{AdaptConfig, AdaptOptions, AdaptReport, AdaptRun, Method, adapt};
 use anyhow::Context;
 
@@ -88,118 +88,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     let mut plot_error = None;
     let report = adapt(&config, &options, &mut |run, report| {
-        if let Err(e) = plot_report(run, report) {
-            plot_error = Some(e);
+        if let Err(e) = plot_adapt_report(run, report) {
+            plot_error = Some(anyhow::Error::new(e));
         }
     })?;
-    if let Err(e) = plot_report(&run_folder, &report) {
-        plot_error = Some(e);
+    if let Err(e) = plot_adapt_report(&run_folder, &report) {
+        plot_error = Some(anyhow::Error::new(e));
     }
     if let Some(e) = plot_error {
         eprintln!("warning: could not draw the plots: {e:#}");
     }
     print_summary(&run_folder, &report);
-    Ok(())
-}
-
-/// Draw `stage1.png` (per step: the loss; the batch's mean VP disparity and tether; the
-/// fraction of the batch over the gate threshold) and `labels.png` (per iteration: images
-/// labelled, intercept labels, both / left-only / right-only pairs, transferred labels; the
-/// training loss).
-pub fn plot_report(run: &AdaptRun, report: &AdaptReport) -> anyhow::Result<()> {
-    let target = std::path::Path::new(&report.target)
-        .file_name()
-        .map_or_else(
-            || report.target.clone(),
-            |n| n.to_string_lossy().into_owned(),
-        );
-    if let Some(s1) = report.stage1.as_ref().filter(|s| !s.steps.is_empty()) {
-        let series =
-            |name: &str, f: &dyn Fn(&adacrop_train::adapt::report::Stage1Step) -> f64| Series {
-                name: name.into(),
-                points: s1.steps.iter().map(|s| (s.step as f64, f(s))).collect(),
-            };
-        let threshold = report
-            .gate
-            .as_ref()
-            .map(|g| format!(" ({} px)", g.threshold_px))
-            .unwrap_or_default();
-        line_panels(
-            &run.stage1_plot(),
-            &[
-                Panel {
-                    title: format!("Stage 1 on {target}: loss per step"),
-                    x_label: "step".into(),
-                    y_label: "loss".into(),
-                    series: vec![series("loss", &|s| s.loss)],
-                    log_y: false,
-                },
-                Panel {
-                    title: format!("Stage 1 on {target}: batch mean VP disparity and tether"),
-                    x_label: "step".into(),
-                    y_label: "mean L1 (px)".into(),
-                    series: vec![
-                        series("VP disparity, left vs right", &|s| s.disparity_px),
-                        series("tether to the source VP", &|s| s.tether_px),
-                    ],
-                    log_y: false,
-                },
-                Panel {
-                    title: format!("Stage 1 on {target}: pairs over the gate threshold{threshold}"),
-                    x_label: "step".into(),
-                    y_label: "fraction of the batch".into(),
-                    series: vec![series("VP disparity over the threshold", &|s| {
-                        s.fraction_over_threshold
-                    })],
-                    log_y: false,
-                },
-            ],
-        )?;
-    }
-    if !report.iterations.is_empty() {
-        let series = |name: &str, f: &dyn Fn(&adacrop_train::adapt::LabelCounts) -> usize| Series {
-            name: name.into(),
-            points: report
-                .iterations
-                .iter()
-                .map(|i| (i.iteration as f64, f(&i.counts) as f64))
-                .collect(),
-        };
-        let loss = Series {
-            name: "loss (last epoch)".into(),
-            points: report
-                .iterations
-                .iter()
-                .filter_map(|i| i.loss.last().map(|l| (i.iteration as f64, *l)))
-                .collect(),
-        };
-        line_panels(
-            &run.labels_plot(),
-            &[
-                Panel {
-                    title: format!("Stage 2 on {target}: pseudo-labels per iteration"),
-                    x_label: "iteration".into(),
-                    y_label: "count".into(),
-                    series: vec![
-                        series("images labelled", &|c| c.images),
-                        series("intercept labels", &|c| c.intercepts),
-                        series("pairs, both accepted", &|c| c.both),
-                        series("pairs, left only", &|c| c.left_only),
-                        series("pairs, right only", &|c| c.right_only),
-                        series("labels transferred", &|c| c.transferred),
-                    ],
-                    log_y: false,
-                },
-                Panel {
-                    title: format!("Stage 2 on {target}: training loss per iteration"),
-                    x_label: "iteration".into(),
-                    y_label: "loss (log scale)".into(),
-                    series: vec![loss],
-                    log_y: true,
-                },
-            ],
-        )?;
-    }
     Ok(())
 }
 

@@ -1,15 +1,14 @@
 //! `adacrop demo`: the main job end to end — synthesise the early-corn source field and the
 //! three target fields, train the source model, evaluate, adapt to every target (`geometric`,
 //! `entropy`, `oracle`), evaluate again, and write `report.md`, `report.json`, `figure.png` and
-//! the plots into one folder (see `docs/reproduce.md`). The pipeline lives in
-//! `crates/adacrop-cli/src/demo/`.
+//! the plots into one folder (see `docs/reproduce.md`). The pipeline is the `adacrop-demo`
+//! crate; this module picks the preset, prepares the folder and prints the phases and the
+//! summary.
 
 use std::path::PathBuf;
 
-#[path = "../demo/mod.rs"]
-pub mod pipeline;
-
-use pipeline::plan::{Plan, Preset};
+use adacrop_demo::{Phase, Plan, Preset};
+use anyhow::Context;
 
 use crate::progress::Bar;
 
@@ -40,7 +39,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         _ => Preset::Default,
     };
     let plan = Plan::new(preset, args.seed);
-    let folder = pipeline::prepare_folder(&args.out)?;
+    let folder = adacrop_demo::prepare_folder(&args.out)
+        .with_context(|| format!("--out {}", args.out.display()))?;
     eprintln!(
         "adacrop demo ({} preset, seed {}) into {}",
         preset.name(),
@@ -48,13 +48,22 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.out.display()
     );
     let bar = Bar::new();
-    let report = pipeline::run_demo(&plan, &folder, &bar)?;
-    println!("{}", pipeline::report::summary_table(&report));
+    let report = adacrop_demo::run_demo(&plan, &folder, &bar, &mut print_phase)?;
+    println!("{}", adacrop_demo::report::summary_table(&report));
     println!(
         "wrote {}, {} and {}",
-        args.out.join("report.md").display(),
-        args.out.join("report.json").display(),
-        args.out.join("figure.png").display()
+        folder.report_md().display(),
+        folder.report_json().display(),
+        folder.figure().display()
     );
     Ok(())
+}
+
+/// `[3/12] train-source on early-corn (16 epochs)` when a phase starts, `done in 151.4 s` when
+/// it ends (on stderr, beside the progress bars).
+fn print_phase(phase: Phase<'_>) {
+    match phase {
+        Phase::Started { step, steps, name } => eprintln!("[{step}/{steps}] {name}"),
+        Phase::Finished { seconds, .. } => eprintln!("      done in {seconds:.1} s"),
+    }
 }

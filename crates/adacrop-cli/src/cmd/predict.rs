@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 
 use adacrop_geometry::Rig;
 use adacrop_model::backend::default_device;
+use adacrop_plot::draw::{BACKGROUND, Style, draw_triple, hstack, pad};
 use adacrop_train::config::ImageSelection;
 use adacrop_train::evaluate::{ImagePrediction, predict_files, predict_split};
 use adacrop_train::model::TrainedModel;
@@ -12,7 +13,6 @@ use anyhow::Context;
 use serde::Serialize;
 
 use crate::cmd::args::{EncoderOverride, SplitChoice};
-use crate::draw::{BACKGROUND, Style, draw_triple, hstack, pad};
 use crate::progress::Bar;
 
 /// Arguments.

@@ -5,11 +5,11 @@ use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 
 use adacrop_data::{Dataset, LoadedFrame, Resize};
+use adacrop_plot::draw::{self, BACKGROUND, Style};
 use anyhow::{Context, bail};
 use image::RgbImage;
 use rayon::prelude::*;
 
-use crate::draw::{self, BACKGROUND, Style};
 use crate::progress::Bar;
 
 /// Gap between pictures, pixels.

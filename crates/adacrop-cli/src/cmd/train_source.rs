@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use adacrop_plot::{Panel, Series, line_panels};
+use adacrop_demo::plots::plot_train_log;
 use adacrop_train::SourceTrainConfig;
 use adacrop_train::runlog::{RunFolder, TrainLog};
 use adacrop_train::source::{SourceOptions, train_source};
@@ -64,60 +64,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     let mut plot_error = None;
     let log = train_source(&config, &options, &mut |run, log| {
-        if let Err(e) = plot_log(&run.plot(), log) {
-            plot_error = Some(e);
+        if let Err(e) = plot_train_log(&run.plot(), log) {
+            plot_error = Some(anyhow::Error::new(e));
         }
     })?;
     if let Some(e) = plot_error {
         eprintln!("warning: could not draw the loss plot: {e:#}");
     }
     print_summary(&run_folder, &log);
-    Ok(())
-}
-
-/// Draw `log` as two panels: train loss per epoch (log scale) and val mean L1 per keypoint
-/// (VP blue, left intercept orange, right intercept green) against the epoch.
-pub fn plot_log(path: &std::path::Path, log: &TrainLog) -> anyhow::Result<()> {
-    let loss = Series {
-        name: "train loss (mean over the epoch)".into(),
-        points: log
-            .epochs
-            .iter()
-            .map(|e| (e.epoch as f64, e.train_loss))
-            .collect(),
-    };
-    let val: Vec<Series> = (0..3)
-        .map(|k| Series {
-            name: adacrop_train::metrics::KEYPOINT_NAMES[k].replace('_', " "),
-            points: log
-                .epochs
-                .iter()
-                .filter_map(|e| e.val_l1_px.map(|l| (e.epoch as f64, l[k])))
-                .collect(),
-        })
-        .collect();
-    line_panels(
-        path,
-        &[
-            Panel {
-                title: "Source training: train loss per epoch".into(),
-                x_label: "epoch".into(),
-                y_label: "loss (log scale)".into(),
-                series: vec![loss],
-                log_y: true,
-            },
-            Panel {
-                title: format!(
-                    "Validation mean L1 per keypoint ({} images)",
-                    log.val_images
-                ),
-                x_label: "epoch".into(),
-                y_label: "mean L1 (px)".into(),
-                series: val,
-                log_y: false,
-            },
-        ],
-    )?;
     Ok(())
 }
 
