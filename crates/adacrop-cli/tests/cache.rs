@@ -44,6 +44,7 @@ fn write_dataset(dir: &Path) -> TestResult {
             split: Split::Adapt,
             keypoints: None,
             pose: None,
+            stamp_ns: None,
         });
     }
     dataset.write(dir)?;

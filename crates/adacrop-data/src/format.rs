@@ -66,6 +66,10 @@ pub struct Frame {
     /// The true pose (synthetic data only).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pose: Option<PoseRecord>,
+    /// When the left image was taken: its header stamp in nanoseconds (ROS time, usually
+    /// since the Unix epoch), as recorded by `adacrop import rosbag`; absent when unknown.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stamp_ns: Option<i64>,
 }
 
 /// Keypoint labels of a frame, in the dataset's own pixel coordinates.

@@ -155,6 +155,27 @@ fn good_dataset_loads_in_order_and_round_trips_through_write() -> TestResult {
     Ok(())
 }
 
+/// `stamp_ns` is optional: datasets without it load as before (and write without it); one
+/// with it keeps it through load and write, and a non-integer is an error naming the frame.
+#[test]
+fn frame_stamps_are_optional_and_kept() -> TestResult {
+    let dir = make(|_| {}, no_files)?;
+    let old = Dataset::load(dir.path())?;
+    assert!(old.frames.iter().all(|f| f.stamp_ns.is_none()));
+    assert!(!serde_json::to_string(&old)?.contains("stamp_ns"));
+    let stamp = 1_700_000_000_123_456_789_i64;
+    let dir = make(|v| frame(v, 1)["stamp_ns"] = json!(stamp), no_files)?;
+    let dataset = Dataset::load(dir.path())?;
+    assert_eq!(dataset.frames[1].stamp_ns, Some(stamp));
+    assert_eq!(dataset.frames[0].stamp_ns, None);
+    let out = tempfile::tempdir()?;
+    dataset.write(out.path())?;
+    assert_eq!(Dataset::read(out.path())?, dataset);
+    let (_, msg) = load_err(|v| frame(v, 2)["stamp_ns"] = json!(1.5), no_files)?;
+    assert_names(&msg, &["f2", "expected i64"]);
+    Ok(())
+}
+
 #[test]
 fn wrong_format_tag() -> TestResult {
     let (e, msg) = load_err(|v| v["format"] = json!("adacrop-dataset/2"), no_files)?;

@@ -438,6 +438,7 @@ pub fn generate(
                     right: r.keypoints.right,
                 }),
                 pose: Some(PoseRecord::from_pose(&r.pose)),
+                stamp_ns: None,
             })
         })
         .collect();

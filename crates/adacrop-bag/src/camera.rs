@@ -1,0 +1,270 @@
+//! The rig of an imported dataset: the stereo camera from the bag's `camera_info` (rectified
+//! streams only) or from the rig parts file, plus the parts a bag cannot know (mount, field).
+//!
+//! A rig parts file is a JSON object with `mount` and `field` (as in the rig schema,
+//! `configs/rigs/*.json`) and optionally `camera`; when `camera` is given it is used and the
+//! bag's camera_info is not read.
+
+use std::path::{Path, PathBuf};
+
+use adacrop_geometry::{Rig, StereoCamera};
+use serde_json::{Map, Value};
+
+use crate::error::BagError;
+use crate::messages::CameraInfo;
+
+/// The parts of a rig that a bag cannot know, read from a JSON file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RigParts {
+    path: PathBuf,
+    parts: Map<String, Value>,
+}
+
+impl RigParts {
+    /// Read a rig parts file: an object with `mount`, `field` and optionally `camera`.
+    pub fn from_file(path: &Path) -> Result<Self, BagError> {
+        let text = std::fs::read_to_string(path).map_err(|source| BagError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_json_str(&text, path)
+    }
+
+    /// Parse rig parts; `path` names them in messages.
+    pub fn from_json_str(text: &str, path: &Path) -> Result<Self, BagError> {
+        let bad = |message: String| BagError::RigParts {
+            path: path.to_path_buf(),
+            message,
+        };
+        let value: Value =
+            serde_json::from_str(text).map_err(|e| bad(format!("invalid JSON: {e}")))?;
+        let Value::Object(parts) = value else {
+            return Err(bad(
+                "must be a JSON object with `mount`, `field` and optionally `camera`".into(),
+            ));
+        };
+        if let Some(k) = parts
+            .keys()
+            .find(|k| !["camera", "mount", "field"].contains(&k.as_str()))
+        {
+            return Err(bad(format!(
+                "unknown part `{k}` (expected mount, field and optionally camera)"
+            )));
+        }
+        for required in ["mount", "field"] {
+            if !parts.contains_key(required) {
+                return Err(bad(format!("`{required}` is missing")));
+            }
+        }
+        Ok(Self {
+            path: path.to_path_buf(),
+            parts,
+        })
+    }
+
+    /// Whether the parts carry the camera.
+    pub fn has_camera(&self) -> bool {
+        self.parts.contains_key("camera")
+    }
+
+    /// The full rig, with `camera` unless the parts carry one; validated (errors name the
+    /// field, e.g. `mount.height_m`).
+    pub fn rig(&self, camera: Option<&StereoCamera>) -> Result<Rig, BagError> {
+        let mut doc = self.parts.clone();
+        if !self.has_camera() {
+            let camera = camera.ok_or_else(|| BagError::RigParts {
+                path: self.path.clone(),
+                message: "`camera` is missing and the bag has no camera_info".into(),
+            })?;
+            let value = serde_json::to_value(camera).map_err(|e| BagError::RigParts {
+                path: self.path.clone(),
+                message: e.to_string(),
+            })?;
+            doc.insert("camera".into(), value);
+        }
+        Ok(Rig::from_json_value(
+            Value::Object(doc),
+            &self.path.display().to_string(),
+        )?)
+    }
+}
+
+/// The rectified stereo camera a pair of camera_info messages describes: `fx, fy, cx, cy` from
+/// the left `P`, baseline `(P_left[3] - P_right[3]) / fx` (ROS puts `-fx * B` in the right
+/// camera's `P[3]` and 0 in the left's).
+pub fn stereo_camera(
+    left: (&str, &CameraInfo),
+    right: (&str, &CameraInfo),
+) -> Result<StereoCamera, BagError> {
+    for (topic, info) in [left, right] {
+        check_rectified(topic, info)?;
+    }
+    let (lt, l) = left;
+    let (rt, r) = right;
+    if (l.width, l.height) != (r.width, r.height) {
+        return Err(BagError::CameraInfo {
+            topic: rt.to_string(),
+            problem: format!(
+                "right camera is {}x{}, left ({lt}) {}x{}: a rectified pair has one size",
+                r.width, r.height, l.width, l.height
+            ),
+        });
+    }
+    let intrinsics = |p: &[f64; 12]| [p[0], p[5], p[2], p[6]];
+    let (li, ri) = (intrinsics(&l.p), intrinsics(&r.p));
+    let tol = 1e-6 * li[0].abs().max(1.0);
+    if li.iter().zip(&ri).any(|(a, b)| (a - b).abs() > tol) {
+        return Err(BagError::CameraInfo {
+            topic: rt.to_string(),
+            problem: format!(
+                "P gives fx fy cx cy {ri:?}, the left camera ({lt}) {li:?}: a rectified pair shares them"
+            ),
+        });
+    }
+    let fx = li[0];
+    let baseline = (l.p[3] - r.p[3]) / fx;
+    if !(baseline > 0.0) || !baseline.is_finite() {
+        return Err(BagError::CameraInfo {
+            topic: rt.to_string(),
+            problem: format!(
+                "baseline (P_left[3] - P_right[3]) / fx = ({} - {}) / {fx} = {baseline} m; the right \
+                 camera must sit to the right of the left one (are --left and --right swapped?)",
+                l.p[3], r.p[3]
+            ),
+        });
+    }
+    Ok(StereoCamera {
+        width: l.width,
+        height: l.height,
+        fx: li[0],
+        fy: li[1],
+        cx: li[2],
+        cy: li[3],
+        baseline_m: Some(baseline),
+    })
+}
+
+fn check_rectified(topic: &str, info: &CameraInfo) -> Result<(), BagError> {
+    let bad = |problem: String| BagError::CameraInfo {
+        topic: topic.to_string(),
+        problem,
+    };
+    if info.d.iter().any(|&d| d != 0.0) {
+        return Err(BagError::Distorted {
+            topic: topic.to_string(),
+            model: info.distortion_model.clone(),
+            d: info.d.clone(),
+        });
+    }
+    if info.width == 0 || info.height == 0 {
+        return Err(bad(format!("image size is {}x{}", info.width, info.height)));
+    }
+    if info.p[0] <= 0.0 || info.p[5] <= 0.0 || !info.p.iter().all(|v| v.is_finite()) {
+        return Err(bad(format!(
+            "projection P = {:?} has no positive focal length (an uncalibrated camera?)",
+            info.p
+        )));
+    }
+    if info.binning_x > 1 || info.binning_y > 1 {
+        return Err(bad(format!(
+            "binning {}x{} is not supported",
+            info.binning_x, info.binning_y
+        )));
+    }
+    let roi = &info.roi;
+    let full = roi.width == 0 && roi.height == 0
+        || (roi.x_offset, roi.y_offset, roi.width, roi.height) == (0, 0, info.width, info.height);
+    if !full {
+        return Err(bad(format!(
+            "region of interest {}x{} at ({}, {}) is not supported",
+            roi.width, roi.height, roi.x_offset, roi.y_offset
+        )));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn info(tx: f64, d: Vec<f64>) -> CameraInfo {
+        CameraInfo {
+            width: 320,
+            height: 224,
+            distortion_model: "plumb_bob".into(),
+            d,
+            p: [
+                177.0, 0.0, 160.0, tx, 0.0, 177.0, 112.0, 0.0, 0.0, 0.0, 1.0, 0.0,
+            ],
+            ..CameraInfo::default()
+        }
+    }
+
+    #[test]
+    fn rectified_pair_gives_the_default_camera() -> Result<(), BagError> {
+        let cam = stereo_camera(
+            ("l", &info(0.0, vec![0.0; 5])),
+            ("r", &info(-21.24, vec![])),
+        )?;
+        assert_eq!(cam.width, 320);
+        assert!((cam.baseline_m.unwrap_or(0.0) - 0.12).abs() < 1e-12);
+        let rig = RigParts::from_json_str(
+            r#"{"mount": {"height_m": 0.35, "tilt_down_deg": 5.0},
+                "field": {"row_spacing_m": 0.76, "robot_width_m": 0.32}}"#,
+            Path::new("parts.json"),
+        )?
+        .rig(Some(&cam))?;
+        let mut want = Rig::default_rig();
+        want.camera.baseline_m = cam.baseline_m;
+        assert_eq!(rig, want);
+        Ok(())
+    }
+
+    #[test]
+    fn distorted_swapped_and_mismatched_are_refused() {
+        let msg =
+            |r: Result<StereoCamera, BagError>| r.err().map(|e| e.to_string()).unwrap_or_default();
+        let m = msg(stereo_camera(
+            ("l", &info(0.0, vec![0.1, 0.0, 0.0, 0.0, 0.0])),
+            ("r", &info(-21.24, vec![])),
+        ));
+        assert!(
+            m.contains("distorted stream (plumb_bob D=[0.1") && m.contains("not supported yet"),
+            "{m}"
+        );
+        let m = msg(stereo_camera(
+            ("l", &info(-21.24, vec![])),
+            ("r", &info(0.0, vec![])),
+        ));
+        assert!(m.contains("swapped"), "{m}");
+        let mut wide = info(-21.24, vec![]);
+        wide.width = 640;
+        let m = msg(stereo_camera(("l", &info(0.0, vec![])), ("r", &wide)));
+        assert!(m.contains("one size"), "{m}");
+    }
+
+    #[test]
+    fn rig_parts_errors_name_the_part() {
+        let p = Path::new("parts.json");
+        let e = |t: &str| {
+            RigParts::from_json_str(t, p)
+                .err()
+                .map(|e| e.to_string())
+                .unwrap_or_default()
+        };
+        assert!(e(r#"{"mount": {}}"#).contains("`field` is missing"));
+        assert!(e(r#"{"mount": {}, "field": {}, "lens": 1}"#).contains("unknown part `lens`"));
+        assert!(e("[1]").contains("JSON object"));
+        let parts = RigParts::from_json_str(
+            r#"{"mount": {"height_m": -1, "tilt_down_deg": 5.0},
+                "field": {"row_spacing_m": 0.76, "robot_width_m": 0.32}}"#,
+            p,
+        );
+        let err = parts.and_then(|p| p.rig(Some(&Rig::default_rig().camera)));
+        let m = err.err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(
+            m.contains("parts.json") && m.contains("mount.height_m"),
+            "{m}"
+        );
+    }
+}

@@ -1,0 +1,50 @@
+//! ROS 2 bags to adacrop datasets: read a rosbag2 recording (a folder, an `.mcap` or a `.db3`
+//! file) of a stereo camera and an IMU, pair left and right images by stamp, attach the IMU
+//! roll, and write an `adacrop-dataset/1` folder whose frames are unlabelled.
+//!
+//! Containers are read with the `mcap` and `rusqlite` crates ([`bag`]); the messages' CDR bytes
+//! are decoded here ([`cdr`], [`messages`], [`pixels`]). The import itself is [`import()`]:
+//!
+//! ```no_run
+//! # fn main() -> Result<(), adacrop_bag::BagError> {
+//! use adacrop_bag::{ImportSpec, ImuMount, RigParts, SplitPlan, import};
+//! use std::path::{Path, PathBuf};
+//! let spec = ImportSpec {
+//!     bag: PathBuf::from("field-run"),
+//!     left: "/zed/left/image_rect_color".into(),
+//!     right: "/zed/right/image_rect_color".into(),
+//!     imu: Some("/zed/imu/data".into()),
+//!     left_info: None,
+//!     right_info: None,
+//!     rig_parts: RigParts::from_file(Path::new("rig-parts.json"))?,
+//!     out: PathBuf::from("my-field"),
+//!     name: None,
+//!     every: 1,
+//!     start_s: None,
+//!     end_s: None,
+//!     max_skew_ms: 5.0,
+//!     splits: SplitPlan::parse("adapt=0.8,val=0.2")?,
+//!     imu_mount: ImuMount::default(),
+//! };
+//! let summary = import(&spec, &adacrop_data::NoProgress)?;
+//! println!("{}", summary.report());
+//! # Ok(()) }
+//! ```
+
+pub mod bag;
+pub mod camera;
+pub mod cdr;
+pub mod error;
+pub mod import;
+mod mcap;
+pub mod messages;
+pub mod pair;
+pub mod pixels;
+pub mod roll;
+mod sqlite;
+
+pub use bag::{Bag, BagMessage, ReadOutcome, Storage, TopicInfo, Truncation};
+pub use camera::{RigParts, stereo_camera};
+pub use error::BagError;
+pub use import::{CameraSource, ImportSpec, ImportSummary, SplitPlan, import, sibling_camera_info};
+pub use roll::{Attitude, ImuMount};
