@@ -21,7 +21,7 @@ use std::time::Instant;
 
 use adacrop_model::backend::{default_autodiff_device, default_device};
 use adacrop_model::conv::{conv3x3, up_conv3x3};
-use adacrop_model::decoder::{KeypointDecoder, KeypointDecoderConfig, TrainPhase};
+use adacrop_model::decoder::{KeypointDecoder, KeypointDecoderConfig, TrainableParts};
 use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::{Device, Distribution, Tensor};
@@ -111,7 +111,7 @@ impl Stepper {
             decoder: Some(
                 KeypointDecoderConfig::new()
                     .init(&device)
-                    .for_phase(TrainPhase::Source),
+                    .with_trainable(TrainableParts::ALL),
             ),
             optim: AdamWConfig::new().init(),
             x,

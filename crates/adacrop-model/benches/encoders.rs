@@ -44,7 +44,10 @@ fn bench_builtin() {
             return;
         }
     };
-    let _ = encoder.encode(batch.clone());
+    if let Err(e) = encoder.encode(batch.clone()) {
+        eprintln!("encode failed: {e}");
+        return;
+    }
     let reps = 5;
     let start = Instant::now();
     for _ in 0..reps {

@@ -34,7 +34,7 @@ fn main() -> Res<()> {
 fn features(dir: &Path, image: &str) -> Res<Vec<f32>> {
     let img = adacrop_data::read_rgb(&dir.join(image))?;
     let input = image_to_input(&img, INPUT, false)?;
-    Ok(BuiltinEncoder::encode_planar(&input, 1, INPUT.0, INPUT.1))
+    Ok(BuiltinEncoder::encode_planar(&input, 1, INPUT.0, INPUT.1)?)
 }
 
 /// Per vote channel, the L1 distance (px) from the channel's strongest token to the labelled

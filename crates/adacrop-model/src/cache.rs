@@ -39,7 +39,7 @@ use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::encoder::{Encoder, EncoderId};
+use crate::encoder::{Encoder, EncoderError, EncoderId};
 use crate::preprocess::{PreprocessError, preprocess_items};
 
 /// Format tag of `index.json`.
@@ -115,6 +115,9 @@ pub enum CacheError {
     /// Preprocessing failed.
     #[error(transparent)]
     Preprocess(#[from] PreprocessError),
+    /// The encoder refused a batch (boxed: the encoder's error is large).
+    #[error(transparent)]
+    Encoder(Box<EncoderError>),
     /// A shard could not be serialised or parsed.
     #[error("{path}: safetensors: {message}")]
     Safetensors {
@@ -150,6 +153,12 @@ pub enum CacheError {
     /// The dataset could not be read.
     #[error(transparent)]
     Data(#[from] adacrop_data::DataError),
+}
+
+impl From<EncoderError> for CacheError {
+    fn from(e: EncoderError) -> Self {
+        Self::Encoder(Box::new(e))
+    }
 }
 
 /// Whether `e` is a file that does not exist (e.g. removed by another process meanwhile).
@@ -704,7 +713,7 @@ impl FeatureCache {
                 .map(|(img, (key, _))| (img.as_ref(), key.flipped))
                 .collect();
             let input = preprocess_items(&refs, input_size, &device)?;
-            let features = encoder.encode(input);
+            let features = encoder.encode(input)?;
             let values: Vec<f32> = features
                 .into_data()
                 .try_into_vec_as::<f32>()

@@ -415,7 +415,7 @@ pub fn load_weights(
 mod tests {
     use super::*;
     use crate::backend::{default_autodiff_device, default_device};
-    use crate::decoder::TrainPhase;
+    use crate::decoder::TrainableParts;
     use burn::optim::{AdamWConfig, GradientsParams};
     use burn::tensor::{Distribution, Tensor};
 
@@ -456,7 +456,10 @@ mod tests {
     /// A decoder with non-trivial weights and batch-norm statistics (one training step).
     fn trained(meta: &CheckpointMeta) -> KeypointDecoder {
         let device = default_autodiff_device();
-        let decoder = meta.decoder.init(&device).for_phase(TrainPhase::Source);
+        let decoder = meta
+            .decoder
+            .init(&device)
+            .with_trainable(TrainableParts::ALL);
         let x = Tensor::<4>::random(
             [2, meta.decoder.in_channels, 2, 3],
             Distribution::Normal(0.5, 2.0),

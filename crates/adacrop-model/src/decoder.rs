@@ -1,6 +1,7 @@
 //! The paper's trainable keypoint decoder: two bilinear up-sampling conv blocks and a 1x1 head
 //! that turn a frozen token grid `[N, D, h, w]` into three keypoint heatmaps `[N, 3, 4h, 4w]`,
-//! plus the training phases (which parameters each phase updates) and parameter-count listings.
+//! plus its parameter groups ([`TrainableParts`]: what a training phase may update), AdaBN
+//! ([`BatchNormScope`]) and parameter-count listings.
 //!
 //! Architecture for `D = 384` (the paper's ViT-S/14 width), parameter counts in parentheses:
 //! - `block1` (590,336): bilinear x2 (half-pixel, PyTorch `align_corners=False`), conv3x3
@@ -293,14 +294,34 @@ impl KeypointDecoder {
     /// re-normalised output of the layers before it. Weights are unchanged; no labels are
     /// used. Run it on an inference device (the batch norms then normalise with the new
     /// statistics, not with batch statistics).
-    pub fn with_batch_norm_statistics_of(mut self, batches: &[Tensor<4>]) -> Self {
+    pub fn with_batch_norm_statistics_of(self, batches: &[Tensor<4>]) -> Self {
+        self.with_statistics_in(batches, BatchNormScope::All)
+    }
+
+    /// AdaBN restricted to `scope`, for a decoder on a training (autodiff) device: the batch
+    /// norms in `scope` get the statistics of `batches` (token grids on the matching inference
+    /// device), computed in inference mode as
+    /// [`with_batch_norm_statistics_of`](Self::with_batch_norm_statistics_of) does; the other
+    /// batch norms are `self`'s modules, unchanged, and so is every weight.
+    pub fn with_adapted_batch_norms(&self, batches: &[Tensor<4>], scope: BatchNormScope) -> Self {
+        let mut out = self.valid().with_statistics_in(batches, scope).train();
+        if scope == BatchNormScope::Block1 {
+            out.block2 = self.block2.clone();
+        }
+        out
+    }
+
+    /// The running statistics of the batch norms in `scope` replaced by those of `batches`.
+    fn with_statistics_in(mut self, batches: &[Tensor<4>], scope: BatchNormScope) -> Self {
         if batches.is_empty() {
             return self;
         }
         let (block1, x) = self.block1.with_statistics_of(batches.to_vec());
-        let (block2, _) = self.block2.with_statistics_of(x);
         self.block1 = block1;
-        self.block2 = block2;
+        if scope == BatchNormScope::All {
+            let (block2, _) = self.block2.with_statistics_of(x);
+            self.block2 = block2;
+        }
         self
     }
 
@@ -313,12 +334,6 @@ impl KeypointDecoder {
         self.block1 = self.block1.with_batch_statistics(enabled);
         self.block2 = self.block2.with_batch_statistics(enabled);
         self
-    }
-
-    /// Freeze everything except the default parameters of `phase`
-    /// (`with_trainable(phase.default_parts())`).
-    pub fn for_phase(self, phase: TrainPhase) -> Self {
-        self.with_trainable(phase.default_parts())
     }
 
     /// Every parameter (batch-norm running statistics excluded) with its dotted path, e.g.
@@ -462,49 +477,13 @@ impl TrainableParts {
     }
 }
 
-/// A training phase of AdaCropFollow.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum TrainPhase {
-    /// Supervised source-domain training: the whole decoder (701,379 parameters for D = 384).
-    Source,
-    /// Adaptation stage 1 (stereo vanishing-point consistency): by default the whole decoder;
-    /// use [`KeypointDecoder::with_trainable`] for another choice.
-    AdaptStage1,
-    /// Adaptation stage 2 (pseudo-labelled intercepts): head + block 2 + block-1 batch norms
-    /// (111,555 parameters; the paper's 111,360 leaves out the head's 195).
-    AdaptStage2,
-}
-
-impl TrainPhase {
-    /// All phases, in training order.
-    pub const ALL: [TrainPhase; 3] = [
-        TrainPhase::Source,
-        TrainPhase::AdaptStage1,
-        TrainPhase::AdaptStage2,
-    ];
-
-    /// Stable name (`source`, `adapt-stage1`, `adapt-stage2`).
-    pub fn name(self) -> &'static str {
-        match self {
-            TrainPhase::Source => "source",
-            TrainPhase::AdaptStage1 => "adapt-stage1",
-            TrainPhase::AdaptStage2 => "adapt-stage2",
-        }
-    }
-
-    /// The parts this phase updates by default.
-    pub fn default_parts(self) -> TrainableParts {
-        match self {
-            TrainPhase::Source | TrainPhase::AdaptStage1 => TrainableParts::ALL,
-            TrainPhase::AdaptStage2 => TrainableParts {
-                block1_convs: false,
-                block1_norms: true,
-                block2: true,
-                head: true,
-            },
-        }
-    }
+/// Which batch norms AdaBN re-estimates ([`KeypointDecoder::with_adapted_batch_norms`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BatchNormScope {
+    /// The two batch norms of up block 1.
+    Block1,
+    /// All four batch norms.
+    All,
 }
 
 #[cfg(test)]
@@ -524,14 +503,14 @@ mod tests {
         assert_eq!(counts.block1_norms, 512);
         assert_eq!(counts.block1_convs + counts.block1_norms, counts.block1);
         assert_eq!(counts.total, 590_336 + 110_848 + 195);
-        let stage2 = decoder.trainable_count(TrainPhase::AdaptStage2.default_parts());
+        let stage2 = decoder.trainable_count(TrainableParts {
+            block1_convs: false,
+            ..TrainableParts::ALL
+        });
         assert_eq!(stage2, 111_555);
         // The paper's figure: block 2 plus the batch norms of block 1.
         assert_eq!(counts.block2 + counts.block1_norms, 111_360);
-        assert_eq!(
-            decoder.trainable_count(TrainPhase::Source.default_parts()),
-            counts.total
-        );
+        assert_eq!(decoder.trainable_count(TrainableParts::ALL), counts.total);
     }
 
     /// Every parameter's gradient of a training loss is the same through the decoder's
@@ -544,7 +523,7 @@ mod tests {
             .with_block1_channels(5)
             .with_block2_channels(4)
             .init(&device)
-            .for_phase(TrainPhase::Source);
+            .with_trainable(TrainableParts::ALL);
         let x = Tensor::<4>::random([2, 6, 3, 4], Distribution::Normal(0.0, 1.0), &device);
         let y = Tensor::<4>::random([2, 3, 12, 16], Distribution::Normal(0.0, 1.0), &device);
         let grads_of = |out: Tensor<4>| {
@@ -619,17 +598,33 @@ mod tests {
         v.1
     }
 
-    /// One AdamW step under each phase changes exactly the phase's parameters (and the running
-    /// statistics only of batch norms that train).
+    /// Parameter groups the tests train: everything, block 1's batch norms with block 2 and the
+    /// head, and the head alone.
+    const PARTS: [TrainableParts; 3] = [
+        TrainableParts::ALL,
+        TrainableParts {
+            block1_convs: false,
+            ..TrainableParts::ALL
+        },
+        TrainableParts {
+            block1_convs: false,
+            block1_norms: false,
+            block2: false,
+            head: true,
+        },
+    ];
+
+    /// One AdamW step with each choice of parts changes exactly those parameters (and the
+    /// running statistics only of batch norms that train).
     #[test]
-    fn training_step_updates_exactly_the_phase_parameters() {
+    fn training_step_updates_exactly_the_trainable_parameters() {
         let device = default_autodiff_device();
         let config = KeypointDecoderConfig::new()
             .with_in_channels(6)
             .with_block1_channels(8)
             .with_block2_channels(4);
-        for phase in TrainPhase::ALL {
-            let decoder = config.init(&device).for_phase(phase);
+        for parts in PARTS {
+            let decoder = config.init(&device).with_trainable(parts);
             let before = values(&decoder);
             let tokens = Tensor::<4>::random([2, 6, 2, 3], Distribution::Normal(0.0, 1.0), &device);
             let target =
@@ -641,7 +636,6 @@ mod tests {
             // `valid()` syncs the batch norms' running statistics (burn updates them lazily).
             let after = values(&decoder.valid());
             assert_eq!(before.len(), after.len());
-            let parts = phase.default_parts();
             let mut changed_params = 0;
             for ((path, b), (path_after, a)) in before.iter().zip(&after) {
                 assert_eq!(path, path_after);
@@ -654,12 +648,7 @@ mod tests {
                 } else {
                     parts.contains(path)
                 };
-                assert_eq!(
-                    changed,
-                    expected,
-                    "{}: {path} changed = {changed}",
-                    phase.name()
-                );
+                assert_eq!(changed, expected, "{parts:?}: {path} changed = {changed}");
                 if changed && !path.contains("running_") {
                     changed_params += b.len();
                 }
@@ -719,6 +708,42 @@ mod tests {
         assert_standardised(out, 4);
     }
 
+    /// AdaBN of block 1 only, on a training-device decoder: block 1's statistics are those of
+    /// the full AdaBN, block 2 and every weight are the decoder's own.
+    #[test]
+    fn adapted_batch_norms_of_block1_leave_block2_alone() {
+        let device = default_autodiff_device();
+        let infer = default_device();
+        let config = KeypointDecoderConfig::new()
+            .with_in_channels(6)
+            .with_block1_channels(8)
+            .with_block2_channels(4);
+        let decoder = config.init(&device);
+        let batches: Vec<Tensor<4>> = (0..2)
+            .map(|i| Tensor::<4>::random([2 + i, 6, 3, 4], Distribution::Normal(2.0, 3.0), &infer))
+            .collect();
+        let before = values(&decoder.valid());
+        let all = values(
+            &decoder
+                .with_adapted_batch_norms(&batches, BatchNormScope::All)
+                .valid(),
+        );
+        let block1 = values(
+            &decoder
+                .with_adapted_batch_norms(&batches, BatchNormScope::Block1)
+                .valid(),
+        );
+        for (((path, b), (_, a)), (_, one)) in before.iter().zip(&all).zip(&block1) {
+            let running = path.contains("running_");
+            assert_eq!(b != a, running, "{path}");
+            if path.starts_with("block1.") {
+                assert_eq!(one, a, "{path}");
+            } else {
+                assert_eq!(one, b, "{path}");
+            }
+        }
+    }
+
     /// Over all of `batches` together, each of the `channels` channels has mean ~0 and
     /// variance ~1.
     fn assert_standardised(batches: Vec<Tensor<4>>, channels: usize) {
@@ -749,7 +774,10 @@ mod tests {
             .with_block2_channels(4);
         let decoder = config
             .init(&device)
-            .for_phase(TrainPhase::AdaptStage2)
+            .with_trainable(TrainableParts {
+                block1_convs: false,
+                ..TrainableParts::ALL
+            })
             .with_batch_statistics(false);
         let before = values(&decoder.valid());
         let tokens = Tensor::<4>::random([2, 6, 2, 3], Distribution::Normal(1.0, 2.0), &device);

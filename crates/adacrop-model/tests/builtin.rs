@@ -35,7 +35,7 @@ fn rows_image(w: u32, h: u32, vp: (f32, f32), bottoms: &[f32]) -> RgbImage {
 
 fn encode(img: &RgbImage, size: (usize, usize), flipped: bool) -> Vec<f32> {
     let input = image_to_input(img, size, flipped).expect("valid image");
-    BuiltinEncoder::encode_planar(&input, 1, size.0, size.1)
+    BuiltinEncoder::encode_planar(&input, 1, size.0, size.1).expect("valid input")
 }
 
 #[test]
@@ -52,11 +52,12 @@ fn tensor_api_gives_the_documented_shape_id_and_is_deterministic() {
     let a = rows_image(120, 80, (60.0, 20.0), &[10.0, 110.0]);
     let b = rows_image(120, 80, (40.0, 25.0), &[-30.0, 90.0]);
     let batch = preprocess_batch(&[&a, &b], (56, 84), false, &device).expect("batch");
-    let out1 = enc.encode(batch.clone());
+    let out1 = enc.encode(batch.clone()).expect("valid batch");
     assert_eq!(out1.dims(), [2, BUILTIN_DIM, 4, 6]);
     let v1: Vec<f32> = out1.into_data().try_into_vec_as::<f32>().expect("f32");
     let v2: Vec<f32> = enc
         .encode(batch)
+        .expect("valid batch")
         .into_data()
         .try_into_vec_as::<f32>()
         .expect("f32");

@@ -82,7 +82,7 @@ fn fill_computes_only_missing_entries_and_reads_back_the_encoder_output() -> Res
             unreachable!()
         };
         let input = adacrop_model::preprocess::image_to_input(img, SIZE, key.flipped)?;
-        let direct = BuiltinEncoder::encode_planar(&input, 1, SIZE.0, SIZE.1);
+        let direct = BuiltinEncoder::encode_planar(&input, 1, SIZE.0, SIZE.1)?;
         let (cached, shape) = cache.read_values(key)?;
         assert_eq!(shape, [384, 2, 3]);
         assert_eq!(cached, direct);

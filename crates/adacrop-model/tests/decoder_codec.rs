@@ -6,7 +6,7 @@ use adacrop_geometry::{Intrinsics, KeypointTriple};
 use adacrop_model::backend::{default_autodiff_device, default_device};
 use adacrop_model::checkpoint::{CheckpointMeta, load_checkpoint, save_checkpoint};
 use adacrop_model::codec::{HeatmapCodec, HeatmapCodecConfig};
-use adacrop_model::decoder::{KeypointDecoderConfig, TrainPhase};
+use adacrop_model::decoder::{KeypointDecoderConfig, TrainableParts};
 use adacrop_model::encoder::{EncoderId, EncoderSpec};
 use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsParams};
@@ -39,7 +39,7 @@ fn tiny_decoder_learns_codec_targets() -> TestResult {
         .with_in_channels(8)
         .with_block1_channels(16)
         .with_block2_channels(16);
-    let mut decoder = config.init(&device).for_phase(TrainPhase::Source);
+    let mut decoder = config.init(&device).with_trainable(TrainableParts::ALL);
     let tokens = Tensor::<4>::random([2, 8, 3, 4], Distribution::Normal(0.0, 1.0), &device);
     let (targets, _) = codec.encode_batch(&keypoints, &device)?;
     let mut optim = AdamWConfig::new().with_weight_decay(0.0).init();

@@ -364,6 +364,32 @@ fn bad_image_batch_is_an_error_from_try_encode() -> TestResult {
     Ok(())
 }
 
+/// Through the `Encoder` trait a batch must be of the configured input size.
+#[test]
+fn bad_image_batch_is_an_error_from_the_encoder_trait() -> TestResult {
+    let device = default_device();
+    let enc = load_fixture(PLAIN, Some((42, 70)))?;
+    let encode = |shape: [usize; 4]| enc.encode(Tensor::<4>::zeros(shape, &device));
+    assert!(matches!(
+        encode([1, 1, 42, 70]),
+        Err(EncoderError::Channels { channels: 1 })
+    ));
+    assert!(matches!(
+        encode([0, 3, 42, 70]),
+        Err(EncoderError::EmptyBatch)
+    ));
+    assert!(matches!(
+        encode([1, 3, 43, 70]),
+        Err(EncoderError::InputSize { height: 43, .. })
+    ));
+    assert!(matches!(
+        encode([1, 3, 56, 70]),
+        Err(EncoderError::InputSize { height: 56, .. })
+    ));
+    assert_eq!(encode([2, 3, 42, 70])?.dims(), [2, enc.dim(), 3, 5]);
+    Ok(())
+}
+
 #[test]
 fn name_must_match_the_checkpoint_and_factory_wires_it() -> TestResult {
     let weights = fixtures().join("dinov2_tiny_d32_l2_h2_reg4.safetensors");

@@ -61,8 +61,7 @@ fn checked_encoder(
     encoder_override: Option<&EncoderSpec>,
 ) -> Result<Box<dyn adacrop_model::encoder::Encoder>, TrainError> {
     let spec = encoder_override.unwrap_or(&model.meta.encoder_spec);
-    let encoder =
-        build_encoder(spec, &default_device()).map_err(|e| TrainError::Model(e.to_string()))?;
+    let encoder = build_encoder(spec, &default_device())?;
     model.check_encoder(&encoder.id())?;
     Ok(encoder)
 }
@@ -137,11 +136,11 @@ pub fn predict_split(
     let encoder = checked_encoder(model, encoder_override)?;
     let refs: Vec<ImageRef> = split_images(&dataset, split, selection, false);
     if refs.is_empty() {
-        return Err(TrainError::EmptySplit(format!(
-            "{}: the `{}` split has no image",
-            data_dir.display(),
-            split.as_str()
-        )));
+        return Err(TrainError::EmptySplit {
+            data: data_dir.display().to_string(),
+            split,
+            lacks: "image",
+        });
     }
     let table =
         FeatureTable::from_cache(data_dir, &dataset, &refs, encoder.as_ref(), false, progress)?;
@@ -201,12 +200,10 @@ pub fn evaluate_split(
             acc.push(&p.keypoints, label)?;
         }
     }
-    let metrics = acc.summary().map_err(|_| {
-        TrainError::EmptySplit(format!(
-            "{}: the `{}` split has no labelled image to evaluate",
-            data_dir.display(),
-            split.as_str()
-        ))
+    let metrics = acc.summary().map_err(|_| TrainError::EmptySplit {
+        data: data_dir.display().to_string(),
+        split,
+        lacks: "labelled image to evaluate",
     })?;
     Ok(Evaluation {
         metrics,
@@ -233,10 +230,13 @@ pub fn predict_files(
         let (w, h) = image.dimensions();
         let (tw, th) = (model.meta.camera.width, model.meta.camera.height);
         if (w, h) != (tw, th) {
-            return Err(TrainError::Mismatch(format!(
-                "{}: image is {w}x{h} but the checkpoint was trained on {tw}x{th} images",
-                path.display()
-            )));
+            return Err(TrainError::ImageSize {
+                path: path.to_path_buf(),
+                width: w,
+                height: h,
+                expected_width: tw,
+                expected_height: th,
+            });
         }
         images.push(image);
     }

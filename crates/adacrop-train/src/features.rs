@@ -118,19 +118,14 @@ impl FeatureTable {
         for chunk in items.chunks(batch.max(1)) {
             let inputs: Vec<(&RgbImage, bool)> =
                 chunk.iter().map(|&(i, f)| (images[i], f)).collect();
-            let x = preprocess_items(&inputs, (ih, iw), device)
-                .map_err(|e| TrainError::Model(e.to_string()))?;
-            let y = encoder.encode(x);
-            let values = y
-                .into_data()
-                .try_into_vec_as::<f32>()
-                .map_err(|e| TrainError::Model(format!("encoder output: {e:?}")))?;
+            let x = preprocess_items(&inputs, (ih, iw), device)?;
+            let values = encoder.encode(x)?.into_data().try_into_vec_as::<f32>()?;
             if values.len() != per * chunk.len() {
-                return Err(TrainError::Model(format!(
-                    "encoder returned {} values for {} images of {per}",
-                    values.len(),
-                    chunk.len()
-                )));
+                return Err(TrainError::EncoderOutput {
+                    got: values.len(),
+                    images: chunk.len(),
+                    per_image: per,
+                });
             }
             for (item, row) in chunk.iter().zip(values.chunks(per)) {
                 rows.insert(*item, row.to_vec());
@@ -172,8 +167,7 @@ impl FeatureTable {
                 frames[slot].right = dataset.frames[r.frame].right.clone();
             }
         }
-        let features = ensure_dataset_features(data_dir, &frames, encoder, with_flips, progress)
-            .map_err(|e| TrainError::Model(format!("feature cache: {e}")))?;
+        let features = ensure_dataset_features(data_dir, &frames, encoder, with_flips, progress)?;
         let hashes = refs
             .iter()
             .map(|r| {
@@ -181,11 +175,9 @@ impl FeatureTable {
                 features
                     .key(id, r.side == Side::Right, false)
                     .map(|k| k.content_hash)
-                    .ok_or_else(|| {
-                        TrainError::Model(format!(
-                            "feature cache has no hash for frame {id} ({})",
-                            r.side
-                        ))
+                    .ok_or_else(|| TrainError::UnhashedImage {
+                        frame: id.clone(),
+                        side: r.side,
                     })
             })
             .collect::<Result<Vec<_>, _>>()?;
@@ -210,11 +202,9 @@ impl FeatureTable {
                 let per = self.dim * self.grid.0 * self.grid.1;
                 let mut data = Vec::with_capacity(per * items.len());
                 for item in items {
-                    let row = rows.get(item).ok_or_else(|| {
-                        TrainError::Model(format!(
-                            "no features for image {} (flipped {})",
-                            item.0, item.1
-                        ))
+                    let row = rows.get(item).ok_or(TrainError::MissingFeatures {
+                        image: item.0,
+                        flipped: item.1,
                     })?;
                     data.extend_from_slice(row);
                 }
@@ -230,19 +220,15 @@ impl FeatureTable {
                                 content_hash: h.clone(),
                                 flipped,
                             })
-                            .ok_or_else(|| {
-                                TrainError::Model(format!("no image {i} in the feature table"))
-                            })
+                            .ok_or(TrainError::MissingFeatures { image: i, flipped })
                     })
                     .collect::<Result<Vec<_>, _>>()?;
-                let batch = cache
-                    .read_batch(&keys, device)
-                    .map_err(|e| TrainError::Model(format!("feature cache: {e}")))?;
+                let batch = cache.read_batch(&keys, device)?;
                 if batch.dims() != shape {
-                    return Err(TrainError::Model(format!(
-                        "feature cache returned {:?}, expected {shape:?}",
-                        batch.dims()
-                    )));
+                    return Err(TrainError::FeatureShape {
+                        found: batch.dims(),
+                        expected: shape,
+                    });
                 }
                 Ok(batch)
             }
@@ -267,12 +253,13 @@ pub fn load_images(
         .map(|r| {
             let frame = by_index
                 .get(&r.frame)
-                .ok_or_else(|| TrainError::Model(format!("frame {} was not loaded", r.frame)))?;
+                .ok_or(TrainError::FrameNotLoaded { frame: r.frame })?;
             match r.side {
                 Side::Left => Ok(frame.left.clone()),
-                Side::Right => frame.right.clone().ok_or_else(|| {
-                    TrainError::Model(format!("frame {} has no right image", r.frame))
-                }),
+                Side::Right => frame
+                    .right
+                    .clone()
+                    .ok_or(TrainError::NoRightImage { frame: r.frame }),
             }
         })
         .collect()

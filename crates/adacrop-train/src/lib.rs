@@ -8,6 +8,7 @@
 //! - [`metrics`]: mean / median L1 per keypoint and PCK at 5 / 10 / 20 px.
 //! - [`source`]: `train-source` (run folder and log in [`runlog`], features in [`features`]).
 //! - [`model`]: a trained decoder with codec, encoder and camera: checkpoints, checks, prediction.
+//! - [`phase`]: the training phases and which decoder parameters each updates.
 
 pub mod adapt;
 pub mod config;
@@ -17,11 +18,13 @@ pub mod features;
 pub mod loss;
 pub mod metrics;
 pub mod model;
+pub mod phase;
 pub mod runlog;
 pub mod source;
 pub mod trainer;
 
 pub use config::{ConfigError, SourceTrainConfig};
-pub use error::TrainError;
+pub use error::{RunFolderError, TrainError};
 pub use metrics::{ErrorAccumulator, Metrics};
+pub use phase::TrainPhase;
 pub use trainer::Trainer;

@@ -44,10 +44,14 @@ impl ErrorAccumulator {
         truth: &KeypointTriple,
     ) -> Result<[f64; 3], TrainError> {
         if !predicted.is_finite() {
-            return Err(TrainError::NonFinite("predicted keypoint".to_string()));
+            return Err(TrainError::NonFinite {
+                what: "predicted keypoint",
+            });
         }
         if !truth.is_finite() {
-            return Err(TrainError::NonFinite("label keypoint".to_string()));
+            return Err(TrainError::NonFinite {
+                what: "label keypoint",
+            });
         }
         let p = predicted.to_array();
         let t = truth.to_array();
@@ -82,9 +86,7 @@ impl ErrorAccumulator {
     /// Summary statistics per keypoint. Fails on an empty accumulator.
     pub fn summary(&self) -> Result<Metrics, TrainError> {
         if self.is_empty() {
-            return Err(TrainError::EmptySplit(
-                "no labelled image to evaluate".to_string(),
-            ));
+            return Err(TrainError::NothingToEvaluate);
         }
         let keypoints = (0..3)
             .map(|k| {
@@ -255,11 +257,14 @@ mod tests {
     #[test]
     fn empty_and_non_finite_are_errors() {
         let acc = ErrorAccumulator::new();
-        assert!(matches!(acc.summary(), Err(TrainError::EmptySplit(_))));
+        assert!(matches!(acc.summary(), Err(TrainError::NothingToEvaluate)));
         let mut acc = ErrorAccumulator::new();
         let t = triple([0.0, 0.0], [0.0, 0.0], [0.0, 0.0]);
         let bad = triple([f64::NAN, 0.0], [0.0, 0.0], [0.0, 0.0]);
-        assert!(matches!(acc.push(&bad, &t), Err(TrainError::NonFinite(_))));
+        assert!(matches!(
+            acc.push(&bad, &t),
+            Err(TrainError::NonFinite { .. })
+        ));
         assert!(acc.is_empty());
     }
 }

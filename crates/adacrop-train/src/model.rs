@@ -38,8 +38,7 @@ impl TrainedModel {
     pub fn load(path: &Path, device: &Device) -> Result<Self, TrainError> {
         let dir = resolve_checkpoint_dir(path)?;
         let (decoder, meta) = load_checkpoint(&dir, device)?;
-        let codec =
-            HeatmapCodec::new(meta.codec.clone()).map_err(|e| TrainError::Model(e.to_string()))?;
+        let codec = HeatmapCodec::new(meta.codec.clone())?;
         Ok(Self {
             decoder,
             codec,
@@ -52,14 +51,17 @@ impl TrainedModel {
     pub fn check_camera(&self, camera: &Intrinsics, what: &str) -> Result<(), TrainError> {
         self.meta
             .check_camera(camera)
-            .map_err(|e| TrainError::Mismatch(format!("{what}: {e}")))
+            .map_err(|source| TrainError::CameraMismatch {
+                data: what.to_string(),
+                source,
+            })
     }
 
     /// Refuse an encoder other than the one the decoder was trained on.
     pub fn check_encoder(&self, id: &EncoderId) -> Result<(), TrainError> {
         self.meta
             .check_encoder(id)
-            .map_err(|e| TrainError::Mismatch(e.to_string()))
+            .map_err(TrainError::EncoderMismatch)
     }
 
     /// Decoded keypoints of a feature batch (inference mode).
@@ -68,8 +70,6 @@ impl TrainedModel {
     /// - `features`: `[N, D, h, w]` on the decoder's device
     pub fn predict(&self, features: Tensor<4>) -> Result<Vec<DecodedKeypoints>, TrainError> {
         let heatmaps = self.decoder.valid().forward(features);
-        self.codec
-            .decode_batch(heatmaps)
-            .map_err(|e| TrainError::Model(e.to_string()))
+        Ok(self.codec.decode_batch(heatmaps)?)
     }
 }

@@ -20,7 +20,7 @@ use std::path::{Path, PathBuf};
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
-use crate::error::TrainError;
+use crate::error::{RunFolderError, TrainError};
 
 /// Format tag of `log.json`.
 pub const LOG_FORMAT: &str = "adacrop-train-log/1";
@@ -178,12 +178,12 @@ impl RunInputs {
         if differing.is_empty() {
             Ok(())
         } else {
-            Err(TrainError::RunFolder(format!(
-                "{}: the run was started on another {} (the SHA-256 recorded there differs); \
-                 --resume continues a run on the inputs it started with (or start a new run)",
-                path.display(),
-                differing.join(" and another ")
-            )))
+            Err(TrainError::run_folder(
+                path,
+                RunFolderError::InputsDiffer {
+                    roles: differing.into_iter().map(str::to_string).collect(),
+                },
+            ))
         }
     }
 }
@@ -196,9 +196,9 @@ pub fn dataset_sha256(dir: &Path) -> Result<String, TrainError> {
 
 /// Write `value` as pretty JSON atomically.
 pub fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), TrainError> {
-    let text = serde_json::to_string_pretty(value).map_err(|e| TrainError::Json {
+    let text = serde_json::to_string_pretty(value).map_err(|source| TrainError::Json {
         path: path.to_path_buf(),
-        message: e.to_string(),
+        source,
     })?;
     adacrop_data::write_atomic(path, format!("{text}\n").as_bytes())
         .map_err(|e| TrainError::io(path, e))
@@ -207,9 +207,9 @@ pub fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), TrainError
 /// Read a JSON file.
 pub fn read_json<T: DeserializeOwned>(path: &Path) -> Result<T, TrainError> {
     let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
-    serde_json::from_str(&text).map_err(|e| TrainError::Json {
+    serde_json::from_str(&text).map_err(|source| TrainError::Json {
         path: path.to_path_buf(),
-        message: e.to_string(),
+        source,
     })
 }
 

@@ -12,7 +12,7 @@ use adacrop_geometry::KeypointTriple;
 use adacrop_model::backend::{default_autodiff_device, default_device};
 use adacrop_model::checkpoint::CheckpointMeta;
 use adacrop_model::codec::{HeatmapCodec, HeatmapCodecConfig};
-use adacrop_model::decoder::{KeypointDecoder, KeypointDecoderConfig, TrainPhase};
+use adacrop_model::decoder::{KeypointDecoder, KeypointDecoderConfig};
 use adacrop_model::encoder::build_encoder;
 use burn::module::Module;
 use burn::tensor::Device;
@@ -21,11 +21,12 @@ use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 
 use crate::config::{ImageSelection, SourceTrainConfig};
-use crate::error::TrainError;
+use crate::error::{RunFolderError, TrainError};
 use crate::features::{FeatureTable, ImageRef, split_images};
 use crate::loss::weighted_heatmap_mse;
 use crate::metrics::ErrorAccumulator;
 use crate::model::TrainedModel;
+use crate::phase::TrainPhase;
 use crate::runlog::{
     EpochRecord, ResumeState, RunFolder, RunInputs, STATE_FORMAT, TrainLog, dataset_sha256,
     read_json, write_bytes, write_json,
@@ -77,9 +78,7 @@ pub fn validate(
     let items: Vec<(usize, bool)> = (0..refs.len()).map(|i| (i, false)).collect();
     for chunk in items.chunks(INFERENCE_BATCH) {
         let features = table.batch(chunk, device)?;
-        let decoded = codec
-            .decode_batch(model.forward(features))
-            .map_err(|e| TrainError::Model(e.to_string()))?;
+        let decoded = codec.decode_batch(model.forward(features))?;
         for (&(i, _), d) in chunk.iter().zip(&decoded) {
             if let Some(truth) = &refs[i].keypoints {
                 acc.push(&d.keypoints, truth)?;
@@ -100,24 +99,25 @@ pub fn train_source(
     let run = RunFolder::new(opts.out);
     if opts.resume {
         if !run.state_json().is_file() {
-            return Err(TrainError::RunFolder(format!(
-                "{}: nothing to resume (no state/state.json; start the run without --resume)",
-                run.root.display()
-            )));
+            return Err(TrainError::run_folder(
+                &run.root,
+                RunFolderError::NothingToResume {
+                    state: "state/state.json",
+                },
+            ));
         }
         let stored: SourceTrainConfig = read_json(&run.config())?;
         if stored != *config {
-            return Err(TrainError::RunFolder(format!(
-                "{}: the given config differs from the run's config.json; --resume continues with the run's own config \
-                 (omit --config, or start a new run)",
-                run.root.display()
-            )));
+            return Err(TrainError::run_folder(
+                &run.root,
+                RunFolderError::ConfigDiffers,
+            ));
         }
     } else if run.log().exists() || run.state_json().exists() {
-        return Err(TrainError::RunFolder(format!(
-            "{}: already holds a run; use --resume to continue it or choose another --out",
-            run.root.display()
-        )));
+        return Err(TrainError::run_folder(
+            &run.root,
+            RunFolderError::AlreadyHoldsRun,
+        ));
     }
     let inputs = RunInputs(
         [(
@@ -134,17 +134,18 @@ pub fn train_source(
     let camera = dataset.rig.camera.intrinsics();
     let train_refs = split_images(&dataset, Split::Train, config.images, true);
     if train_refs.is_empty() {
-        return Err(TrainError::EmptySplit(format!(
-            "{}: the `train` split has no labelled image",
-            opts.data_dir.display()
-        )));
+        return Err(TrainError::EmptySplit {
+            data: opts.data_dir.display().to_string(),
+            split: Split::Train,
+            lacks: "labelled image",
+        });
     }
     let val_refs = split_images(&dataset, Split::Val, ImageSelection::Left, true);
 
     let infer = default_device();
     let device = default_autodiff_device();
     let spec = config.encoder.spec();
-    let encoder = build_encoder(&spec, &infer).map_err(|e| TrainError::Model(e.to_string()))?;
+    let encoder = build_encoder(&spec, &infer)?;
     write_json(&run.encoder(), &encoder.id())?;
 
     let t_cache = Instant::now();
@@ -173,11 +174,10 @@ pub fn train_source(
         max_line_extension: config.max_line_extension,
         ..HeatmapCodecConfig::new((camera.width, camera.height), heatmap_hw)
     };
-    let codec =
-        HeatmapCodec::new(codec_config.clone()).map_err(|e| TrainError::Model(e.to_string()))?;
+    let codec = HeatmapCodec::new(codec_config.clone())?;
     check_labels(&codec, &dataset, &train_refs, config.flip, camera.width)?;
-    let decoder =
-        seeded(&device, config.seed, || decoder_config.init(&device)).for_phase(TrainPhase::Source);
+    let decoder = seeded(&device, config.seed, || decoder_config.init(&device))
+        .with_trainable(TrainPhase::Source.default_parts());
 
     let n = train_refs.len();
     let steps_per_epoch = n.div_ceil(config.batch_size);
@@ -233,7 +233,10 @@ pub fn train_source(
                 .map(|&(i, flipped)| {
                     let kp = train_refs[i]
                         .keypoints
-                        .ok_or_else(|| TrainError::EmptySplit("unlabelled sample".into()))?;
+                        .ok_or(TrainError::UnlabelledSample {
+                            frame: train_refs[i].frame,
+                            side: train_refs[i].side,
+                        })?;
                     Ok(if flipped {
                         flip_triple_horizontal(&kp, width)
                     } else {
@@ -241,9 +244,7 @@ pub fn train_source(
                     })
                 })
                 .collect::<Result<_, TrainError>>()?;
-            let (targets, weights) = codec
-                .encode_batch(&labels, &device)
-                .map_err(|e| TrainError::Model(e.to_string()))?;
+            let (targets, weights) = codec.encode_batch(&labels, &device)?;
             let loss =
                 trainer.step(|m| weighted_heatmap_mse(m.forward(features), targets, weights))?;
             loss_sum += loss;
@@ -327,15 +328,14 @@ fn check_labels(
     for r in refs {
         let Some(kp) = r.keypoints else { continue };
         let mirrored = flip.then(|| flip_triple_horizontal(&kp, width));
-        for (label, note) in [
-            (Some(kp), ""),
-            (mirrored, " (mirrored for flip augmentation)"),
-        ] {
-            if let Some(Err(e)) = label.map(|l| codec.target_points(&l)) {
-                return Err(TrainError::Model(format!(
-                    "frame `{}`, {} image{note}: its label cannot be a training target: {e}",
-                    dataset.frames[r.frame].id, r.side
-                )));
+        for (label, mirrored) in [(Some(kp), false), (mirrored, true)] {
+            if let Some(Err(source)) = label.map(|l| codec.target_points(&l)) {
+                return Err(TrainError::UnencodableLabel {
+                    frame: dataset.frames[r.frame].id.clone(),
+                    side: r.side,
+                    mirrored,
+                    source,
+                });
             }
         }
     }

@@ -112,11 +112,7 @@ impl<M: Module> Trainer<M> {
     /// Serialise the module (burnpack, parameter ids kept) and the optimiser moments.
     pub fn state_bytes(&self) -> Result<(Vec<u8>, Vec<u8>), TrainError> {
         let model = module_bytes(&self.model)?;
-        let optim = self
-            .optimizer
-            .to_record()
-            .into_bytes()
-            .map_err(|e| TrainError::Record(e.to_string()))?;
+        let optim = self.optimizer.to_record().into_bytes()?;
         Ok((model, optim.to_vec()))
     }
 
@@ -129,15 +125,9 @@ impl<M: Module> Trainer<M> {
         optim: &[u8],
         steps_done: usize,
     ) -> Result<(), TrainError> {
-        let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(model.to_vec()))
-            .map_err(|e| TrainError::Record(e.to_string()))?;
-        self.model = self
-            .model
-            .clone()
-            .try_load_record(record)
-            .map_err(|e| TrainError::Record(e.to_string()))?;
-        let record = OptimizerRecord::from_bytes(Bytes::from_bytes_vec(optim.to_vec()))
-            .map_err(|e| TrainError::Record(e.to_string()))?;
+        let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(model.to_vec()))?;
+        self.model = self.model.clone().try_load_record(record)?;
+        let record = OptimizerRecord::from_bytes(Bytes::from_bytes_vec(optim.to_vec()))?;
         self.optimizer = self.optimizer.clone().load_record(record);
         self.step = steps_done;
         Ok(())
@@ -146,11 +136,7 @@ impl<M: Module> Trainer<M> {
 
 /// A module's parameters as burnpack bytes (parameter ids included).
 pub fn module_bytes<M: Module>(model: &M) -> Result<Vec<u8>, TrainError> {
-    let bytes = model
-        .clone()
-        .into_record()
-        .into_bytes()
-        .map_err(|e| TrainError::Record(e.to_string()))?;
+    let bytes = model.clone().into_record().into_bytes()?;
     Ok(bytes.to_vec())
 }
 

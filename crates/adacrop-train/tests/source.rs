@@ -241,7 +241,7 @@ fn evaluation_matches_training_validation_and_checks_camera_and_encoder() -> R {
     let err = evaluate_split(&model, &f.data, Split::Val, Some(&spec), &NoProgress)
         .err()
         .ok_or("expected an encoder mismatch")?;
-    assert!(matches!(err, TrainError::Mismatch(_)), "{err}");
+    assert!(matches!(err, TrainError::EncoderMismatch(_)), "{err}");
 
     // A dataset with other intrinsics: refused.
     let moved = f.root.join("other-camera");

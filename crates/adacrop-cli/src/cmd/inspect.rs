@@ -6,10 +6,9 @@ use std::path::PathBuf;
 
 use adacrop_model::backend::default_device;
 use adacrop_model::checkpoint::{load_checkpoint, resolve_checkpoint_dir};
-use adacrop_model::decoder::{
-    KeypointDecoder, KeypointDecoderConfig, ParamCounts, TrainPhase, TrainableParts,
-};
+use adacrop_model::decoder::{KeypointDecoder, KeypointDecoderConfig, ParamCounts, TrainableParts};
 use adacrop_model::encoder::{EncoderId, EncoderSpec, PATCH, build_encoder};
+use adacrop_train::TrainPhase;
 use anyhow::Context;
 use serde::Serialize;
 

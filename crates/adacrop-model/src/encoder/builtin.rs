@@ -75,7 +75,7 @@
 use burn::tensor::{Device, Tensor, TensorData};
 use rayon::prelude::*;
 
-use super::{Encoder, EncoderId, IMAGENET_MEAN, IMAGENET_STD, PATCH};
+use super::{Encoder, EncoderError, EncoderId, IMAGENET_MEAN, IMAGENET_STD, PATCH, check_input};
 
 /// Version of the feature recipe (the id's `weights_hash`); bump on any change.
 pub const BUILTIN_VERSION: &str = "recipe-v2";
@@ -370,24 +370,33 @@ impl BuiltinEncoder {
     /// Encode planar normalised images without tensors: `images` is `[n, 3, H, W]` row-major,
     /// the result `[n, 384, H/14, W/14]`. Images run in parallel (rayon).
     ///
-    /// # Panics
-    /// If `images.len() != n * 3 * H * W` for the given `(H, W)` or a size is not a multiple of 14.
-    pub fn encode_planar(images: &[f32], n: usize, height: usize, width: usize) -> Vec<f32> {
-        assert!(
-            height.is_multiple_of(PATCH) && width.is_multiple_of(PATCH) && height > 0 && width > 0,
-            "builtin encoder: input {height}x{width} is not a multiple of {PATCH}"
-        );
+    /// # Errors
+    /// [`EncoderError::BadInputSize`] when a size is not a positive multiple of 14,
+    /// [`EncoderError::InputLength`] when `images.len() != n * 3 * H * W`.
+    pub fn encode_planar(
+        images: &[f32],
+        n: usize,
+        height: usize,
+        width: usize,
+    ) -> Result<Vec<f32>, EncoderError> {
+        if !(height.is_multiple_of(PATCH) && width.is_multiple_of(PATCH) && height > 0 && width > 0)
+        {
+            return Err(EncoderError::BadInputSize { height, width });
+        }
         let per = 3 * height * width;
-        assert_eq!(
-            images.len(),
-            n * per,
-            "builtin encoder: input length does not match [n, 3, H, W]"
-        );
+        if images.len() != n * per {
+            return Err(EncoderError::InputLength {
+                len: images.len(),
+                n,
+                height,
+                width,
+            });
+        }
         let outs: Vec<Vec<f32>> = images
             .par_chunks(per)
             .map(|img| encode_one(img, height, width))
             .collect();
-        outs.concat()
+        Ok(outs.concat())
     }
 }
 
@@ -407,25 +416,16 @@ impl Encoder for BuiltinEncoder {
         self.input_size
     }
 
-    /// # Panics
-    /// If the input is not `[N, 3, H, W]` with `(H, W) == self.input_size()`.
-    fn encode(&self, images: Tensor<4>) -> Tensor<4> {
-        let [n, c, h, w] = images.dims();
-        assert!(
-            c == 3 && (h, w) == self.input_size,
-            "builtin encoder: expected [N, 3, {}, {}], got [{n}, {c}, {h}, {w}]",
-            self.input_size.0,
-            self.input_size.1
-        );
-        let data: Vec<f32> = images
-            .into_data()
-            .try_into_vec_as::<f32>()
-            .unwrap_or_default();
-        let out = Self::encode_planar(&data, n, h, w);
-        Tensor::from_data(
+    fn encode(&self, images: Tensor<4>) -> Result<Tensor<4>, EncoderError> {
+        let dims = images.dims();
+        check_input(dims, self.input_size)?;
+        let [n, _, h, w] = dims;
+        let data: Vec<f32> = images.into_data().try_into_vec_as::<f32>()?;
+        let out = Self::encode_planar(&data, n, h, w)?;
+        Ok(Tensor::from_data(
             TensorData::new(out, [n, BUILTIN_DIM, h / PATCH, w / PATCH]),
             &self.device,
-        )
+        ))
     }
 }
 
@@ -1039,5 +1039,45 @@ mod tests {
             assert_eq!(back.source, c, "flip of channel {c} is not an involution");
             assert_eq!(back.sign * r.sign, 1.0);
         }
+    }
+
+    /// A batch the encoder cannot take is an error, not a panic or an empty output.
+    #[test]
+    fn bad_input_is_an_error() {
+        let device = crate::backend::default_device();
+        let enc = BuiltinEncoder::new((28, 42), &device);
+        let encode = |shape: [usize; 4]| enc.encode(Tensor::<4>::zeros(shape, &device));
+        assert!(matches!(
+            encode([1, 1, 28, 42]),
+            Err(EncoderError::Channels { channels: 1 })
+        ));
+        assert!(matches!(
+            encode([0, 3, 28, 42]),
+            Err(EncoderError::EmptyBatch)
+        ));
+        assert!(matches!(
+            encode([1, 3, 30, 42]),
+            Err(EncoderError::InputSize {
+                height: 30,
+                width: 42,
+                expected_height: 28,
+                expected_width: 42
+            })
+        ));
+        assert!(matches!(
+            encode([2, 3, 28, 42]).map(|t| t.dims()),
+            Ok([2, BUILTIN_DIM, 2, 3])
+        ));
+        assert!(matches!(
+            BuiltinEncoder::encode_planar(&[0.0; 3 * 30 * 42], 1, 30, 42),
+            Err(EncoderError::BadInputSize {
+                height: 30,
+                width: 42
+            })
+        ));
+        assert!(matches!(
+            BuiltinEncoder::encode_planar(&[0.0; 10], 1, 28, 42),
+            Err(EncoderError::InputLength { len: 10, .. })
+        ));
     }
 }

@@ -54,9 +54,34 @@ pub trait Encoder: Send + Sync {
     ///
     /// # Shapes
     /// - `images`: `[N, 3, H, W]`, RGB normalised with [`IMAGENET_MEAN`] / [`IMAGENET_STD`],
-    ///   `(H, W) == self.input_size()`
+    ///   `N >= 1`, `(H, W) == self.input_size()`
     /// - returns: `[N, D, H / 14, W / 14]`
-    fn encode(&self, images: Tensor<4>) -> Tensor<4>;
+    ///
+    /// # Errors
+    /// [`EncoderError::EmptyBatch`], [`EncoderError::Channels`] or [`EncoderError::InputSize`]
+    /// for a batch of another shape ([`check_input`]).
+    fn encode(&self, images: Tensor<4>) -> Result<Tensor<4>, EncoderError>;
+}
+
+/// Check that a batch of shape `[n, c, h, w]` is what [`Encoder::encode`] takes for an encoder
+/// of input size `input_size`: at least one image, 3 channels, `(h, w) == input_size`.
+pub fn check_input(dims: [usize; 4], input_size: (usize, usize)) -> Result<(), EncoderError> {
+    let [n, c, h, w] = dims;
+    if n == 0 {
+        return Err(EncoderError::EmptyBatch);
+    }
+    if c != 3 {
+        return Err(EncoderError::Channels { channels: c });
+    }
+    if (h, w) != input_size {
+        return Err(EncoderError::InputSize {
+            height: h,
+            width: w,
+            expected_height: input_size.0,
+            expected_width: input_size.1,
+        });
+    }
+    Ok(())
 }
 
 pub mod builtin;
@@ -91,7 +116,7 @@ impl Default for EncoderSpec {
     }
 }
 
-/// Why an encoder could not be built.
+/// Why an encoder could not be built, or could not encode a batch.
 #[derive(Debug, Error)]
 pub enum EncoderError {
     /// The name is not a known encoder.
@@ -115,9 +140,47 @@ pub enum EncoderError {
     /// Weights were given for the weight-free built-in encoder.
     #[error("the builtin encoder is weight-free; --weights is not accepted with it")]
     UnexpectedWeights,
-    /// DINOv2 loading failed.
+    /// DINOv2 loading or encoding failed.
     #[error(transparent)]
     Dinov2(#[from] dinov2::Dinov2Error),
+    /// A batch without images.
+    #[error("an empty batch of images")]
+    EmptyBatch,
+    /// Images that are not RGB.
+    #[error("images of {channels} channels; the encoder takes 3 (RGB)")]
+    Channels {
+        /// The channels of the batch.
+        channels: usize,
+    },
+    /// Images of another size than the encoder's input size.
+    #[error(
+        "images of {height}x{width} pixels; the encoder takes {expected_height}x{expected_width}"
+    )]
+    InputSize {
+        /// Height of the batch.
+        height: usize,
+        /// Width of the batch.
+        width: usize,
+        /// The encoder's input height.
+        expected_height: usize,
+        /// The encoder's input width.
+        expected_width: usize,
+    },
+    /// A planar input whose length is not `n * 3 * H * W`.
+    #[error("an input of {len} values for {n} images of 3x{height}x{width}")]
+    InputLength {
+        /// Values given.
+        len: usize,
+        /// Images.
+        n: usize,
+        /// Height.
+        height: usize,
+        /// Width.
+        width: usize,
+    },
+    /// The batch's values could not be read as `f32`.
+    #[error("reading the image batch: {0}")]
+    TensorData(#[from] burn::tensor::DataError),
 }
 
 /// Build the encoder that `spec` names, on `device`.

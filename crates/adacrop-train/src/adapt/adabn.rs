@@ -1,21 +1,19 @@
 //! AdaBN: the decoder's batch-norm running statistics recomputed over the target's images.
 
-use adacrop_model::decoder::KeypointDecoder;
-use burn::module::Module;
+use adacrop_model::decoder::{BatchNormScope, KeypointDecoder};
 use burn::tensor::Device;
 
-use super::config::AdabnScope;
 use crate::error::TrainError;
 use crate::features::FeatureTable;
 use crate::source::INFERENCE_BATCH;
 
-/// AdaBN: `decoder` with its batch norms' running statistics (those of `scope`) recomputed over
+/// AdaBN: `decoder` with the running statistics of its batch norms in `scope` recomputed over
 /// the features of rows `0..rows` (unflipped), in inference mode (the weights are unchanged).
 pub(super) fn recompute_batch_norm(
     decoder: &KeypointDecoder,
     table: &FeatureTable,
     rows: usize,
-    scope: AdabnScope,
+    scope: BatchNormScope,
     device: &Device,
 ) -> Result<KeypointDecoder, TrainError> {
     let items: Vec<(usize, bool)> = (0..rows).map(|i| (i, false)).collect();
@@ -23,14 +21,5 @@ pub(super) fn recompute_batch_norm(
         .chunks(INFERENCE_BATCH)
         .map(|chunk| table.batch(chunk, device))
         .collect::<Result<Vec<_>, _>>()?;
-    // `valid()` runs the batch norms on their running statistics; `train()` restores gradient
-    // tracking and training flags.
-    let mut out = decoder
-        .valid()
-        .with_batch_norm_statistics_of(&batches)
-        .train();
-    if scope == AdabnScope::Block1 {
-        out.block2 = decoder.block2.clone();
-    }
-    Ok(out)
+    Ok(decoder.with_adapted_batch_norms(&batches, scope))
 }

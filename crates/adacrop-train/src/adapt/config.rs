@@ -6,12 +6,13 @@ use std::path::Path;
 
 use super::evidence::EvidenceRule;
 use adacrop_geometry::{PseudoLabelTolerances, SelectionRule};
-use adacrop_model::decoder::{TrainPhase, TrainableParts};
+use adacrop_model::decoder::{BatchNormScope, TrainableParts};
 use serde::{Deserialize, Serialize};
 
 use crate::config::{
     ConfigError, OptimizerConfig, ScheduleConfig, ScheduleKind, load_validated, parse_validated,
 };
+use crate::phase::TrainPhase;
 
 fn invalid(field: &'static str, reason: impl Into<String>) -> ConfigError {
     ConfigError::Invalid {
@@ -55,6 +56,12 @@ impl Method {
             "oracle" => Some(Method::Oracle),
             _ => None,
         }
+    }
+}
+
+impl std::fmt::Display for Method {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
     }
 }
 
@@ -247,6 +254,17 @@ pub enum AdabnScope {
     Block1,
     /// All four batch norms.
     All,
+}
+
+impl AdabnScope {
+    /// The decoder's batch norms this scope re-estimates (`None` for `off`).
+    pub fn batch_norms(self) -> Option<BatchNormScope> {
+        match self {
+            Self::Off => None,
+            Self::Block1 => Some(BatchNormScope::Block1),
+            Self::All => Some(BatchNormScope::All),
+        }
+    }
 }
 
 /// Which weights an adaptation run keeps at the end (`stage2.keep`).

@@ -12,7 +12,7 @@ use super::Ctx;
 use super::config::{AdaptConfig, KeepRule, Method};
 use super::evidence::{self, Evidence, StepDecision};
 use super::report::{self, AdaptReport, KeptStep, StepEvidence};
-use super::run::ProgressState;
+use super::run::{ProgressState, Step};
 use super::stage2::select;
 use super::target::{predict_items, predict_rows};
 use crate::error::TrainError;
@@ -37,14 +37,19 @@ pub(super) fn score_step(
     if state.scores.last().is_some_and(|s| s.0 == state.last_step) {
         return Ok(());
     }
-    state.scores.push((state.last_step.clone(), images));
-    if state.best.as_ref().is_none_or(|b| images > b.1) {
-        state.best = Some((state.last_step.clone(), images));
+    state.scores.push((state.last_step, images));
+    if state.best.is_none_or(|b| images > b.1) {
+        state.best = Some((state.last_step, images));
         *best = Some(decoder.clone());
-        ctx.trained(decoder, &state.last_step)
+        ctx.trained(decoder, &state.last_step.to_string())
             .save(&ctx.run.state_best())?;
     }
     Ok(())
+}
+
+/// Scores as the report writes them: `(step name, intercept labels accepted)`.
+fn named(scores: &[(Step, usize)]) -> Vec<(String, usize)> {
+    scores.iter().map(|(s, n)| (s.to_string(), *n)).collect()
 }
 
 /// The end of stage 2: note an intercept that got no pseudo-label in any iteration; with
@@ -67,9 +72,9 @@ pub(super) fn finish_keep(
     }
     if !keeps_best(ctx.config) {
         report.kept = Some(KeptStep {
-            step: state.last_step.clone(),
+            step: state.last_step.to_string(),
             labels_accepted: None,
-            scores: state.scores.clone(),
+            scores: named(&state.scores),
         });
         write_json(&ctx.run.report(), report)?;
         return Ok(());
@@ -87,23 +92,27 @@ pub(super) fn finish_keep(
             .accepted_intercepts();
         score_step(ctx, state, best, decoder, labels)?;
     }
-    let (step, labels) = state
-        .best
-        .clone()
-        .unwrap_or_else(|| (state.last_step.clone(), 0));
+    let (step, labels) = state.best.unwrap_or((state.last_step, 0));
+    let scores = named(&state.scores);
     report.kept = Some(KeptStep {
-        step: step.clone(),
+        step: step.to_string(),
         labels_accepted: Some(labels),
-        scores: state.scores.clone(),
+        scores: scores.clone(),
     });
     if step != state.last_step {
         report.notes.push(format!(
-            "kept the weights after {step} ({labels} intercept labels accepted; scores {:?})",
-            state.scores
+            "kept the weights after {step} ({labels} intercept labels accepted; scores {scores:?})"
         ));
     }
+    let step = step.to_string();
     let kept = best.as_ref().map(|b| (b, step.as_str()));
-    ctx.commit(decoder, &state.last_step, state.clone(), report, kept)?;
+    ctx.commit(
+        decoder,
+        &state.last_step.to_string(),
+        state.clone(),
+        report,
+        kept,
+    )?;
     Ok(())
 }
 
@@ -164,24 +173,21 @@ impl Ctx<'_> {
         &self,
         labeler: &PseudoLabeler,
         decoder: &KeypointDecoder,
-        step: &str,
-        kept: &str,
+        step: Step,
+        kept: Step,
         report: &mut AdaptReport,
     ) -> Result<bool, TrainError> {
-        let after = self.evidence_of(labeler, decoder, step, report)?;
+        let after = self.evidence_of(labeler, decoder, &step.to_string(), report)?;
         if !self.judges() {
             return Ok(true);
         }
+        let kept_name = kept.to_string();
         let before = report
             .evidence
             .iter()
-            .find(|e| e.step == kept)
+            .find(|e| e.step == kept_name)
             .map(|e| e.evidence)
-            .ok_or_else(|| {
-                TrainError::RunFolder(format!(
-                    "report.json has no evidence of the kept step `{kept}`"
-                ))
-            })?;
+            .ok_or(TrainError::NoEvidence { step: kept })?;
         let verdict = self.config.stage2.evidence.judge(&before, &after);
         report.notes.push(format!(
             "{step} {} ({} against {kept})",
@@ -191,7 +197,7 @@ impl Ctx<'_> {
         let kept_now = verdict.kept;
         report.decisions.push(StepDecision {
             step: step.to_string(),
-            predecessor: kept.to_string(),
+            predecessor: kept_name,
             score_before: before.score(),
             score_after: after.score(),
             before,

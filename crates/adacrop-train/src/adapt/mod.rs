@@ -48,7 +48,7 @@ use adacrop_data::Progress;
 use adacrop_geometry::PseudoLabeler;
 use adacrop_model::backend::{default_autodiff_device, default_device};
 use adacrop_model::codec::DecodedKeypoints;
-use adacrop_model::decoder::KeypointDecoder;
+use adacrop_model::decoder::{BatchNormScope, KeypointDecoder};
 use burn::module::Module;
 use burn::tensor::Device;
 
@@ -56,23 +56,21 @@ pub use config::{AdabnScope, AdaptConfig, BorderReference, KeepRule, Method};
 pub use evidence::{Evidence, EvidenceRule, StepDecision, Verdict};
 pub use report::{
     AdaptReport, BorderCandidate, EvalPoint, GateDecision, IterationReport, KeptStep, LabelCounts,
-    StepEvidence, StepFit, border_choice,
+    Stage1Skip, Stage1Status, StepEvidence, StepFit, border_choice,
 };
-pub use run::{AdaptRun, PROGRESS_FORMAT, ProgressState};
+pub use run::{AdaptRun, PROGRESS_FORMAT, ProgressState, Step, UnknownStep};
 pub use stage2::{Sample, Selection, TargetPair};
 pub use target::{PreparedEval, PreparedTarget, predict_rows, prepare_eval, prepare_target};
 
+use crate::error::{RunFolderError, TrainError};
+use crate::model::TrainedModel;
+use crate::runlog::{RunInputs, dataset_sha256, read_json, write_json};
+use crate::source::validate;
 use adabn::recompute_batch_norm;
 use keep::{finish_keep, keeps_best, score_step};
 use report::{REPORT_FORMAT, table_markdown};
 use stage1::run_stage1;
 use stage2::{run_stage2_iteration, select};
-use target::model_err;
-
-use crate::error::TrainError;
-use crate::model::TrainedModel;
-use crate::runlog::{RunInputs, dataset_sha256, read_json, write_json};
-use crate::source::validate;
 
 /// How to run.
 pub struct AdaptOptions<'a> {
@@ -145,7 +143,7 @@ impl Ctx<'_> {
     fn evaluate(
         &self,
         decoder: &KeypointDecoder,
-        after: &str,
+        after: Step,
     ) -> Result<Option<EvalPoint>, TrainError> {
         let Some(e) = self.eval else {
             return Ok(None);
@@ -161,7 +159,7 @@ impl Ctx<'_> {
     fn evaluate_into(
         &self,
         decoder: &KeypointDecoder,
-        step: &str,
+        step: Step,
         report: &mut AdaptReport,
     ) -> Result<(), TrainError> {
         let t = Instant::now();
@@ -179,9 +177,10 @@ impl Ctx<'_> {
         labeler: &PseudoLabeler,
         decoder: &KeypointDecoder,
         predicted: Option<&[DecodedKeypoints]>,
-        step: &str,
+        step: Step,
         report: &mut AdaptReport,
     ) -> Result<(), TrainError> {
+        let step = step.to_string();
         if report.prior_fit.iter().any(|f| f.step == step) {
             return Ok(());
         }
@@ -204,7 +203,7 @@ impl Ctx<'_> {
             labeler,
             &self.target.pairs,
             predicted,
-            step,
+            &step,
         ));
         *report.timings.entry("prior_fit".into()).or_default() += t.elapsed().as_secs_f64();
         Ok(())
@@ -278,7 +277,10 @@ pub fn adapt_prepared(
         device: default_autodiff_device(),
     };
     let labeler = PseudoLabeler::new(&target.dataset.rig, config.stage2.tolerances)
-        .map_err(|e| model_err(format!("target rig {}: {e}", opts.target.display())))?
+        .map_err(|source| TrainError::TargetRig {
+            path: opts.target.to_path_buf(),
+            source,
+        })?
         .with_rule(config.stage2.selection);
     let mut run = if opts.resume {
         Running::resume(&ctx, labeler)?
@@ -344,17 +346,17 @@ impl<'a> Running<'a> {
     fn start(ctx: &'a Ctx<'a>, labeler: PseudoLabeler) -> Result<Self, TrainError> {
         let (run, config, target) = (&ctx.run, ctx.config, ctx.target);
         if run.report().exists() || run.progress().exists() {
-            return Err(TrainError::RunFolder(format!(
-                "{}: already holds a run; use --resume to continue it or choose another --out",
-                run.root.display()
-            )));
+            return Err(TrainError::run_folder(
+                &run.root,
+                RunFolderError::AlreadyHoldsRun,
+            ));
         }
         std::fs::create_dir_all(&run.root).map_err(|e| TrainError::io(&run.root, e))?;
         write_json(&run.config(), config)?;
         Self::inputs(ctx)?.record_or_check(&run.inputs(), false)?;
         let mut report = AdaptReport {
             format: REPORT_FORMAT.to_string(),
-            method: config.method.name().to_string(),
+            method: config.method,
             source_checkpoint: ctx.opts.checkpoint.display().to_string(),
             target: ctx.opts.target.display().to_string(),
             pairs: target.pairs.len(),
@@ -381,9 +383,9 @@ impl<'a> Running<'a> {
         let decoder = ctx.source.decoder.clone();
         // Until a step completes, the run's checkpoint is the source model itself.
         ctx.trained(&decoder, "source").save(&run.checkpoint())?;
-        ctx.evaluate_into(&decoder, "before", &mut report)?;
-        ctx.record_fit(&labeler, &decoder, None, "before", &mut report)?;
-        ctx.evidence_of(&labeler, &decoder, "before", &mut report)?;
+        ctx.evaluate_into(&decoder, Step::Before, &mut report)?;
+        ctx.record_fit(&labeler, &decoder, None, Step::Before, &mut report)?;
+        ctx.evidence_of(&labeler, &decoder, &Step::Before.to_string(), &mut report)?;
         Ok(Self {
             ctx,
             labeler,
@@ -392,7 +394,7 @@ impl<'a> Running<'a> {
                 stage1_done: false,
                 iterations_done: 0,
                 finished: false,
-                last_step: "before".to_string(),
+                last_step: Step::Before,
                 best: None,
                 scores: Vec::new(),
             },
@@ -406,17 +408,19 @@ impl<'a> Running<'a> {
     fn resume(ctx: &'a Ctx<'a>, labeler: PseudoLabeler) -> Result<Self, TrainError> {
         let run = &ctx.run;
         if !run.progress().is_file() {
-            return Err(TrainError::RunFolder(format!(
-                "{}: nothing to resume (no state/progress.json; start the run without --resume)",
-                run.root.display()
-            )));
+            return Err(TrainError::run_folder(
+                &run.root,
+                RunFolderError::NothingToResume {
+                    state: "state/progress.json",
+                },
+            ));
         }
         let stored: AdaptConfig = read_json(&run.config())?;
         if stored != *ctx.config {
-            return Err(TrainError::RunFolder(format!(
-                "{}: the given config or method differs from the run's config.json; --resume continues with the run's own config",
-                run.root.display()
-            )));
+            return Err(TrainError::run_folder(
+                &run.root,
+                RunFolderError::AdaptConfigDiffers,
+            ));
         }
         Self::inputs(ctx)?.record_or_check(&run.inputs(), true)?;
         let state: ProgressState = read_json(&run.progress())?;
@@ -436,10 +440,8 @@ impl<'a> Running<'a> {
 
     /// Commit the completed step (checkpoint, resume state, report), `step` naming the weights.
     fn commit(&self, step: &str) -> Result<(), TrainError> {
-        let kept = self
-            .best
-            .as_ref()
-            .zip(self.state.best.as_ref().map(|b| b.0.as_str()));
+        let best_step = self.state.best.map(|b| b.0.to_string());
+        let kept = self.best.as_ref().zip(best_step.as_deref());
         self.ctx
             .commit(&self.decoder, step, self.state.clone(), &self.report, kept)
     }
@@ -449,29 +451,31 @@ impl<'a> Running<'a> {
         let (ctx, config) = (self.ctx, self.ctx.config);
         // The source model, before AdaBN (`stage1.border_reference = source`).
         let pre_adabn = self.decoder.clone();
-        if config.adabn != AdabnScope::Off && config.method != Method::None {
+        if let Some(scope) = config.adabn.batch_norms()
+            && config.method != Method::None
+        {
             let t = Instant::now();
             let adapted = recompute_batch_norm(
                 &self.decoder,
                 &ctx.target.table,
                 ctx.rows(),
-                config.adabn,
+                scope,
                 &ctx.infer,
             )?;
             self.report.notes.push(format!(
                 "AdaBN ({}): batch-norm statistics recomputed over the {} target images",
-                match config.adabn {
-                    AdabnScope::All => "all batch norms",
-                    _ => "block 1",
+                match scope {
+                    BatchNormScope::All => "all batch norms",
+                    BatchNormScope::Block1 => "block 1",
                 },
                 ctx.rows()
             ));
             self.report
                 .timings
                 .insert("adabn".into(), t.elapsed().as_secs_f64());
-            ctx.evaluate_into(&adapted, "AdaBN", &mut self.report)?;
-            ctx.record_fit(&self.labeler, &adapted, None, "AdaBN", &mut self.report)?;
-            self.keep_or_undo(adapted, "AdaBN")?;
+            ctx.evaluate_into(&adapted, Step::AdaBn, &mut self.report)?;
+            ctx.record_fit(&self.labeler, &adapted, None, Step::AdaBn, &mut self.report)?;
+            self.keep_or_undo(adapted, Step::AdaBn)?;
         }
         let t = Instant::now();
         let mut stage1_model = self.decoder.clone();
@@ -480,18 +484,18 @@ impl<'a> Running<'a> {
             &self.labeler,
             &mut stage1_model,
             &pre_adabn,
-            &self.state.last_step,
+            self.state.last_step,
             &mut self.report,
         )?;
         s1.seconds = t.elapsed().as_secs_f64();
-        let ran = s1.status == "ran";
+        let ran = s1.status == Stage1Status::Ran;
         self.report.stage1 = Some(s1);
         self.report
             .timings
             .insert("stage1".into(), t.elapsed().as_secs_f64());
         if ran {
-            ctx.evaluate_into(&stage1_model, "stage 1", &mut self.report)?;
-            self.keep_or_undo(stage1_model, "stage 1")?;
+            ctx.evaluate_into(&stage1_model, Step::Stage1, &mut self.report)?;
+            self.keep_or_undo(stage1_model, Step::Stage1)?;
         }
         self.state.stage1_done = true;
         if config.method == Method::None || config.stage2.iterations == 0 {
@@ -508,17 +512,17 @@ impl<'a> Running<'a> {
 
     /// The keep rule on a completed step's weights: they become the current ones (and
     /// `state.last_step`) when kept; otherwise the current ones stay. Returns whether kept.
-    fn keep_or_undo(&mut self, candidate: KeypointDecoder, step: &str) -> Result<bool, TrainError> {
+    fn keep_or_undo(&mut self, candidate: KeypointDecoder, step: Step) -> Result<bool, TrainError> {
         let kept = self.ctx.judge(
             &self.labeler,
             &candidate,
             step,
-            &self.state.last_step,
+            self.state.last_step,
             &mut self.report,
         )?;
         if kept {
             self.decoder = candidate;
-            self.state.last_step = step.to_string();
+            self.state.last_step = step;
         }
         Ok(kept)
     }
@@ -536,12 +540,11 @@ impl<'a> Running<'a> {
             ctx.rows(),
             &ctx.infer,
         )?;
-        let last = self.state.last_step.clone();
         ctx.record_fit(
             &self.labeler,
             &self.decoder,
             Some(&predicted),
-            &last,
+            self.state.last_step,
             &mut self.report,
         )?;
         let mut selection = select(ctx, &self.labeler, &predicted);
@@ -569,7 +572,7 @@ impl<'a> Running<'a> {
             self.report.stopped = Some(msg.clone());
             self.report.notes.push(msg);
             self.state.finished = true;
-            return self.commit(&format!("iteration {}", k - 1));
+            return self.commit(&Step::Iteration(k - 1).to_string());
         }
         let label_l1 = if ctx.opts.diagnose_labels {
             stage2::label_errors(&selection.samples, &target.truth)
@@ -580,14 +583,17 @@ impl<'a> Running<'a> {
         let loss = match run_stage2_iteration(ctx, &mut trained, &selection.samples, k) {
             Ok(l) => l,
             Err(TrainError::NonFiniteLoss { step, value }) => {
-                let msg = format!(
-                    "stage 2 iteration {k}: the loss is not finite ({value}) at step {step}; aborted, {} holds the last good weights",
-                    ctx.run.checkpoint().display()
-                );
+                let err = TrainError::Stage2NotFinite {
+                    iteration: k,
+                    step,
+                    value,
+                    checkpoint: ctx.run.checkpoint(),
+                };
+                let msg = err.to_string();
                 self.report.stopped = Some(msg.clone());
-                self.report.notes.push(msg.clone());
+                self.report.notes.push(msg);
                 write_json(&ctx.run.report(), &self.report)?;
-                return Err(TrainError::RunFolder(msg));
+                return Err(err);
             }
             Err(e) => return Err(e),
         };
@@ -599,10 +605,10 @@ impl<'a> Running<'a> {
             seconds: t.elapsed().as_secs_f64(),
         });
         *self.report.timings.entry("stage2".into()).or_default() += t.elapsed().as_secs_f64();
-        let step = format!("iteration {k}");
-        ctx.evaluate_into(&trained, &step, &mut self.report)?;
+        let step = Step::Iteration(k);
+        ctx.evaluate_into(&trained, step, &mut self.report)?;
         self.state.iterations_done = k;
-        if !self.keep_or_undo(trained, &step)? {
+        if !self.keep_or_undo(trained, step)? {
             let msg = format!(
                 "stage 2 stops after iteration {k}: undone by the evidence; the run keeps the weights after {}",
                 self.state.last_step
@@ -611,8 +617,7 @@ impl<'a> Running<'a> {
             self.report.notes.push(msg);
             self.state.finished = true;
         }
-        let step = self.state.last_step.clone();
-        self.commit(&step)
+        self.commit(&self.state.last_step.to_string())
     }
 
     /// The end: record the final fit and which step's weights `checkpoint/` holds.
@@ -620,9 +625,13 @@ impl<'a> Running<'a> {
         if self.report.kept.is_some() || self.ctx.config.method == Method::None {
             return Ok(());
         }
-        let last = self.state.last_step.clone();
-        self.ctx
-            .record_fit(&self.labeler, &self.decoder, None, &last, &mut self.report)?;
+        self.ctx.record_fit(
+            &self.labeler,
+            &self.decoder,
+            None,
+            self.state.last_step,
+            &mut self.report,
+        )?;
         finish_keep(
             self.ctx,
             &self.labeler,

@@ -3,9 +3,12 @@
 //! (`table.md`, like the paper's Table I).
 
 use std::collections::BTreeMap;
+use std::fmt;
+use std::str::FromStr;
 
+use super::config::Method;
 use super::evidence::{Evidence, StepDecision};
-use serde::{Deserialize, Serialize};
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
 use crate::metrics::KEYPOINT_LABELS;
 
@@ -61,12 +64,140 @@ pub struct Stage1Step {
     pub fraction_over_threshold: f64,
 }
 
+/// Whether stage 1 ran, or why it was skipped; written in `report.json` as `ran` or the
+/// reason's sentence ([`fmt::Display`], [`FromStr`] and serde use it).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Stage1Status {
+    /// Stage 1 trained the decoder.
+    Ran,
+    /// Stage 1 did not run.
+    Skipped(Stage1Skip),
+}
+
+/// Why stage 1 was skipped.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Stage1Skip {
+    /// The target has no stereo pair.
+    Monocular,
+    /// `--method none`.
+    MethodNone,
+    /// `--method oracle` (stage 2 fine-tunes on the true labels).
+    MethodOracle,
+    /// The gate found the source model's VPs consistent enough (the gate's measurement).
+    Gate {
+        /// Fraction of the pairs over the threshold.
+        fraction: f64,
+        /// Pairs over the threshold.
+        over_threshold: usize,
+        /// Pairs measured.
+        pairs: usize,
+        /// The disparity threshold, px.
+        threshold_px: f64,
+        /// Stage 1 runs above this fraction.
+        min_fraction: f64,
+    },
+    /// `stage1.steps` is 0.
+    NoSteps,
+}
+
+const GATE_SKIP_PREFIX: &str = "stage 1 skipped: ";
+
+impl fmt::Display for Stage1Status {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let skip = match self {
+            Stage1Status::Ran => return f.write_str("ran"),
+            Stage1Status::Skipped(skip) => skip,
+        };
+        match skip {
+            Stage1Skip::Monocular => f.write_str("skipped: monocular target"),
+            Stage1Skip::MethodNone => f.write_str("skipped: method none"),
+            Stage1Skip::MethodOracle => {
+                f.write_str("skipped: method oracle (stage 2 fine-tunes on the true labels)")
+            }
+            Stage1Skip::NoSteps => f.write_str("skipped: stage1.steps is 0"),
+            Stage1Skip::Gate {
+                fraction,
+                over_threshold,
+                pairs,
+                threshold_px,
+                min_fraction,
+            } => write!(
+                f,
+                "{GATE_SKIP_PREFIX}{:.1} % of the pairs ({over_threshold} of {pairs}) have a VP \
+                 disparity over {threshold_px} px, not more than {:.0} %",
+                100.0 * fraction,
+                100.0 * min_fraction
+            ),
+        }
+    }
+}
+
+/// A sentence that is not a [`Stage1Status`]'s.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("`{0}` is not a stage-1 status")]
+pub struct UnknownStage1Status(pub String);
+
+impl FromStr for Stage1Status {
+    type Err = UnknownStage1Status;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let skipped = |skip| Ok(Stage1Status::Skipped(skip));
+        match s {
+            "ran" => return Ok(Stage1Status::Ran),
+            "skipped: monocular target" => return skipped(Stage1Skip::Monocular),
+            "skipped: method none" => return skipped(Stage1Skip::MethodNone),
+            "skipped: method oracle (stage 2 fine-tunes on the true labels)" => {
+                return skipped(Stage1Skip::MethodOracle);
+            }
+            "skipped: stage1.steps is 0" => return skipped(Stage1Skip::NoSteps),
+            _ => {}
+        }
+        let unknown = || UnknownStage1Status(s.to_string());
+        let gate = parse_gate_skip(s).ok_or_else(unknown)?;
+        // Only a sentence that `Display` writes back unchanged.
+        if gate.to_string() != s {
+            return Err(unknown());
+        }
+        Ok(gate)
+    }
+}
+
+/// The values of a gate skip's sentence (see [`Stage1Status`]'s `Display`).
+fn parse_gate_skip(s: &str) -> Option<Stage1Status> {
+    let rest = s.strip_prefix(GATE_SKIP_PREFIX)?;
+    let (percent, rest) = rest.split_once(" % of the pairs (")?;
+    let (over_threshold, rest) = rest.split_once(" of ")?;
+    let (pairs, rest) = rest.split_once(") have a VP disparity over ")?;
+    let (threshold_px, rest) = rest.split_once(" px, not more than ")?;
+    let min_percent = rest.strip_suffix(" %")?;
+    Some(Stage1Status::Skipped(Stage1Skip::Gate {
+        fraction: percent.parse::<f64>().ok()? / 100.0,
+        over_threshold: over_threshold.parse().ok()?,
+        pairs: pairs.parse().ok()?,
+        threshold_px: threshold_px.parse().ok()?,
+        min_fraction: min_percent.parse::<f64>().ok()? / 100.0,
+    }))
+}
+
+impl Serialize for Stage1Status {
+    fn serialize<S: Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        serializer.collect_str(self)
+    }
+}
+
+impl<'de> Deserialize<'de> for Stage1Status {
+    fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        let text = String::deserialize(deserializer)?;
+        text.parse().map_err(serde::de::Error::custom)
+    }
+}
+
 /// Stage 1 as run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Stage1Report {
-    /// `ran`, or why it was skipped.
-    pub status: String,
+    /// Whether it ran, or why it was skipped.
+    pub status: Stage1Status,
     /// Per step.
     pub steps: Vec<Stage1Step>,
     /// The gate's measurement on the adapted network (decoded VPs), when stage 1 ran.
@@ -192,7 +323,7 @@ pub struct AdaptReport {
     /// Always [`REPORT_FORMAT`].
     pub format: String,
     /// The method.
-    pub method: String,
+    pub method: Method,
     /// The source checkpoint.
     pub source_checkpoint: String,
     /// The target dataset.
@@ -424,6 +555,69 @@ mod tests {
             border_choice(&[c("adapted", None, true), c("source", None, false)]).as_deref(),
             Some("adapted (adapted unmeasured, source unmeasured)")
         );
+    }
+
+    #[test]
+    fn stage1_status_sentences_round_trip() -> Result<(), Box<dyn std::error::Error>> {
+        let gate = |fraction: f64, over: usize, pairs: usize| {
+            Stage1Status::Skipped(Stage1Skip::Gate {
+                fraction,
+                over_threshold: over,
+                pairs,
+                threshold_px: 10.0,
+                min_fraction: 0.5,
+            })
+        };
+        for (status, text) in [
+            (Stage1Status::Ran, "ran"),
+            (
+                Stage1Status::Skipped(Stage1Skip::Monocular),
+                "skipped: monocular target",
+            ),
+            (
+                Stage1Status::Skipped(Stage1Skip::MethodNone),
+                "skipped: method none",
+            ),
+            (
+                Stage1Status::Skipped(Stage1Skip::MethodOracle),
+                "skipped: method oracle (stage 2 fine-tunes on the true labels)",
+            ),
+            (
+                Stage1Status::Skipped(Stage1Skip::NoSteps),
+                "skipped: stage1.steps is 0",
+            ),
+            (
+                gate(0.0, 0, 12),
+                "stage 1 skipped: 0.0 % of the pairs (0 of 12) have a VP disparity over 10 px, \
+                 not more than 50 %",
+            ),
+            (
+                gate(1.0 / 3.0, 4, 12),
+                "stage 1 skipped: 33.3 % of the pairs (4 of 12) have a VP disparity over 10 px, \
+                 not more than 50 %",
+            ),
+        ] {
+            assert_eq!(status.to_string(), text);
+            let back: Stage1Status = text.parse()?;
+            assert_eq!(back.to_string(), text);
+            let json = serde_json::to_string(&status)?;
+            assert_eq!(json, serde_json::to_string(text)?);
+            assert_eq!(
+                serde_json::from_str::<Stage1Status>(&json)?.to_string(),
+                text
+            );
+        }
+        for bad in [
+            "",
+            "skipped",
+            "stage 1 skipped: 33.33 % of the pairs (4 of 12) have a VP disparity over 10 px, \
+             not more than 50 %",
+            "stage 1 skipped: x % of the pairs (4 of 12) have a VP disparity over 10 px, not \
+             more than 50 %",
+        ] {
+            assert!(bad.parse::<Stage1Status>().is_err(), "{bad}");
+        }
+        Ok(())
     }
 
     #[test]

@@ -15,9 +15,12 @@ use adacrop_model::codec::DecodedKeypoints;
 
 use super::Ctx;
 use super::config::BorderReference;
-use super::report::{self, AdaptReport, BorderCandidate, Stage1Report, Stage1Step};
+use super::report::{
+    self, AdaptReport, BorderCandidate, Stage1Report, Stage1Skip, Stage1Status, Stage1Step,
+};
+use super::run::Step;
 use super::stage2::{self, TargetPair};
-use super::target::{model_err, predict_rows};
+use super::target::predict_rows;
 use crate::adapt::config::Method;
 use crate::error::TrainError;
 use crate::features::FeatureTable;
@@ -317,11 +320,7 @@ pub(super) fn soft_references(
     let model = decoder.valid();
     let items: Vec<(usize, bool)> = (0..rows).map(|i| (i, false)).collect();
     let mut out = Vec::with_capacity(rows);
-    let to_vec = |t: burn::tensor::TensorData| {
-        t.convert::<f32>()
-            .try_into_vec::<f32>()
-            .map_err(|e| model_err(format!("{e:?}")))
-    };
+    let to_vec = |t: burn::tensor::TensorData| t.convert::<f32>().try_into_vec::<f32>();
     for chunk in items.chunks(INFERENCE_BATCH) {
         let (points, entropy) = soft_predictions(&model, codec, table.batch(chunk, device)?);
         let points = to_vec(points.into_data())?;
@@ -367,14 +366,14 @@ pub(super) fn run_stage1(
     labeler: &PseudoLabeler,
     decoder: &mut KeypointDecoder,
     pre_adabn: &KeypointDecoder,
-    kept: &str,
+    kept: Step,
     report: &mut AdaptReport,
 ) -> Result<Stage1Report, TrainError> {
     let config = ctx.config;
     let codec = &ctx.source.codec;
     let target = ctx.target;
-    let skipped = |status: String| Stage1Report {
-        status,
+    let skipped = |skip: Stage1Skip| Stage1Report {
+        status: Stage1Status::Skipped(skip),
         steps: Vec::new(),
         after: None,
         vp_spread_px: [0.0; 2],
@@ -383,7 +382,7 @@ pub(super) fn run_stage1(
         seconds: 0.0,
     };
     if !target.stereo {
-        return Ok(skipped("skipped: monocular target".into()));
+        return Ok(skipped(Stage1Skip::Monocular));
     }
     let predicted = predict_rows(decoder, codec, &target.table, ctx.rows(), &ctx.infer)?;
     let mut gate = self::gate(
@@ -422,28 +421,23 @@ pub(super) fn run_stage1(
     }
     report.gate = Some(gate.clone());
     match config.method {
-        Method::None => return Ok(skipped("skipped: method none".into())),
-        Method::Oracle => {
-            return Ok(skipped(
-                "skipped: method oracle (stage 2 fine-tunes on the true labels)".into(),
-            ));
-        }
+        Method::None => return Ok(skipped(Stage1Skip::MethodNone)),
+        Method::Oracle => return Ok(skipped(Stage1Skip::MethodOracle)),
         _ => {}
     }
     if !gate.adapt {
-        let msg = format!(
-            "stage 1 skipped: {:.1} % of the pairs ({} of {}) have a VP disparity over {} px, not more than {:.0} %",
-            100.0 * gate.fraction,
-            gate.over_threshold,
-            gate.pairs,
-            gate.threshold_px,
-            100.0 * gate.min_fraction
-        );
-        report.notes.push(msg.clone());
-        return Ok(skipped(msg));
+        let skip = Stage1Skip::Gate {
+            fraction: gate.fraction,
+            over_threshold: gate.over_threshold,
+            pairs: gate.pairs,
+            threshold_px: gate.threshold_px,
+            min_fraction: gate.min_fraction,
+        };
+        report.notes.push(Stage1Status::Skipped(skip).to_string());
+        return Ok(skipped(skip));
     }
     if config.stage1.steps == 0 {
-        return Ok(skipped("skipped: stage1.steps is 0".into()));
+        return Ok(skipped(Stage1Skip::NoSteps));
     }
     let spread_before = std_u(
         target
@@ -481,7 +475,7 @@ pub(super) fn run_stage1(
             .then(|| stage2::prior_fit(labeler, &target.pairs, &predicted, &name));
         let (worst_ratio, kept_by_evidence) = if judging {
             let after = ctx.evidence_of(labeler, &model, &name, report)?;
-            let before = ctx.evidence_of(labeler, decoder, kept, report)?;
+            let before = ctx.evidence_of(labeler, decoder, &kept.to_string(), report)?;
             let rule = &ctx.config.stage2.evidence;
             (
                 Some(rule.worst_ratio(&before, &after)),
@@ -575,7 +569,7 @@ pub(super) fn run_stage1(
         .filter(|d| d.is_finite())
         .collect();
     Ok(Stage1Report {
-        status: "ran".into(),
+        status: Stage1Status::Ran,
         steps,
         border_candidates,
         after: Some(after),
@@ -671,17 +665,14 @@ pub(super) fn train_stage1(
                 l.total
             })
             .map_err(|e| match e {
-                TrainError::NonFiniteLoss { step, value } => TrainError::RunFolder(format!(
-                    "stage 1: the loss is not finite ({value}) at step {step}; aborted; the run's checkpoint/ keeps the last good (source) weights"
-                )),
+                TrainError::NonFiniteLoss { step, value } => {
+                    TrainError::Stage1NotFinite { step, value }
+                }
                 other => other,
             })?;
         let (disparity, tether, sharpness, border, horizon, intercepts, per_pair) =
             terms.ok_or(TrainError::NothingToTrain)?;
-        let per_pair: Vec<f32> = per_pair
-            .into_data()
-            .try_into_vec_as::<f32>()
-            .map_err(|e| model_err(format!("{e:?}")))?;
+        let per_pair: Vec<f32> = per_pair.into_data().try_into_vec_as::<f32>()?;
         let over = per_pair
             .iter()
             .filter(|d| !(f64::from(**d) <= config.gate.vp_disparity_px))
@@ -888,8 +879,7 @@ mod tests {
             codec.config().max_line_extension,
         )
         .into_data()
-        .try_to_vec::<f32>()
-        .map_err(|e| format!("{e:?}"))?;
+        .try_to_vec::<f32>()?;
         for (i, d) in decoded.iter().enumerate() {
             let want = [
                 d.keypoints.left_intercept[0],

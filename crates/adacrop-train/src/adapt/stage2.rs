@@ -17,7 +17,6 @@ use burn::tensor::{Tensor, TensorData};
 
 use super::Ctx;
 use super::config::Method;
-use super::target::model_err;
 use crate::config::{ScheduleConfig, ScheduleKind};
 use crate::error::TrainError;
 use crate::loss::weighted_heatmap_mse;
@@ -429,9 +428,7 @@ pub(super) fn run_stage2_iteration(
                 })
                 .collect();
             let features = ctx.target.table.batch(&items, &ctx.device)?;
-            let (targets, weights) = codec
-                .encode_batch(&labels, &ctx.device)
-                .map_err(model_err)?;
+            let (targets, weights) = codec.encode_batch(&labels, &ctx.device)?;
             let mask = Tensor::<2>::from_data(TensorData::new(mask, [chunk.len(), 3]), &ctx.device);
             let weights = weights * mask;
             sum += trainer.step(|m| weighted_heatmap_mse(m.forward(features), targets, weights))?;

@@ -41,10 +41,6 @@ pub struct PreparedEval {
     pub table: FeatureTable,
 }
 
-pub(super) fn model_err(e: impl std::fmt::Display) -> TrainError {
-    TrainError::Model(e.to_string())
-}
-
 /// Load the target's `adapt` split and encode it with the source checkpoint's encoder. The
 /// target's camera must be the checkpoint's. Labels are read only when `read_labels`.
 pub fn prepare_target(
@@ -100,10 +96,11 @@ pub fn prepare_target(
         });
     }
     if pairs.is_empty() {
-        return Err(TrainError::EmptySplit(format!(
-            "{}: the `adapt` split has no frame",
-            dir.display()
-        )));
+        return Err(TrainError::EmptySplit {
+            data: dir.display().to_string(),
+            split: Split::Adapt,
+            lacks: "frame",
+        });
     }
     let stereo = pairs.iter().any(|p| p.right.is_some());
     let table = encode_images(model, &dataset, dir, &refs, true, progress)?;
@@ -129,10 +126,11 @@ pub fn prepare_eval(
     )?;
     let refs = split_images(&dataset, Split::Val, ImageSelection::Left, true);
     if refs.is_empty() {
-        return Err(TrainError::EmptySplit(format!(
-            "--eval {}: the `val` split has no labelled image",
-            dir.display()
-        )));
+        return Err(TrainError::EmptySplit {
+            data: format!("--eval {}", dir.display()),
+            split: Split::Val,
+            lacks: "labelled image",
+        });
     }
     let table = encode_images(model, &dataset, dir, &refs, false, progress)?;
     Ok(PreparedEval { refs, table })
@@ -149,7 +147,7 @@ fn encode_images(
     progress: &dyn Progress,
 ) -> Result<FeatureTable, TrainError> {
     let infer = default_device();
-    let encoder = build_encoder(&model.meta.encoder_spec, &infer).map_err(model_err)?;
+    let encoder = build_encoder(&model.meta.encoder_spec, &infer)?;
     model.check_encoder(&encoder.id())?;
     let images = load_images(dataset, dir, refs, progress)?;
     let image_refs: Vec<&image::RgbImage> = images.iter().collect();
@@ -186,11 +184,7 @@ pub(super) fn predict_items(
     let model = decoder.valid();
     let mut out = Vec::with_capacity(items.len());
     for chunk in items.chunks(INFERENCE_BATCH) {
-        out.extend(
-            codec
-                .decode_batch(model.forward(table.batch(chunk, device)?))
-                .map_err(model_err)?,
-        );
+        out.extend(codec.decode_batch(model.forward(table.batch(chunk, device)?))?);
     }
     Ok(out)
 }

@@ -15,7 +15,7 @@ use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::{Distribution, Tensor};
 
 use super::config::{AdaptConfig, BorderReference, Method};
-use super::report::AdaptReport;
+use super::report::{AdaptReport, Stage1Skip, Stage1Status};
 use super::{AdaptOptions, AdaptRun, adapt, stage1};
 use crate::config::{EncoderSection, ImageSelection, SourceTrainConfig};
 use crate::loss::weighted_heatmap_mse;
@@ -179,7 +179,7 @@ fn adapt_end_to_end_on_a_tiny_target() -> R {
     let r = fx.run(&c, "s1", false, None)?;
     let gate = r.gate.clone().ok_or("gate measured")?;
     let s1 = r.stage1.clone().ok_or("stage 1 report")?;
-    assert_eq!(s1.status, "ran");
+    assert_eq!(s1.status, Stage1Status::Ran);
     assert_eq!(s1.steps.len(), 8);
     let after = s1.after.clone().ok_or("after")?;
     assert!(
@@ -245,10 +245,14 @@ fn adapt_end_to_end_on_a_tiny_target() -> R {
     c.stage2.iterations = 0;
     let r = fx.run(&c, "gated", false, None)?;
     let s1 = r.stage1.ok_or("stage 1 report")?;
+    let status = s1.status.to_string();
     assert!(
-        s1.status.contains("skipped") && s1.status.contains("0.0 %"),
-        "{}",
-        s1.status
+        matches!(
+            s1.status,
+            Stage1Status::Skipped(Stage1Skip::Gate { fraction, .. }) if fraction == 0.0
+        ) && status.contains("skipped")
+            && status.contains("0.0 %"),
+        "{status}"
     );
     assert!(s1.steps.is_empty());
     assert_eq!(
@@ -268,7 +272,7 @@ fn adapt_end_to_end_on_a_tiny_target() -> R {
     let g = r.gate.clone().ok_or("gate measured")?;
     assert!(g.adapt && g.fraction == 0.0, "{g:?}");
     assert!(g.outside_horizon_fraction.is_some_and(|f| f > 0.5), "{g:?}");
-    assert_eq!(r.stage1.ok_or("stage 1 report")?.status, "ran");
+    assert_eq!(r.stage1.ok_or("stage 1 report")?.status, Stage1Status::Ran);
     assert!(
         r.notes.iter().any(|n| n.contains("horizon band")),
         "{:?}",
@@ -276,7 +280,10 @@ fn adapt_end_to_end_on_a_tiny_target() -> R {
     );
     c.gate.horizon_fraction = Some(1.0);
     let r = fx.run(&c, "horizon-off", false, None)?;
-    assert!(r.stage1.ok_or("stage 1 report")?.status.contains("skipped"));
+    assert!(matches!(
+        r.stage1.ok_or("stage 1 report")?.status,
+        Stage1Status::Skipped(Stage1Skip::Gate { .. })
+    ));
 
     // Resume after a simulated kill (after stage 1 and after iteration 1) gives the same weights
     // as an uninterrupted run. Oracle labels keep every iteration supplied with labels.

@@ -18,7 +18,7 @@ pub use arch::{Dinov2Arch, MlpKind};
 pub use interp::PosEmbedInterpolation;
 pub use weights::KeyFormat;
 
-use super::{Encoder, EncoderId};
+use super::{Encoder, EncoderError, EncoderId, check_input};
 
 /// Why DINOv2 weights could not be loaded or used.
 #[derive(Debug, Error)]
@@ -345,13 +345,10 @@ impl Encoder for Dinov2Encoder {
         self.input_size
     }
 
-    /// # Panics
-    /// If `images` is not `[N >= 1, 3, H >= 14, W >= 14]` (the trait returns no error; call
-    /// [`Dinov2Encoder::try_encode`] to get one instead).
-    fn encode(&self, images: Tensor<4>) -> Tensor<4> {
-        match self.try_encode(images) {
-            Ok(tokens) => tokens,
-            Err(e) => panic!("DINOv2 encode: {e}"),
-        }
+    /// Images of the configured input size only ([`check_input`]); for other sizes call
+    /// [`Dinov2Encoder::try_encode`].
+    fn encode(&self, images: Tensor<4>) -> Result<Tensor<4>, EncoderError> {
+        check_input(images.dims(), self.input_size)?;
+        Ok(self.try_encode(images)?)
     }
 }
