@@ -48,6 +48,8 @@ enum Command {
     Adapt(cmd::adapt::Args),
     /// The main job end to end: synthesise source and target fields, train, adapt, evaluate, report.
     Demo(cmd::demo::Args),
+    /// Import a robot recording (a ROS 2 bag) as an unlabelled stereo dataset.
+    Import(cmd::import::Args),
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
@@ -62,6 +64,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Predict(args) => cmd::predict::run(args),
         Command::Adapt(args) => cmd::adapt::run(args),
         Command::Demo(args) => cmd::demo::run(args),
+        Command::Import(args) => cmd::import::run(args),
     }
 }
 
