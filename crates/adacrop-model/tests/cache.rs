@@ -376,6 +376,7 @@ fn ensure_dataset_features_hashes_files_and_fills_left_right_and_flips()
             split: Split::Train,
             keypoints: None,
             pose: None,
+            stamp_ns: None,
         });
     }
     let enc = encoder();
