@@ -358,11 +358,11 @@ fn relative_file_paths(text: &str) -> Vec<String> {
         let indent = line.len() - line.trim_start().len();
         let trimmed = line.trim();
         if let Some(key_indent) = in_list {
-            if let Some(item) = trimmed.strip_prefix("- ") {
-                if indent >= key_indent {
-                    out.push(item.trim().trim_matches(['"', '\'']).to_string());
-                    continue;
-                }
+            if let Some(item) = trimmed.strip_prefix("- ")
+                && indent >= key_indent
+            {
+                out.push(item.trim().trim_matches(['"', '\'']).to_string());
+                continue;
             }
             if trimmed.is_empty() {
                 continue;

@@ -681,7 +681,7 @@ impl<'a> Run<'a> {
         }
         let k = self.in_range;
         self.in_range += 1;
-        if k % self.every != 0 {
+        if !k.is_multiple_of(self.every) {
             self.skipped_every += 1;
             return;
         }
