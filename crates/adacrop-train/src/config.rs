@@ -20,12 +20,13 @@ pub enum ConfigError {
         source: std::io::Error,
     },
     /// Malformed JSON, a wrong type, or an unknown field (serde's message names it).
-    #[error("{context}: invalid config JSON: {message}")]
+    #[error("{context}: invalid config JSON: {source}")]
     Json {
         /// The file, or `config` for an in-memory document.
         context: String,
-        /// serde's message.
-        message: String,
+        /// serde's error.
+        #[source]
+        source: serde_json::Error,
     },
     /// A value out of its valid range.
     #[error("config field `{field}` {reason}")]
@@ -35,6 +36,9 @@ pub enum ConfigError {
         /// What is wrong, with the offending value.
         reason: String,
     },
+    /// A pseudo-label tolerance out of its valid range (`stage2.tolerances`).
+    #[error("config field `stage2.tolerances` {0}")]
+    Tolerances(#[source] adacrop_geometry::GeometryError),
 }
 
 /// Parse a JSON config document and run its `validate`; `context` names it in errors. Shared by
@@ -44,9 +48,9 @@ pub(crate) fn parse_validated<T: serde::de::DeserializeOwned>(
     context: &str,
     validate: fn(&T) -> Result<(), ConfigError>,
 ) -> Result<T, ConfigError> {
-    let config: T = serde_json::from_str(text).map_err(|e| ConfigError::Json {
+    let config: T = serde_json::from_str(text).map_err(|source| ConfigError::Json {
         context: context.to_string(),
-        message: e.to_string(),
+        source,
     })?;
     validate(&config)?;
     Ok(config)

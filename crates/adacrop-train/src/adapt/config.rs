@@ -484,9 +484,7 @@ impl AdaptConfig {
                 return Err(invalid(field, format!("must be >= 0, got {v}")));
             }
         }
-        s2.tolerances
-            .validate()
-            .map_err(|e| invalid("stage2.tolerances", e.to_string()))?;
+        s2.tolerances.validate().map_err(ConfigError::Tolerances)?;
         let c = self.entropy.min_confidence;
         if !c.is_finite() {
             return Err(invalid(

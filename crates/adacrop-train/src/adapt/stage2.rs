@@ -450,6 +450,8 @@ mod tests {
     use adacrop_geometry::projection::stereo_keypoints;
     use adacrop_geometry::{Pose, PseudoLabelTolerances, Rig, SelectionRule};
 
+    type TestResult<T = ()> = Result<T, Box<dyn std::error::Error>>;
+
     /// A plain in-image triangle.
     fn plain_triple() -> KeypointTriple {
         KeypointTriple {
@@ -477,10 +479,8 @@ mod tests {
     }
 
     /// The default-tolerance labeler of `rig` with `rule`.
-    fn labeler(rig: &Rig, rule: SelectionRule) -> Result<PseudoLabeler, String> {
-        Ok(PseudoLabeler::new(rig, PseudoLabelTolerances::default())
-            .map_err(|e| e.to_string())?
-            .with_rule(rule))
+    fn labeler(rig: &Rig, rule: SelectionRule) -> TestResult<PseudoLabeler> {
+        Ok(PseudoLabeler::new(rig, PseudoLabelTolerances::default())?.with_rule(rule))
     }
 
     /// The poses, pairs, predictions and true labels of three pairs from exact projections:
@@ -489,15 +489,12 @@ mod tests {
     #[allow(clippy::type_complexity)]
     fn three_pairs(
         rig: &Rig,
-    ) -> Result<
-        (
-            [Pose; 3],
-            Vec<TargetPair>,
-            Vec<DecodedKeypoints>,
-            Vec<Option<KeypointTriple>>,
-        ),
-        String,
-    > {
+    ) -> TestResult<(
+        [Pose; 3],
+        Vec<TargetPair>,
+        Vec<DecodedKeypoints>,
+        Vec<Option<KeypointTriple>>,
+    )> {
         let poses = [
             Pose::from_degrees(0.05, 4.0, 1.0, 2.0),
             Pose::from_degrees(-0.1, -6.0, -1.0, -3.0),
@@ -505,7 +502,7 @@ mod tests {
         ];
         let (mut predicted, mut pairs, mut truth) = (Vec::new(), Vec::new(), Vec::new());
         for (i, pose) in poses.iter().enumerate() {
-            let sk = stereo_keypoints(rig, pose).map_err(|e| e.to_string())?;
+            let sk = stereo_keypoints(rig, pose)?;
             let right = sk.right.ok_or("stereo rig")?;
             let (l, r) = match i {
                 0 => (sk.left, right),
@@ -530,7 +527,7 @@ mod tests {
     /// what was spoilt (the disparity and base-width residuals each see the shifted intercept),
     /// and the summary is what the geometry crate's `misfit` gives per pair.
     #[test]
-    fn prior_fit_summarises_the_geometry_crate_misfit() -> Result<(), String> {
+    fn prior_fit_summarises_the_geometry_crate_misfit() -> TestResult {
         let rig = Rig::default_rig();
         let labeler = labeler(&rig, SelectionRule::Intercept)?;
         let (_, pairs, predicted, _) = three_pairs(&rig)?;
@@ -570,12 +567,11 @@ mod tests {
     /// A label the codec cannot encode (its left row line leaves the image only beyond the VP)
     /// is dropped and counted; the encodable one stays, and the image counts follow.
     #[test]
-    fn unencodable_labels_are_dropped_and_counted() -> Result<(), String> {
+    fn unencodable_labels_are_dropped_and_counted() -> TestResult {
         let codec = HeatmapCodec::new(adacrop_model::codec::HeatmapCodecConfig::new(
             (320, 224),
             (56, 80),
-        ))
-        .map_err(|e| e.to_string())?;
+        ))?;
         let good = plain_triple();
         let mut bad = good;
         // VP above the image's top-left corner, left intercept just left of the image: the
@@ -618,7 +614,7 @@ mod tests {
     /// Three pairs from exact projections: intact, right image spoilt, both spoilt. The counts
     /// and labels must be exactly what the geometry crate's `select` decides on each pair.
     #[test]
-    fn geometric_selection_agrees_with_the_geometry_crate() -> Result<(), String> {
+    fn geometric_selection_agrees_with_the_geometry_crate() -> TestResult {
         let rig = Rig::default_rig();
         let labeler = labeler(&rig, SelectionRule::Image)?;
         let (poses, pairs, predicted, _) = three_pairs(&rig)?;
@@ -652,7 +648,7 @@ mod tests {
             assert_eq!(Some(s.label), want.map(|l| l.keypoints));
         }
         // The transferred right label of pair 1 restores the spoilt intercept.
-        let sk = stereo_keypoints(&rig, &poses[1]).map_err(|e| e.to_string())?;
+        let sk = stereo_keypoints(&rig, &poses[1])?;
         let truth = sk.right.ok_or("stereo rig")?;
         let t = sel
             .samples
@@ -666,7 +662,7 @@ mod tests {
     /// The same three pairs under the per-intercept rule: a spoilt intercept is masked out in
     /// both images of its pair, the other intercept still labels both.
     #[test]
-    fn intercept_rule_masks_the_inconsistent_intercept() -> Result<(), String> {
+    fn intercept_rule_masks_the_inconsistent_intercept() -> TestResult {
         let rig = Rig::default_rig();
         let labeler = labeler(&rig, SelectionRule::Intercept)?;
         let (_, pairs, predicted, truth) = three_pairs(&rig)?;
@@ -697,7 +693,7 @@ mod tests {
     /// The same three pairs under `intercept_width`: the spoilt left intercepts are completed
     /// from the right ones through the base width, so every image labels both, exactly.
     #[test]
-    fn intercept_width_rule_completes_the_masked_intercept() -> Result<(), String> {
+    fn intercept_width_rule_completes_the_masked_intercept() -> TestResult {
         let rig = Rig::default_rig();
         let labeler = labeler(&rig, SelectionRule::InterceptWidth)?;
         let (_, pairs, predicted, truth) = three_pairs(&rig)?;
