@@ -538,6 +538,12 @@ fn temp_dir(out: &Path) -> Result<PathBuf, BagError> {
     Ok(temp)
 }
 
+/// How far the images may run ahead of the IMU before a pair stops waiting for its samples.
+const MAX_IMU_LAG_NS: i64 = 1_000_000_000;
+
+/// Most pairs held waiting for IMU samples.
+const MAX_WAITING: usize = 64;
+
 /// A pair with its roll, ready to be decoded and written.
 struct Ready {
     left: Stamped,
@@ -689,12 +695,22 @@ impl<'a> Run<'a> {
     }
 
     /// Move pairs whose roll is settled to the batch; forget IMU samples no longer needed.
+    ///
+    /// A pair waits for an IMU sample at or after its stamp, but not for an IMU that has
+    /// fallen [`MAX_IMU_LAG_NS`] behind the images (stopped, or recorded late), nor beyond
+    /// [`MAX_WAITING`] pairs.
     fn settle(&mut self, last: bool) {
         while let Some((left, _)) = self.waiting.front() {
             let t = left.stamp_ns;
+            let overdue = self.waiting.len() > MAX_WAITING
+                || self
+                    .latest_image_ns
+                    .is_some_and(|l| l > t.saturating_add(MAX_IMU_LAG_NS));
             let roll = match &self.track {
                 None => None,
-                Some(track) if last || track.settled(t) => track.roll_at(t).map(f64::to_degrees),
+                Some(track) if last || overdue || track.settled(t) => {
+                    track.roll_at(t).map(f64::to_degrees)
+                }
                 Some(_) => break,
             };
             let Some((left, right)) = self.waiting.pop_front() else {
