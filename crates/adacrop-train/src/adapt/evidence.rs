@@ -502,7 +502,11 @@ mod tests {
         assert!(after.score()[1] < 0.8 * before.score()[1]);
         let v = rule.judge(&before, &after);
         assert!(!v.kept, "{}", v.why);
-        assert!(v.why.contains("left base width 150.0 -> 190.0"), "{}", v.why);
+        assert!(
+            v.why.contains("left base width 150.0 -> 190.0"),
+            "{}",
+            v.why
+        );
         // Both widths fall, the left intercept's disparity falls, the right one's rises: undone,
         // and only the right intercept is named.
         let after = intercepts(120.0, 300.0, [12.0, 20.0]);
