@@ -60,8 +60,8 @@ pub struct MethodResult {
     /// Stage-1 mean VP disparity of the last step's batch, px (when it ran).
     pub stage1_final_disparity_px: Option<f64>,
     /// With `stage1.border_reference = best_fit`: the border reference stage 1 continued with
-    /// and each candidate's worst evidence ratio (e.g. `adapted (adapted worst keypoint x0.84,
-    /// source worst keypoint x3.56)`), or with another keep rule its median prior misfit.
+    /// and each candidate's worst evidence ratio (e.g. `adapted (adapted worst signal x0.84,
+    /// source worst signal x3.56)`), or with another keep rule its median prior misfit.
     pub border_reference: Option<String>,
     /// Pseudo-labels per stage-2 iteration.
     pub iterations: Vec<IterationDigest>,
@@ -412,7 +412,7 @@ pub fn markdown(r: &DemoReport) -> String {
     s.push_str("## Stage-1 gate (source model's left/right VP disparity)\n\n");
     s.push_str(
         "Border reference: whose border points stage 1's tethers held (`stage1.border_reference = \
-         best_fit`), chosen by the label-free evidence: the candidate whose worst keypoint score \
+         best_fit`), chosen by the label-free evidence: the candidate whose worst veto signal \
          changed least against the model stage 1 started from (`stage2.keep = evidence`; the \
          median prior misfit with another keep rule).\n\n",
     );

@@ -416,7 +416,7 @@ pub struct BorderCandidate {
 }
 
 /// The chosen border reference and every candidate's median prior misfit, e.g. `source
-/// (adapted 272.8 px, source 140.5 px)`, or its worst evidence ratio (`adapted worst keypoint
+/// (adapted 272.8 px, source 140.5 px)`, or its worst evidence ratio (`adapted worst signal
 /// x0.91`); `None` without candidates (a single reference).
 pub fn border_choice(candidates: &[BorderCandidate]) -> Option<String> {
     let chosen = candidates.iter().find(|c| c.chosen)?;
@@ -424,7 +424,7 @@ pub fn border_choice(candidates: &[BorderCandidate]) -> Option<String> {
         .iter()
         .map(|c| {
             if let Some(r) = c.worst_ratio {
-                return format!("{} worst keypoint x{r:.2}", c.border_reference);
+                return format!("{} worst signal x{r:.2}", c.border_reference);
             }
             let m = c.fit.as_ref().and_then(|f| f.median_px);
             format!(

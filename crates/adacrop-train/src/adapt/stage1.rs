@@ -513,7 +513,7 @@ pub(super) fn run_stage1(
             tried.push(run_candidate(reference, STAGE1_PROTECT, report)?);
         }
     }
-    // With `stage2.keep = evidence`, the candidate whose worst keypoint changed least (or
+    // With `stage2.keep = evidence`, the candidate whose worst veto signal changed least (or
     // improved most) by the evidence wins; otherwise the lowest median prior misfit. The first
     // candidate (`adapted`) on a tie or where nothing could be measured.
     let score = |c: &BorderCandidate| {
