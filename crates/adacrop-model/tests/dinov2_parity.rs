@@ -418,6 +418,15 @@ fn name_must_match_the_checkpoint_and_factory_wires_it() -> TestResult {
         Err(other) => panic!("expected NameMismatch through build_encoder, got {other:?}"),
         Ok(_) => panic!("a width-32 checkpoint must not load as dinov2-small"),
     }
+    // `dinov2` takes any DINOv2-family checkpoint and keeps its name in the id.
+    let any = build_encoder(
+        &EncoderSpec {
+            name: "dinov2".into(),
+            ..spec
+        },
+        &device,
+    )?;
+    assert_eq!((any.id().name.as_str(), any.dim()), ("dinov2", 32));
     Ok(())
 }
 

@@ -1,23 +1,29 @@
 //! Evaluation and prediction with a trained checkpoint (`adacrop eval`, `adacrop predict`):
 //! the checkpoint's encoder and camera are checked against the data, images are encoded, the
 //! decoder's heatmaps decoded, and per image the keypoints, confidences, errors against labels
-//! and the geometry crate's heading and lateral offset are reported.
+//! and the geometry crate's heading and lateral offset are reported. The `_timed` variants run
+//! each image alone (batch 1, no feature cache) and time the encoder, the decoder and
+//! codec + geometry separately ([`LatencySummary`]).
 
 use std::path::Path;
+use std::time::Instant;
 
 use adacrop_data::{Dataset, Progress, Side, Split};
 use adacrop_geometry::navigation::navigation_from_keypoints;
 use adacrop_geometry::projection::Camera;
 use adacrop_geometry::{KeypointTriple, Rig};
 use adacrop_model::backend::default_device;
-use adacrop_model::encoder::{EncoderSpec, build_encoder};
+use adacrop_model::encoder::{Encoder, EncoderSpec, PATCH, build_encoder};
+use adacrop_model::preprocess::preprocess_items;
+use burn::module::Module;
+use burn::tensor::{Tensor, TensorData};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
 use crate::config::ImageSelection;
 use crate::error::TrainError;
-use crate::features::{FeatureTable, ImageRef, split_images};
-use crate::metrics::{ErrorAccumulator, Metrics, l1_px};
+use crate::features::{FeatureTable, ImageRef, load_images, split_images};
+use crate::metrics::{ErrorAccumulator, Metrics, Percentiles, l1_px, percentiles};
 use crate::model::TrainedModel;
 use crate::source::INFERENCE_BATCH;
 
@@ -53,6 +59,61 @@ pub struct Evaluation {
     pub metrics: Metrics,
     /// Every evaluated image.
     pub predictions: Vec<ImagePrediction>,
+}
+
+/// Wall-clock time of one image through the inference path at batch 1, in milliseconds.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FrameLatency {
+    /// Preprocessing (resize, ImageNet normalisation) and the frozen encoder, until its features
+    /// are in host memory.
+    pub encoder_ms: f64,
+    /// The decoder's forward pass, until its heatmaps are in host memory.
+    pub decoder_ms: f64,
+    /// Heatmap decoding (the codec) and heading / lateral offset (the geometry crate).
+    pub codec_geometry_ms: f64,
+    /// The three together.
+    pub total_ms: f64,
+}
+
+/// Per-frame latency percentiles of a timed prediction run, per part and in total
+/// (milliseconds; [`FrameLatency`] says what each part covers).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LatencySummary {
+    /// Timed frames (images).
+    pub frames: usize,
+    /// Images per encoder and decoder call: 1.
+    pub batch: usize,
+    /// Untimed frames run first (the first image), so one-time set-up is not counted.
+    pub warmup_frames: usize,
+    /// Preprocessing and encoder.
+    pub encoder_ms: Percentiles,
+    /// Decoder.
+    pub decoder_ms: Percentiles,
+    /// Codec and geometry.
+    pub codec_geometry_ms: Percentiles,
+    /// Whole frame.
+    pub total_ms: Percentiles,
+}
+
+impl LatencySummary {
+    /// Percentiles of `frames` (measured at batch 1 after `warmup_frames` untimed ones);
+    /// `None` when empty or when a time is not finite.
+    pub fn from_frames(frames: &[FrameLatency], warmup_frames: usize) -> Option<Self> {
+        let part = |f: fn(&FrameLatency) -> f64| -> Option<Percentiles> {
+            percentiles(&frames.iter().map(f).collect::<Vec<_>>())
+        };
+        Some(Self {
+            frames: frames.len(),
+            batch: 1,
+            warmup_frames,
+            encoder_ms: part(|f| f.encoder_ms)?,
+            decoder_ms: part(|f| f.decoder_ms)?,
+            codec_geometry_ms: part(|f| f.codec_geometry_ms)?,
+            total_ms: part(|f| f.total_ms)?,
+        })
+    }
 }
 
 /// Build the checkpoint's encoder (or `encoder_override`, which must have the same id).
@@ -150,29 +211,174 @@ pub fn predict_split(
         .zip(predicted)
         .map(|(r, (keypoints, confidence))| {
             let frame = &dataset.frames[r.frame];
-            let (heading_deg, lateral_offset_m) = navigation(
+            let nav = navigation(
                 &keypoints,
                 frame.imu_roll_deg.unwrap_or(0.0),
                 &dataset.rig,
                 r.side,
             );
-            let l1 = r.keypoints.map(|t| {
-                let (p, t) = (keypoints.to_array(), t.to_array());
-                [l1_px(p[0], t[0]), l1_px(p[1], t[1]), l1_px(p[2], t[2])]
-            });
-            ImagePrediction {
-                frame_id: frame.id.clone(),
-                side: r.side.to_string(),
-                image: r.path.clone(),
-                keypoints,
-                confidence,
-                label: r.keypoints,
-                l1_px: l1,
-                heading_deg,
-                lateral_offset_m,
-            }
+            split_prediction(&dataset, r, keypoints, confidence, nav)
         })
         .collect())
+}
+
+/// [`predict_split`] one image at a time, timed: each image of `split` is read, encoded
+/// (batch 1, without the feature cache: features are computed in f32, where the cache stores
+/// f16 by default, so keypoints can differ from [`predict_split`]'s in the last digits),
+/// decoded, and its heading and offset computed, after one untimed warm-up image. Reading and
+/// decoding the image files is not timed.
+pub fn predict_split_timed(
+    model: &TrainedModel,
+    data_dir: &Path,
+    split: Split,
+    selection: ImageSelection,
+    encoder_override: Option<&EncoderSpec>,
+    progress: &dyn Progress,
+) -> Result<(Vec<ImagePrediction>, LatencySummary), TrainError> {
+    let dataset = Dataset::load(data_dir)?;
+    model.check_camera(
+        &dataset.rig.camera.intrinsics(),
+        &format!("dataset {}", data_dir.display()),
+    )?;
+    let encoder = checked_encoder(model, encoder_override)?;
+    let refs: Vec<ImageRef> = split_images(&dataset, split, selection, false);
+    if refs.is_empty() {
+        return Err(TrainError::EmptySplit {
+            data: data_dir.display().to_string(),
+            split,
+            lacks: "image",
+        });
+    }
+    let images = load_images(&dataset, data_dir, &refs, progress)?;
+    let image_refs: Vec<&RgbImage> = images.iter().collect();
+    let navigate = |i: usize, keypoints: &KeypointTriple| match refs.get(i) {
+        Some(r) => navigation(
+            keypoints,
+            dataset.frames[r.frame].imu_roll_deg.unwrap_or(0.0),
+            &dataset.rig,
+            r.side,
+        ),
+        None => (None, None),
+    };
+    let (timed, latency) =
+        predict_timed(model, encoder.as_ref(), &image_refs, &navigate, progress)?;
+    let predictions = refs
+        .iter()
+        .zip(timed)
+        .map(|(r, t)| split_prediction(&dataset, r, t.keypoints, t.confidence, t.navigation))
+        .collect();
+    Ok((predictions, latency))
+}
+
+/// The prediction record of dataset image `r`.
+fn split_prediction(
+    dataset: &Dataset,
+    r: &ImageRef,
+    keypoints: KeypointTriple,
+    confidence: [f64; 3],
+    (heading_deg, lateral_offset_m): (Option<f64>, Option<f64>),
+) -> ImagePrediction {
+    let frame = &dataset.frames[r.frame];
+    let l1 = r.keypoints.map(|t| {
+        let (p, t) = (keypoints.to_array(), t.to_array());
+        [l1_px(p[0], t[0]), l1_px(p[1], t[1]), l1_px(p[2], t[2])]
+    });
+    ImagePrediction {
+        frame_id: frame.id.clone(),
+        side: r.side.to_string(),
+        image: r.path.clone(),
+        keypoints,
+        confidence,
+        label: r.keypoints,
+        l1_px: l1,
+        heading_deg,
+        lateral_offset_m,
+    }
+}
+
+/// Heading (degrees) and lateral offset (metres) of one image, `None` when unknown.
+type Navigation = (Option<f64>, Option<f64>);
+
+/// One image's timed prediction.
+struct Timed {
+    keypoints: KeypointTriple,
+    confidence: [f64; 3],
+    navigation: Navigation,
+    latency: FrameLatency,
+}
+
+/// Milliseconds from `a` to `b`.
+fn ms(a: Instant, b: Instant) -> f64 {
+    b.duration_since(a).as_secs_f64() * 1e3
+}
+
+/// Predict `images` one at a time (batch 1), timing each part; `navigate(i, keypoints)` gives
+/// image `i`'s heading and offset. The first image is run once untimed first (warm-up).
+fn predict_timed(
+    model: &TrainedModel,
+    encoder: &dyn Encoder,
+    images: &[&RgbImage],
+    navigate: &dyn Fn(usize, &KeypointTriple) -> Navigation,
+    progress: &dyn Progress,
+) -> Result<(Vec<Timed>, LatencySummary), TrainError> {
+    let device = default_device();
+    let decoder = model.decoder.valid();
+    let (ih, iw) = encoder.input_size();
+    let shape = [1, encoder.dim(), ih / PATCH, iw / PATCH];
+    let per: usize = shape.iter().product();
+    let one = |i: usize, image: &RgbImage| -> Result<Timed, TrainError> {
+        let t0 = Instant::now();
+        let x = preprocess_items(&[(image, false)], (ih, iw), &device)?;
+        let features = encoder.encode(x)?.into_data().try_into_vec_as::<f32>()?;
+        if features.len() != per {
+            return Err(TrainError::EncoderOutput {
+                got: features.len(),
+                images: 1,
+                per_image: per,
+            });
+        }
+        let t1 = Instant::now();
+        let features = Tensor::from_data(TensorData::new(features, shape), &device);
+        let heatmaps = decoder
+            .forward(features)
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()?;
+        let t2 = Instant::now();
+        let decoded = model.codec.decode(&heatmaps)?;
+        let nav = navigate(i, &decoded.keypoints);
+        let t3 = Instant::now();
+        Ok(Timed {
+            keypoints: decoded.keypoints,
+            confidence: decoded.confidence.map(f64::from),
+            navigation: nav,
+            latency: FrameLatency {
+                encoder_ms: ms(t0, t1),
+                decoder_ms: ms(t1, t2),
+                codec_geometry_ms: ms(t2, t3),
+                total_ms: ms(t0, t3),
+            },
+        })
+    };
+    let warmup = match images.first() {
+        Some(first) => {
+            one(0, first)?;
+            1
+        }
+        None => 0,
+    };
+    progress.start(images.len() as u64, "predicting (batch 1, timed)");
+    let mut out = Vec::with_capacity(images.len());
+    for (i, image) in images.iter().enumerate() {
+        out.push(one(i, image)?);
+        progress.inc(1);
+    }
+    progress.finish();
+    let frames: Vec<FrameLatency> = out.iter().map(|t| t.latency).collect();
+    let summary = LatencySummary::from_frames(&frames, warmup).ok_or(TrainError::NonFinite {
+        what: "frame latency (or no image)",
+    })?;
+    Ok((out, summary))
 }
 
 /// Evaluate the labelled left images of `split`: metrics plus per-image predictions.
@@ -220,6 +426,53 @@ pub fn predict_files(
     encoder_override: Option<&EncoderSpec>,
     progress: &dyn Progress,
 ) -> Result<Vec<ImagePrediction>, TrainError> {
+    let (encoder, images) = prepare_files(model, paths, rig, encoder_override)?;
+    let image_refs: Vec<&RgbImage> = images.iter().collect();
+    let predicted = predict_images(model, encoder.as_ref(), &image_refs, progress)?;
+    Ok(paths
+        .iter()
+        .zip(predicted)
+        .map(|(path, (keypoints, confidence))| {
+            let nav = match rig {
+                Some(rig) => navigation(&keypoints, 0.0, rig, Side::Left),
+                None => (None, None),
+            };
+            file_prediction(path, keypoints, confidence, nav)
+        })
+        .collect())
+}
+
+/// [`predict_files`] one image at a time, timed, as [`predict_split_timed`] does.
+pub fn predict_files_timed(
+    model: &TrainedModel,
+    paths: &[&Path],
+    rig: Option<&Rig>,
+    encoder_override: Option<&EncoderSpec>,
+    progress: &dyn Progress,
+) -> Result<(Vec<ImagePrediction>, LatencySummary), TrainError> {
+    let (encoder, images) = prepare_files(model, paths, rig, encoder_override)?;
+    let image_refs: Vec<&RgbImage> = images.iter().collect();
+    let navigate = |_: usize, keypoints: &KeypointTriple| match rig {
+        Some(rig) => navigation(keypoints, 0.0, rig, Side::Left),
+        None => (None, None),
+    };
+    let (timed, latency) =
+        predict_timed(model, encoder.as_ref(), &image_refs, &navigate, progress)?;
+    let predictions = paths
+        .iter()
+        .zip(timed)
+        .map(|(path, t)| file_prediction(path, t.keypoints, t.confidence, t.navigation))
+        .collect();
+    Ok((predictions, latency))
+}
+
+/// The checked encoder and the decoded image files (each of the training camera's size).
+fn prepare_files(
+    model: &TrainedModel,
+    paths: &[&Path],
+    rig: Option<&Rig>,
+    encoder_override: Option<&EncoderSpec>,
+) -> Result<(Box<dyn Encoder>, Vec<RgbImage>), TrainError> {
     if let Some(rig) = rig {
         model.check_camera(&rig.camera.intrinsics(), "--rig")?;
     }
@@ -240,30 +493,28 @@ pub fn predict_files(
         }
         images.push(image);
     }
-    let image_refs: Vec<&RgbImage> = images.iter().collect();
-    let predicted = predict_images(model, encoder.as_ref(), &image_refs, progress)?;
-    Ok(paths
-        .iter()
-        .zip(predicted)
-        .map(|(path, (keypoints, confidence))| {
-            let (heading_deg, lateral_offset_m) = match rig {
-                Some(rig) => navigation(&keypoints, 0.0, rig, Side::Left),
-                None => (None, None),
-            };
-            ImagePrediction {
-                frame_id: path
-                    .file_stem()
-                    .map(|s| s.to_string_lossy().into_owned())
-                    .unwrap_or_default(),
-                side: Side::Left.to_string(),
-                image: path.display().to_string(),
-                keypoints,
-                confidence,
-                label: None,
-                l1_px: None,
-                heading_deg,
-                lateral_offset_m,
-            }
-        })
-        .collect())
+    Ok((encoder, images))
+}
+
+/// The prediction record of a loose image file.
+fn file_prediction(
+    path: &Path,
+    keypoints: KeypointTriple,
+    confidence: [f64; 3],
+    (heading_deg, lateral_offset_m): (Option<f64>, Option<f64>),
+) -> ImagePrediction {
+    ImagePrediction {
+        frame_id: path
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default(),
+        side: Side::Left.to_string(),
+        image: path.display().to_string(),
+        keypoints,
+        confidence,
+        label: None,
+        l1_px: None,
+        heading_deg,
+        lateral_offset_m,
+    }
 }

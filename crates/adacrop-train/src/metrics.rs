@@ -161,6 +161,44 @@ impl Metrics {
     }
 }
 
+/// The median, 99th percentile and maximum of a sample (e.g. per-frame latencies in ms).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Percentiles {
+    /// 50th percentile (nearest rank).
+    pub p50: f64,
+    /// 99th percentile (nearest rank): the maximum for fewer than 100 values.
+    pub p99: f64,
+    /// Largest value.
+    pub max: f64,
+}
+
+/// The `q`-th percentile (`0 < q <= 100`) of `sorted` (ascending) by the nearest-rank method: the
+/// smallest value with at least `q` % of the sample at or below it, so always a sample value.
+/// `None` for an empty sample or a `q` outside `(0, 100]`.
+pub fn nearest_rank(sorted: &[f64], q: f64) -> Option<f64> {
+    if sorted.is_empty() || !(q > 0.0 && q <= 100.0) {
+        return None;
+    }
+    let rank = (q / 100.0 * sorted.len() as f64).ceil() as usize;
+    sorted.get(rank.clamp(1, sorted.len()) - 1).copied()
+}
+
+/// [`Percentiles`] of `values` (any order). `None` when empty or when a value is not finite.
+/// Nearest rank keeps `p50 <= p99 <= max`.
+pub fn percentiles(values: &[f64]) -> Option<Percentiles> {
+    if values.iter().any(|v| !v.is_finite()) {
+        return None;
+    }
+    let mut sorted = values.to_vec();
+    sorted.sort_by(f64::total_cmp);
+    Some(Percentiles {
+        p50: nearest_rank(&sorted, 50.0)?,
+        p99: nearest_rank(&sorted, 99.0)?,
+        max: *sorted.last()?,
+    })
+}
+
 fn mean(values: &[f64]) -> f64 {
     if values.is_empty() {
         return f64::NAN;
@@ -266,5 +304,48 @@ mod tests {
             Err(TrainError::NonFinite { .. })
         ));
         assert!(acc.is_empty());
+    }
+
+    #[test]
+    fn percentiles_by_nearest_rank() {
+        assert_eq!(percentiles(&[]), None);
+        assert_eq!(percentiles(&[1.0, f64::NAN]), None);
+        assert_eq!(percentiles(&[1.0, f64::INFINITY]), None);
+        let one = percentiles(&[4.5]);
+        assert_eq!(
+            one,
+            Some(Percentiles {
+                p50: 4.5,
+                p99: 4.5,
+                max: 4.5
+            })
+        );
+        // Unsorted input; four values: p50 is the 2nd smallest, p99 the largest.
+        let four = percentiles(&[3.0, 1.0, 4.0, 2.0]);
+        assert_eq!(
+            four,
+            Some(Percentiles {
+                p50: 2.0,
+                p99: 4.0,
+                max: 4.0
+            })
+        );
+        // 1..=200: p50 = 100, p99 = 198 (rank ceil(0.99 * 200)), max = 200.
+        let many: Vec<f64> = (1..=200).rev().map(f64::from).collect();
+        assert_eq!(
+            percentiles(&many),
+            Some(Percentiles {
+                p50: 100.0,
+                p99: 198.0,
+                max: 200.0
+            })
+        );
+        let sorted: Vec<f64> = (1..=10).map(f64::from).collect();
+        assert_eq!(nearest_rank(&sorted, 100.0), Some(10.0));
+        assert_eq!(nearest_rank(&sorted, 10.0), Some(1.0));
+        assert_eq!(nearest_rank(&sorted, 11.0), Some(2.0));
+        assert_eq!(nearest_rank(&sorted, 0.0), None);
+        assert_eq!(nearest_rank(&sorted, 101.0), None);
+        assert_eq!(nearest_rank(&[], 50.0), None);
     }
 }

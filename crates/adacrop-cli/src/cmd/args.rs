@@ -13,7 +13,8 @@ use anyhow::bail;
 /// `#[command(flatten)]`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct EncoderArgs {
-    /// Frozen encoder: `builtin` (weight-free) or `dinov2-small|base|large|giant[-reg]`.
+    /// Frozen encoder: `builtin` (weight-free), `dinov2-small|base|large|giant[-reg]`, or `dinov2`
+    /// (any DINOv2-family checkpoint).
     #[arg(long, default_value = "builtin")]
     pub encoder: String,
     /// Weight file of a DINOv2 encoder (HF `model.safetensors` or torch-hub `.pth`).
@@ -62,6 +63,38 @@ impl EncoderOverride {
             weights: self.weights.clone(),
             input_size: parse_optional_input_size(self.input_size.as_deref())?,
         }))
+    }
+}
+
+/// Encoder flags that replace a training config's `encoder` section (`train-source`); use with
+/// `#[command(flatten)]`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ConfigEncoderOverride {
+    /// Frozen encoder, replacing the config's `encoder.name` and `encoder.weights`: `builtin`,
+    /// `dinov2-small|base|large|giant[-reg]`, or `dinov2` (any DINOv2-family checkpoint).
+    #[arg(long, value_name = "NAME")]
+    pub encoder: Option<String>,
+    /// Weight file of a DINOv2 --encoder (HF `model.safetensors` or torch-hub `.pth`).
+    #[arg(long, value_name = "PATH", requires = "encoder")]
+    pub weights: Option<PathBuf>,
+    /// Encoder input size `HxW` in pixels, both multiples of the patch size 14, replacing the
+    /// config's `encoder.input_size`.
+    #[arg(long, value_name = "HxW")]
+    pub input_size: Option<String>,
+}
+
+impl ConfigEncoderOverride {
+    /// Apply the given flags to a config's encoder section: `--encoder` replaces the name and
+    /// the weights (with `--weights`, or none), `--input-size` the input size.
+    pub fn apply(&self, section: &mut adacrop_train::config::EncoderSection) -> anyhow::Result<()> {
+        if let Some(name) = &self.encoder {
+            section.name = name.clone();
+            section.weights = self.weights.clone();
+        }
+        if let Some((h, w)) = parse_optional_input_size(self.input_size.as_deref())? {
+            section.input_size = Some([h, w]);
+        }
+        Ok(())
     }
 }
 

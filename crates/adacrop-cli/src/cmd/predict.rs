@@ -1,5 +1,7 @@
 //! `adacrop predict`: keypoints, confidences, heading and lateral offset per image of a dataset
-//! split or of loose image files, as JSON (written atomically) plus overlay PNGs.
+//! split or of loose image files, as JSON (written atomically) plus overlay PNGs; with
+//! `--latency`, per-frame latency at batch 1 (encoder, decoder, codec + geometry: p50 / p99 /
+//! max).
 
 use std::path::{Path, PathBuf};
 
@@ -7,7 +9,11 @@ use adacrop_geometry::Rig;
 use adacrop_model::backend::default_device;
 use adacrop_plot::draw::{BACKGROUND, Style, draw_triple, hstack, pad};
 use adacrop_train::config::ImageSelection;
-use adacrop_train::evaluate::{ImagePrediction, predict_files, predict_split};
+use adacrop_train::evaluate::{
+    ImagePrediction, LatencySummary, predict_files, predict_files_timed, predict_split,
+    predict_split_timed,
+};
+use adacrop_train::metrics::Percentiles;
 use adacrop_train::model::TrainedModel;
 use anyhow::Context;
 use serde::Serialize;
@@ -37,6 +43,12 @@ pub struct Args {
     /// Output folder: predictions.json and overlays/.
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
+    /// Measure per-frame latency: run each image alone (batch 1, features computed fresh instead
+    /// of read from the feature cache, after one untimed warm-up image), time the encoder
+    /// (with preprocessing), the decoder and codec + geometry, and report p50 / p99 / max of
+    /// each and of the total (printed, and as `latency` in predictions.json).
+    #[arg(long)]
+    pub latency: bool,
     /// Encoder override (must equal the checkpoint's encoder).
     #[command(flatten)]
     pub encoder: EncoderOverride,
@@ -49,6 +61,9 @@ struct PredictJson<'a> {
     encoder: String,
     source: String,
     images: &'a [ImagePrediction],
+    /// With `--latency` only.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    latency: Option<LatencySummary>,
 }
 
 /// Run the subcommand.
@@ -57,30 +72,36 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .with_context(|| format!("loading checkpoint {}", args.checkpoint.display()))?;
     let spec = args.encoder.spec()?;
     let bar = Bar::new();
-    let (predictions, base, source) = match &args.data {
-        Some(data) => (
-            predict_split(
-                &model,
-                data,
-                args.split.split(),
-                ImageSelection::LeftAndRight,
-                spec.as_ref(),
-                &bar,
-            )?,
-            Some(data.clone()),
-            format!("{} split {}", data.display(), args.split.split().as_str()),
-        ),
+    let (predictions, latency, base, source) = match &args.data {
+        Some(data) => {
+            let (split, selection) = (args.split.split(), ImageSelection::LeftAndRight);
+            let (predictions, latency) = if args.latency {
+                let (p, l) =
+                    predict_split_timed(&model, data, split, selection, spec.as_ref(), &bar)?;
+                (p, Some(l))
+            } else {
+                let p = predict_split(&model, data, split, selection, spec.as_ref(), &bar)?;
+                (p, None)
+            };
+            let source = format!("{} split {}", data.display(), split.as_str());
+            (predictions, latency, Some(data.clone()), source)
+        }
         None => {
             let rig = match &args.rig {
                 Some(path) => Some(Rig::from_json_file(path)?),
                 None => None,
             };
             let paths: Vec<&Path> = args.images.iter().map(PathBuf::as_path).collect();
-            (
-                predict_files(&model, &paths, rig.as_ref(), spec.as_ref(), &bar)?,
-                None,
-                format!("{} image files", paths.len()),
-            )
+            let (predictions, latency) = if args.latency {
+                let (p, l) =
+                    predict_files_timed(&model, &paths, rig.as_ref(), spec.as_ref(), &bar)?;
+                (p, Some(l))
+            } else {
+                let p = predict_files(&model, &paths, rig.as_ref(), spec.as_ref(), &bar)?;
+                (p, None)
+            };
+            let source = format!("{} image files", paths.len());
+            (predictions, latency, None, source)
         }
     };
     std::fs::create_dir_all(&args.out)
@@ -91,6 +112,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         encoder: model.meta.encoder_id.slug(),
         source,
         images: &predictions,
+        latency,
     };
     let path = args.out.join("predictions.json");
     let text = serde_json::to_string_pretty(&json)?;
@@ -107,7 +129,28 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         path.display(),
         overlay_dir.display()
     );
+    if let Some(l) = &latency {
+        print_latency(l);
+    }
     Ok(())
+}
+
+/// The latency table: one row per part, p50 / p99 / max in milliseconds.
+fn print_latency(l: &LatencySummary) {
+    println!(
+        "latency per frame at batch {} ({} frames after {} warm-up), ms:",
+        l.batch, l.frames, l.warmup_frames
+    );
+    println!("  {:<18}{:>10}{:>10}{:>10}", "part", "p50", "p99", "max");
+    let rows: [(&str, &Percentiles); 4] = [
+        ("encoder", &l.encoder_ms),
+        ("decoder", &l.decoder_ms),
+        ("codec + geometry", &l.codec_geometry_ms),
+        ("total", &l.total_ms),
+    ];
+    for (name, p) in rows {
+        println!("  {name:<18}{:>10.3}{:>10.3}{:>10.3}", p.p50, p.p99, p.max);
+    }
 }
 
 /// Margin around each overlay panel, so intercepts a little beyond the border stay visible.

@@ -9,6 +9,7 @@ use adacrop_train::runlog::{RunFolder, TrainLog};
 use adacrop_train::source::{SourceOptions, train_source};
 use anyhow::Context;
 
+use crate::cmd::args::ConfigEncoderOverride;
 use crate::progress::Bar;
 
 /// Arguments.
@@ -29,6 +30,9 @@ pub struct Args {
     /// Override the config's seed.
     #[arg(long, value_name = "S")]
     pub seed: Option<u64>,
+    /// Encoder flags replacing the config's encoder section.
+    #[command(flatten)]
+    pub encoder: ConfigEncoderOverride,
 }
 
 /// Run the subcommand.
@@ -49,6 +53,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(seed) = args.seed {
         config.seed = seed;
     }
+    args.encoder.apply(&mut config.encoder)?;
     anyhow::ensure!(
         args.data.is_dir(),
         "--data {}: not a folder",

@@ -98,7 +98,8 @@ pub const DEFAULT_INPUT_SIZE: (usize, usize) = (224, 308);
 /// Which encoder to build: what `--encoder`, `--weights` and `--input-size` say.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct EncoderSpec {
-    /// `builtin`, or a DINOv2 name: `dinov2-small|base|large|giant`, optionally with `-reg`.
+    /// `builtin`, or a DINOv2 name: `dinov2-small|base|large|giant`, optionally with `-reg`, or
+    /// `dinov2` for any DINOv2-family checkpoint.
     pub name: String,
     /// Weight file (required for DINOv2, must be absent for `builtin`).
     pub weights: Option<PathBuf>,
@@ -121,7 +122,7 @@ impl Default for EncoderSpec {
 pub enum EncoderError {
     /// The name is not a known encoder.
     #[error(
-        "unknown encoder `{0}` (expected builtin, dinov2-small|base|large|giant, optionally with -reg)"
+        "unknown encoder `{0}` (expected builtin, dinov2, or dinov2-small|base|large|giant, optionally with -reg)"
     )]
     UnknownName(String),
     /// An input size that is not a positive multiple of 14.

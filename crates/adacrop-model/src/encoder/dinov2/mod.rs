@@ -24,7 +24,9 @@ use super::{Encoder, EncoderError, EncoderId, check_input};
 #[derive(Debug, Error)]
 pub enum Dinov2Error {
     /// Not a DINOv2 encoder name.
-    #[error("`{0}` is not a DINOv2 encoder name (dinov2-small|base|large|giant, optionally -reg)")]
+    #[error(
+        "`{0}` is not a DINOv2 encoder name (dinov2, or dinov2-small|base|large|giant, optionally -reg)"
+    )]
     UnknownName(String),
     /// A file could not be read.
     #[error("reading {}: {source}", path.display())]
@@ -166,8 +168,16 @@ pub struct Dinov2Encoder {
     pos: Tensor<3>,
 }
 
-/// Whether `name` is a DINOv2 encoder name (`dinov2-small|base|large|giant`, optional `-reg`).
+/// The DINOv2 name that accepts any DINOv2-family checkpoint (any width, with or without
+/// registers): the architecture is whatever the weights and their config say.
+pub const ANY_DINOV2_NAME: &str = "dinov2";
+
+/// Whether `name` is a DINOv2 encoder name: [`ANY_DINOV2_NAME`], or
+/// `dinov2-small|base|large|giant` with an optional `-reg`.
 pub fn is_dinov2_name(name: &str) -> bool {
+    if name == ANY_DINOV2_NAME {
+        return true;
+    }
     let base = name.strip_suffix("-reg").unwrap_or(name);
     arch::width_of_size_name(base).is_some()
 }
@@ -188,8 +198,9 @@ impl Dinov2Encoder {
     /// or torch-hub `.pth`), for the given input size (multiple of 14) or the configured one
     /// (HF `image_size`, 518x518 for the real checkpoints; most users want e.g. 224x308).
     ///
-    /// The name must match the checkpoint: its width (small 384, base 768, large 1024,
-    /// giant 1536) and whether it has register tokens (`-reg`).
+    /// A size name must match the checkpoint: its width (small 384, base 768, large 1024,
+    /// giant 1536) and whether it has register tokens (`-reg`). [`ANY_DINOV2_NAME`] (`dinov2`)
+    /// takes any DINOv2-family checkpoint (e.g. a small custom one) and keeps that name.
     pub fn load(
         name: &str,
         weights: &Path,
@@ -205,6 +216,12 @@ impl Dinov2Encoder {
             input_size,
             device,
         )?;
+        if name == ANY_DINOV2_NAME {
+            return Ok(Self {
+                name: name.to_string(),
+                ..encoder
+            });
+        }
         let arch = encoder.arch();
         let base = name.strip_suffix("-reg").unwrap_or(name);
         let wants_registers = name.ends_with("-reg");
