@@ -10,7 +10,8 @@
 //! Where to find things: [`canonical`] (the canonical triangle in closed form), [`homography`]
 //! (pitch/heading from the VP, `canonical_from_image`), [`prior`] (the geometric prior),
 //! [`pseudo_label`] (pseudo-label selection and transfer), [`navigation`] (heading and offset for
-//! a controller), [`projection`] (exact keypoints of a pose), [`rig`] (the rig JSON).
+//! a controller), [`projection`] (exact keypoints of a pose), [`rig`] (the rig JSON),
+//! [`row_lines`] (keypoints from two drawn crop rows: total-least-squares lines).
 //!
 //! Transforms are named `target_from_source`, so `p_world = world_from_camera * p_camera` reads
 //! right to left.
@@ -25,6 +26,7 @@ pub mod prior;
 pub mod projection;
 pub mod pseudo_label;
 pub mod rig;
+pub mod row_lines;
 #[cfg(test)]
 mod test_util;
 
@@ -44,3 +46,4 @@ pub use pseudo_label::{
     Violation,
 };
 pub use rig::{Field, Intrinsics, Mount, Rig, RigError, StereoCamera};
+pub use row_lines::{ImageLine, RowLineError, keypoints_from_rows};
