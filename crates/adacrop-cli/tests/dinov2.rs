@@ -222,5 +222,26 @@ fn dinov2_cache_train_eval_adapt_eval_predict() -> R {
             "{part}: {p}"
         );
     }
+
+    // Loose image files take the same path; without --latency there is no `latency` key.
+    let first = images[0]["image"].as_str().ok_or("image")?;
+    let loose = tgt.join(first);
+    let pred_files = root.join("pred-files");
+    let args = [
+        "predict",
+        "--checkpoint",
+        s(&adapted),
+        "--images",
+        s(&loose),
+        "--out",
+        s(&pred_files),
+    ];
+    let out = run(&[&args[..], &["--latency"]].concat(), &[])?;
+    assert!(out.contains("1 predictions"), "{out}");
+    let json = read_json(&pred_files.join("predictions.json"))?;
+    assert_eq!(json["latency"]["frames"], 1, "{json}");
+    run(&args, &[])?;
+    let json = read_json(&pred_files.join("predictions.json"))?;
+    assert!(json.get("latency").is_none(), "{json}");
     Ok(())
 }
