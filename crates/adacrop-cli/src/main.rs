@@ -50,6 +50,8 @@ enum Command {
     Demo(cmd::demo::Args),
     /// Import a robot recording (a ROS 2 bag) as an unlabelled stereo dataset.
     Import(cmd::import::Args),
+    /// Crop-row labels to and from annotation tools (CVAT, Label Studio).
+    Labels(cmd::labels::Args),
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
@@ -65,6 +67,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Adapt(args) => cmd::adapt::run(args),
         Command::Demo(args) => cmd::demo::run(args),
         Command::Import(args) => cmd::import::run(args),
+        Command::Labels(args) => cmd::labels::run(args),
     }
 }
 

@@ -8,6 +8,7 @@ pub mod demo;
 pub mod eval;
 pub mod import;
 pub mod inspect;
+pub mod labels;
 pub mod predict;
 pub mod prior;
 pub mod show;
