@@ -83,8 +83,12 @@ fn max_left_difference(a: &serde_json::Value, b: &serde_json::Value) -> Result<f
     for (x, y) in fa.iter().zip(fb) {
         for key in ["vanishing_point", "left_intercept", "right_intercept"] {
             for i in 0..2 {
-                let p = x["keypoints"]["left"][key][i].as_f64().ok_or("label missing")?;
-                let q = y["keypoints"]["left"][key][i].as_f64().ok_or("label missing")?;
+                let p = x["keypoints"]["left"][key][i]
+                    .as_f64()
+                    .ok_or("label missing")?;
+                let q = y["keypoints"]["left"][key][i]
+                    .as_f64()
+                    .ok_or("label missing")?;
                 worst = worst.max((p - q).abs());
             }
         }
@@ -106,7 +110,10 @@ fn export_clear_import_gives_the_labels_back() -> TestResult {
             ])?,
             "export",
         )?;
-        assert!(out.contains("wrote 6 images (6 labelled, 0 without rows)"), "{out}");
+        assert!(
+            out.contains("wrote 6 images (6 labelled, 0 without rows)"),
+            "{out}"
+        );
         clear_labels(&data)?;
         let out = ok(
             &adacrop(&[
@@ -120,7 +127,18 @@ fn export_clear_import_gives_the_labels_back() -> TestResult {
         let worst = max_left_difference(&original, &imported)?;
         assert!(worst < 1e-6, "{format}: labels differ by {worst} px");
         // The dataset is still valid for every other command.
-        ok(&adacrop(&["show", "--data", &data, "--frames", "0", "--out", dir.path().join("show").to_str().ok_or("path")?])?, "show")?;
+        ok(
+            &adacrop(&[
+                "show",
+                "--data",
+                &data,
+                "--frames",
+                "0",
+                "--out",
+                dir.path().join("show").to_str().ok_or("path")?,
+            ])?,
+            "show",
+        )?;
     }
     Ok(())
 }
@@ -146,7 +164,13 @@ fn unknown_images_are_reported_and_one_row_is_an_error() -> TestResult {
     let before = read(&data)?;
     let out = ok(
         &adacrop(&[
-            "labels", "import", "--format", "cvat", file.to_str().ok_or("path")?, "--data", &data,
+            "labels",
+            "import",
+            "--format",
+            "cvat",
+            file.to_str().ok_or("path")?,
+            "--data",
+            &data,
         ])?,
         "import",
     )?;
@@ -157,7 +181,10 @@ fn unknown_images_are_reported_and_one_row_is_an_error() -> TestResult {
     let vp = &after["frames"][1]["keypoints"]["left"]["vanishing_point"];
     assert!((vp[0].as_f64().ok_or("vp")? - 50.0).abs() < 1e-9, "{vp}");
     assert!((vp[1].as_f64().ok_or("vp")? - 23.0).abs() < 1e-9, "{vp}");
-    assert_eq!(after["frames"][1]["keypoints"]["right"], serde_json::Value::Null);
+    assert_eq!(
+        after["frames"][1]["keypoints"]["right"],
+        serde_json::Value::Null
+    );
     assert_eq!(after["frames"][2], before["frames"][2]);
 
     // One row only: one line naming the image, nothing written.
@@ -167,12 +194,21 @@ fn unknown_images_are_reported_and_one_row_is_an_error() -> TestResult {
     );
     std::fs::write(&file, bad)?;
     let o = adacrop(&[
-        "labels", "import", "--format", "cvat", file.to_str().ok_or("path")?, "--data", &data,
+        "labels",
+        "import",
+        "--format",
+        "cvat",
+        file.to_str().ok_or("path")?,
+        "--data",
+        &data,
     ])?;
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(err.trim_end().lines().count(), 1, "{err}");
-    assert!(err.contains("\"000001.png\"") && err.contains("right_row"), "{err}");
+    assert!(
+        err.contains("\"000001.png\"") && err.contains("right_row"),
+        "{err}"
+    );
     assert!(!err.contains("panicked"), "{err}");
     assert_eq!(read(&data)?, after);
 
@@ -182,11 +218,20 @@ fn unknown_images_are_reported_and_one_row_is_an_error() -> TestResult {
         .replace("90.5,63.5;60.5,33.5", "90.5,33.5;60.5,63.5");
     std::fs::write(&file, below)?;
     let o = adacrop(&[
-        "labels", "import", "--format", "cvat", file.to_str().ok_or("path")?, "--data", &data,
+        "labels",
+        "import",
+        "--format",
+        "cvat",
+        file.to_str().ok_or("path")?,
+        "--data",
+        &data,
     ])?;
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("\"000001.png\"") && err.contains("vanishing point"), "{err}");
+    assert!(
+        err.contains("\"000001.png\"") && err.contains("vanishing point"),
+        "{err}"
+    );
     Ok(())
 }
 
@@ -213,16 +258,31 @@ fn label_studio_keypoints_from_an_older_server() -> TestResult {
     std::fs::write(&file, tasks.to_string())?;
     let out = ok(
         &adacrop(&[
-            "labels", "import", "--format", "label-studio", file.to_str().ok_or("path")?,
-            "--data", &data, "--left-label", "L", "--right-label", "R",
+            "labels",
+            "import",
+            "--format",
+            "label-studio",
+            file.to_str().ok_or("path")?,
+            "--data",
+            &data,
+            "--left-label",
+            "L",
+            "--right-label",
+            "R",
         ])?,
         "import",
     )?;
     assert!(out.contains("1 labelled"), "{out}");
     let v = read(&data)?;
     let k = &v["frames"][3]["keypoints"]["left"];
-    assert!((k["left_intercept"][0].as_f64().ok_or("u")? - 10.0).abs() < 1e-9, "{k}");
-    assert!((k["right_intercept"][0].as_f64().ok_or("u")? - 90.0).abs() < 1e-9, "{k}");
+    assert!(
+        (k["left_intercept"][0].as_f64().ok_or("u")? - 10.0).abs() < 1e-9,
+        "{k}"
+    );
+    assert!(
+        (k["right_intercept"][0].as_f64().ok_or("u")? - 90.0).abs() < 1e-9,
+        "{k}"
+    );
     assert_eq!(k["left_intercept"][1].as_f64(), Some(63.0));
     Ok(())
 }

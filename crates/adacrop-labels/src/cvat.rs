@@ -229,7 +229,10 @@ pub fn write(
                     ("width", width.as_str()),
                     ("height", height.as_str()),
                 ]);
-                let rows = image.keypoints.as_ref().and_then(|k| row_polylines(k, size));
+                let rows = image
+                    .keypoints
+                    .as_ref()
+                    .and_then(|k| row_polylines(k, size));
                 let Some(rows) = rows else {
                     element.write_empty()?;
                     continue;
@@ -260,12 +263,11 @@ pub fn write(
             Ok(())
         })
         .map_err(io)?;
-    let mut text = String::from_utf8(writer.into_inner().into_inner()).map_err(|e| {
-        LabelsError::Write {
+    let mut text =
+        String::from_utf8(writer.into_inner().into_inner()).map_err(|e| LabelsError::Write {
             format: "CVAT XML",
             message: e.to_string(),
-        }
-    })?;
+        })?;
     text.push('\n');
     Ok(text)
 }
@@ -304,7 +306,10 @@ mod tests {
         let images = parse(FILE, &RowLabels::default(), SIZE, "t.xml")?;
         assert_eq!(images.len(), 3);
         assert_eq!(images[0].name, "left/000001.png");
-        assert_eq!(images[0].left, vec![[20.0, 223.0], [60.0, 183.0], [100.0, 143.0]]);
+        assert_eq!(
+            images[0].left,
+            vec![[20.0, 223.0], [60.0, 183.0], [100.0, 143.0]]
+        );
         assert_eq!(images[0].right, vec![[300.0, 223.0], [260.0, 183.0]]);
         assert_eq!(images[1].left.len(), 3);
         assert!(images[2].is_empty());
@@ -345,7 +350,10 @@ mod tests {
             matches!(&err, Err(LabelsError::Image { image, problem: ImageProblem::SeveralLines { .. }, .. }) if image == "left/000001.png"),
             "{err:?}"
         );
-        let wrong_size = FILE.replace("width=\"320\" height=\"224\">\n    <points", "width=\"640\" height=\"448\">\n    <points");
+        let wrong_size = FILE.replace(
+            "width=\"320\" height=\"224\">\n    <points",
+            "width=\"640\" height=\"448\">\n    <points",
+        );
         let err = parse(&wrong_size, &RowLabels::default(), SIZE, "t.xml");
         assert!(
             matches!(&err, Err(LabelsError::Image { image, problem: ImageProblem::Size { .. }, .. }) if image == "000002.png"),
@@ -354,7 +362,13 @@ mod tests {
         let bad_points = FILE.replace("300.5,223.5;260.5", "300.5;260.5");
         let err = parse(&bad_points, &RowLabels::default(), SIZE, "t.xml");
         assert!(
-            matches!(&err, Err(LabelsError::Image { problem: ImageProblem::Coordinates { .. }, .. })),
+            matches!(
+                &err,
+                Err(LabelsError::Image {
+                    problem: ImageProblem::Coordinates { .. },
+                    ..
+                })
+            ),
             "{err:?}"
         );
         assert!(matches!(

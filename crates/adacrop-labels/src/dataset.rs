@@ -254,15 +254,18 @@ mod tests {
     use crate::rows::row_polylines;
     use crate::{Format, cvat, label_studio};
     use adacrop_data::Frame;
-    use adacrop_geometry::{Rig, stereo_keypoints};
     use adacrop_geometry::Pose;
+    use adacrop_geometry::{Rig, stereo_keypoints};
 
     fn dataset() -> Result<Dataset, String> {
         let rig = Rig::default_rig();
         let mut frames = Vec::new();
         for (i, offset) in [0.0, 0.1, -0.15, 0.2].iter().enumerate() {
-            let k = stereo_keypoints(&rig, &Pose::from_degrees(*offset, 3.0 * i as f64, 1.0, -2.0))
-                .map_err(|e| e.to_string())?;
+            let k = stereo_keypoints(
+                &rig,
+                &Pose::from_degrees(*offset, 3.0 * i as f64, 1.0, -2.0),
+            )
+            .map_err(|e| e.to_string())?;
             frames.push(Frame {
                 id: format!("{i:06}"),
                 left: format!("left/{i:06}.png"),
@@ -346,7 +349,10 @@ mod tests {
                 let report =
                     import_rows(&mut again, &rows, &labels, "t").map_err(|e| e.to_string())?;
                 assert_eq!(report.right_cleared, 0);
-                assert_eq!(again.frames[0].keypoints.map(|k| k.right), original.frames[0].keypoints.map(|k| k.right));
+                assert_eq!(
+                    again.frames[0].keypoints.map(|k| k.right),
+                    original.frames[0].keypoints.map(|k| k.right)
+                );
             }
         }
         Ok(())
@@ -399,7 +405,10 @@ mod tests {
             .err()
             .ok_or("no error")?;
         let text = err.to_string();
-        assert!(text.contains("f.xml") && text.contains("\"000003.png\"") && text.contains("right_row"), "{text}");
+        assert!(
+            text.contains("f.xml") && text.contains("\"000003.png\"") && text.contains("right_row"),
+            "{text}"
+        );
         assert!(!text.contains('\n'));
         assert_eq!(d, before);
         Ok(())
@@ -444,7 +453,8 @@ mod tests {
         let rows = label_studio::parse(&text, &RowLabels::default(), size, "t")
             .map_err(|e| e.to_string())?;
         assert!(rows.iter().all(DrawnRows::is_empty));
-        let xml = cvat::write(&images, &RowLabels::default(), size, true).map_err(|e| e.to_string())?;
+        let xml =
+            cvat::write(&images, &RowLabels::default(), size, true).map_err(|e| e.to_string())?;
         assert!(xml.contains("source=\"auto\""));
         Ok(())
     }

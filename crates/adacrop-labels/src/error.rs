@@ -87,7 +87,9 @@ pub enum ImageProblem {
     #[error("{0}")]
     Rows(RowLineError),
     /// The file's image size is not the dataset's.
-    #[error("is {width}x{height} in the file but the dataset's images are {rig_width}x{rig_height}")]
+    #[error(
+        "is {width}x{height} in the file but the dataset's images are {rig_width}x{rig_height}"
+    )]
     Size {
         /// Width in the file.
         width: f64,

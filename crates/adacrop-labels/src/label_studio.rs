@@ -183,7 +183,11 @@ fn read_task(
                 };
                 lines[side] += 1;
                 if lines[side] > 1 {
-                    let label = if side == 0 { &labels.left } else { &labels.right };
+                    let label = if side == 0 {
+                        &labels.left
+                    } else {
+                        &labels.right
+                    };
                     return Err(image_error(ImageProblem::SeveralLines {
                         label: label.clone(),
                         count: lines[side],
@@ -266,7 +270,10 @@ pub fn write(
         .iter()
         .enumerate()
         .map(|(index, image)| {
-            let rows = image.keypoints.as_ref().and_then(|k| row_polylines(k, size));
+            let rows = image
+                .keypoints
+                .as_ref()
+                .and_then(|k| row_polylines(k, size));
             let result: Vec<Value> = rows
                 .into_iter()
                 .flat_map(|[left, right]| [(&labels.left, left, 'l'), (&labels.right, right, 'r')])
@@ -296,20 +303,20 @@ pub fn write(
                     })
                 })
                 .collect();
-            let results = OutResults {
+            let results = [OutResults {
                 model_version: predictions,
                 score: predictions.and(image.score),
                 result,
+            }];
+            let (annotations, predicted) = match (results[0].result.is_empty(), predictions) {
+                (true, _) => (None, None),
+                (false, None) => (Some(results), None),
+                (false, Some(_)) => (None, Some(results)),
             };
-            let has_rows = !results.result.is_empty();
             OutTask {
                 data: OutData { image: &image.name },
-                annotations: (predictions.is_none() && has_rows).then_some([OutResults {
-                    model_version: None,
-                    score: None,
-                    result: results.result.clone(),
-                }]),
-                predictions: (predictions.is_some() && has_rows).then_some([results]),
+                annotations,
+                predictions: predicted,
             }
         })
         .collect();
@@ -363,7 +370,10 @@ mod tests {
             "/data/upload/1/0a1b2c3d-000001.png",
             &[
                 ("left_row", &[(20.0, 223.0), (100.0, 143.0)]),
-                ("right_row", &[(300.0, 223.0), (260.0, 183.0), (200.0, 123.0)]),
+                (
+                    "right_row",
+                    &[(300.0, 223.0), (260.0, 183.0), (200.0, 123.0)],
+                ),
             ],
         );
         let text = serde_json::to_string(&[task]).map_err(|e| LabelsError::Json {
@@ -423,7 +433,12 @@ mod tests {
                 ("left_row", &[(20.0, 223.0), (100.0, 143.0)]),
             ],
         );
-        let err = parse(&Value::Array(vec![two]).to_string(), &RowLabels::default(), SIZE, "t");
+        let err = parse(
+            &Value::Array(vec![two]).to_string(),
+            &RowLabels::default(),
+            SIZE,
+            "t",
+        );
         assert!(
             matches!(&err, Err(LabelsError::Image { image, problem: ImageProblem::SeveralLines { .. }, .. }) if image == "a.png"),
             "{err:?}"
@@ -433,7 +448,13 @@ mod tests {
             .replace("\"image_rotation\":0", "\"image_rotation\":90");
         let err = parse(&rotated, &RowLabels::default(), SIZE, "t");
         assert!(
-            matches!(&err, Err(LabelsError::Image { problem: ImageProblem::Rotated { .. }, .. })),
+            matches!(
+                &err,
+                Err(LabelsError::Image {
+                    problem: ImageProblem::Rotated { .. },
+                    ..
+                })
+            ),
             "{err:?}"
         );
         assert!(matches!(

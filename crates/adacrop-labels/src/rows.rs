@@ -40,7 +40,8 @@ impl ImageSize {
 
     /// Whether a size read from a file (possibly fractional) is this one.
     pub(crate) fn matches(&self, width: f64, height: f64) -> bool {
-        (width - f64::from(self.width)).abs() < 1e-6 && (height - f64::from(self.height)).abs() < 1e-6
+        (width - f64::from(self.width)).abs() < 1e-6
+            && (height - f64::from(self.height)).abs() < 1e-6
     }
 
     pub(crate) fn mismatch(&self, width: f64, height: f64) -> ImageProblem {
@@ -137,7 +138,10 @@ pub fn row_polylines(keypoints: &KeypointTriple, size: ImageSize) -> Option<[[Ke
         return None;
     }
     let row = |intercept: Keypoint| clip_to_image(intercept, vp, size).unwrap_or([intercept, vp]);
-    Some([row(keypoints.left_intercept), row(keypoints.right_intercept)])
+    Some([
+        row(keypoints.left_intercept),
+        row(keypoints.right_intercept),
+    ])
 }
 
 /// The part of segment `a -> b` inside the image `[-0.5, W - 0.5] x [-0.5, H - 0.5]`

@@ -4,7 +4,7 @@
 //! pre-annotations, in the same shapes. The formats live in `adacrop-labels`.
 
 use std::collections::HashMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use adacrop_data::{Dataset, Split};
 use adacrop_labels::{Format, ImageNaming, ImageSize, RowLabels};
@@ -272,8 +272,8 @@ fn export(args: ExportArgs) -> anyhow::Result<()> {
 
 /// A checkpoint's left-image predictions per frame id, with their mean confidence.
 fn predictions(
-    checkpoint: &PathBuf,
-    data: &PathBuf,
+    checkpoint: &Path,
+    data: &Path,
     dataset: &Dataset,
     split: Option<Split>,
 ) -> anyhow::Result<HashMap<String, (adacrop_geometry::KeypointTriple, f64)>> {
