@@ -286,3 +286,62 @@ fn label_studio_keypoints_from_an_older_server() -> TestResult {
     assert_eq!(k["left_intercept"][1].as_f64(), Some(63.0));
     Ok(())
 }
+
+#[test]
+fn checkpoint_predictions_export_as_pre_annotations() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let data = synth(dir.path())?;
+    let config = dir.path().join("tiny.json");
+    std::fs::write(
+        &config,
+        r#"{"encoder": {"name": "builtin", "weights": null, "input_size": [56, 84]},
+            "epochs": 1, "batch_size": 4, "seed": 7}"#,
+    )?;
+    let run = dir.path().join("run");
+    let run = run.to_str().ok_or("path")?;
+    ok(
+        &adacrop(&[
+            "train-source",
+            "--data",
+            &data,
+            "--config",
+            config.to_str().ok_or("path")?,
+            "--out",
+            run,
+        ])?,
+        "train-source",
+    )?;
+    let file = dir.path().join("pre.json");
+    let file = file.to_str().ok_or("path")?;
+    let out = ok(
+        &adacrop(&[
+            "labels",
+            "export",
+            "--format",
+            "label-studio",
+            "--data",
+            &data,
+            "--split",
+            "val",
+            "--checkpoint",
+            run,
+            "--out",
+            file,
+        ])?,
+        "export",
+    )?;
+    assert!(out.contains("wrote 3 images ("), "{out}");
+    let tasks: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(file)?)?;
+    let tasks = tasks.as_array().ok_or("tasks")?;
+    assert_eq!(tasks.len(), 3);
+    for task in tasks {
+        assert!(task.get("annotations").is_none(), "{task}");
+        if let Some(p) = task.get("predictions") {
+            assert_eq!(p[0]["model_version"], run);
+            assert_eq!(p[0]["result"].as_array().map(Vec::len), Some(2));
+            let score = p[0]["score"].as_f64().ok_or("score")?;
+            assert!((0.0..=1.0).contains(&score), "{score}");
+        }
+    }
+    Ok(())
+}
