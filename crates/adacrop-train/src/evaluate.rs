@@ -178,17 +178,22 @@ fn navigation(
     }
 }
 
-/// Predict every image of `split` (left images, and right images when `selection` says so).
-/// The dataset's camera must be the checkpoint's. Heading and offset use the dataset's rig and
-/// each frame's IMU roll (0 when unknown).
-pub fn predict_split(
+/// The dataset at `data_dir` (its camera checked against the checkpoint's), the encoder, and the
+/// images of `split` that [`predict_split`] and [`predict_split_timed`] predict (never empty).
+fn prepare_split(
     model: &TrainedModel,
     data_dir: &Path,
     split: Split,
     selection: ImageSelection,
     encoder_override: Option<&EncoderSpec>,
-    progress: &dyn Progress,
-) -> Result<Vec<ImagePrediction>, TrainError> {
+) -> Result<
+    (
+        Dataset,
+        Box<dyn adacrop_model::encoder::Encoder>,
+        Vec<ImageRef>,
+    ),
+    TrainError,
+> {
     let dataset = Dataset::load(data_dir)?;
     model.check_camera(
         &dataset.rig.camera.intrinsics(),
@@ -203,6 +208,22 @@ pub fn predict_split(
             lacks: "image",
         });
     }
+    Ok((dataset, encoder, refs))
+}
+
+/// Predict every image of `split` (left images, and right images when `selection` says so).
+/// The dataset's camera must be the checkpoint's. Heading and offset use the dataset's rig and
+/// each frame's IMU roll (0 when unknown).
+pub fn predict_split(
+    model: &TrainedModel,
+    data_dir: &Path,
+    split: Split,
+    selection: ImageSelection,
+    encoder_override: Option<&EncoderSpec>,
+    progress: &dyn Progress,
+) -> Result<Vec<ImagePrediction>, TrainError> {
+    let (dataset, encoder, refs) =
+        prepare_split(model, data_dir, split, selection, encoder_override)?;
     let table =
         FeatureTable::from_cache(data_dir, &dataset, &refs, encoder.as_ref(), false, progress)?;
     let predicted = predict_table(model, &table, refs.len())?;
@@ -235,20 +256,8 @@ pub fn predict_split_timed(
     encoder_override: Option<&EncoderSpec>,
     progress: &dyn Progress,
 ) -> Result<(Vec<ImagePrediction>, LatencySummary), TrainError> {
-    let dataset = Dataset::load(data_dir)?;
-    model.check_camera(
-        &dataset.rig.camera.intrinsics(),
-        &format!("dataset {}", data_dir.display()),
-    )?;
-    let encoder = checked_encoder(model, encoder_override)?;
-    let refs: Vec<ImageRef> = split_images(&dataset, split, selection, false);
-    if refs.is_empty() {
-        return Err(TrainError::EmptySplit {
-            data: data_dir.display().to_string(),
-            split,
-            lacks: "image",
-        });
-    }
+    let (dataset, encoder, refs) =
+        prepare_split(model, data_dir, split, selection, encoder_override)?;
     let images = load_images(&dataset, data_dir, &refs, progress)?;
     let image_refs: Vec<&RgbImage> = images.iter().collect();
     let navigate = |i: usize, keypoints: &KeypointTriple| match refs.get(i) {
