@@ -178,6 +178,13 @@ fn navigation(
     }
 }
 
+/// A dataset, the encoder that predicts it, and the images of one of its splits.
+type PreparedSplit = (
+    Dataset,
+    Box<dyn adacrop_model::encoder::Encoder>,
+    Vec<ImageRef>,
+);
+
 /// The dataset at `data_dir` (its camera checked against the checkpoint's), the encoder, and the
 /// images of `split` that [`predict_split`] and [`predict_split_timed`] predict (never empty).
 fn prepare_split(
@@ -186,14 +193,7 @@ fn prepare_split(
     split: Split,
     selection: ImageSelection,
     encoder_override: Option<&EncoderSpec>,
-) -> Result<
-    (
-        Dataset,
-        Box<dyn adacrop_model::encoder::Encoder>,
-        Vec<ImageRef>,
-    ),
-    TrainError,
-> {
+) -> Result<PreparedSplit, TrainError> {
     let dataset = Dataset::load(data_dir)?;
     model.check_camera(
         &dataset.rig.camera.intrinsics(),
