@@ -99,10 +99,14 @@ impl<'a> CdrReader<'a> {
         Ok(&self.body[start..end])
     }
 
+    /// The next `N`-byte primitive (aligned to `N`), its bytes in little-endian order.
     fn array<const N: usize>(&mut self) -> Result<[u8; N], CdrError> {
         let bytes = self.take(N, N)?;
         let mut out = [0u8; N];
         out.copy_from_slice(bytes);
+        if !self.little {
+            out.reverse();
+        }
         Ok(out)
     }
 
@@ -123,32 +127,17 @@ impl<'a> CdrReader<'a> {
 
     /// A `uint32`.
     pub fn u32(&mut self) -> Result<u32, CdrError> {
-        let b = self.array::<4>()?;
-        Ok(if self.little {
-            u32::from_le_bytes(b)
-        } else {
-            u32::from_be_bytes(b)
-        })
+        Ok(u32::from_le_bytes(self.array::<4>()?))
     }
 
     /// An `int32`.
     pub fn i32(&mut self) -> Result<i32, CdrError> {
-        let b = self.array::<4>()?;
-        Ok(if self.little {
-            i32::from_le_bytes(b)
-        } else {
-            i32::from_be_bytes(b)
-        })
+        Ok(i32::from_le_bytes(self.array::<4>()?))
     }
 
     /// A `float64`.
     pub fn f64(&mut self) -> Result<f64, CdrError> {
-        let b = self.array::<8>()?;
-        Ok(if self.little {
-            f64::from_le_bytes(b)
-        } else {
-            f64::from_be_bytes(b)
-        })
+        Ok(f64::from_le_bytes(self.array::<8>()?))
     }
 
     /// A fixed-size `float64[N]`.
@@ -213,6 +202,15 @@ impl CdrWriter {
         }
     }
 
+    /// An `N`-byte primitive given in little-endian order, aligned to `N`, in the stream's order.
+    fn put<const N: usize>(&mut self, mut le: [u8; N]) {
+        self.align(N);
+        if !self.little {
+            le.reverse();
+        }
+        self.buf.extend_from_slice(&le);
+    }
+
     fn align(&mut self, n: usize) {
         let body = self.buf.len() - 4;
         self.buf.resize(4 + body.next_multiple_of(n), 0);
@@ -230,35 +228,17 @@ impl CdrWriter {
 
     /// A `uint32`.
     pub fn u32(&mut self, v: u32) {
-        self.align(4);
-        let b = if self.little {
-            v.to_le_bytes()
-        } else {
-            v.to_be_bytes()
-        };
-        self.buf.extend_from_slice(&b);
+        self.put(v.to_le_bytes());
     }
 
     /// An `int32`.
     pub fn i32(&mut self, v: i32) {
-        self.align(4);
-        let b = if self.little {
-            v.to_le_bytes()
-        } else {
-            v.to_be_bytes()
-        };
-        self.buf.extend_from_slice(&b);
+        self.put(v.to_le_bytes());
     }
 
     /// A `float64`.
     pub fn f64(&mut self, v: f64) {
-        self.align(8);
-        let b = if self.little {
-            v.to_le_bytes()
-        } else {
-            v.to_be_bytes()
-        };
-        self.buf.extend_from_slice(&b);
+        self.put(v.to_le_bytes());
     }
 
     /// A fixed-size `float64[N]`.
