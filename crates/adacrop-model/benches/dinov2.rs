@@ -1,21 +1,25 @@
-//! DINOv2 ViT-S/14 benchmark (`cargo bench -p adacrop-model --bench dinov2`): forward images/s
-//! at 224x308 with random weights, plus, when `python3` has torch + transformers, the same
-//! random model in PyTorch in the same run (`benches/dinov2_torch.py`): its forward time, the
-//! ratio, and the max |diff| of the outputs at full size (a full-scale parity check).
+//! DINOv2 benchmark (`cargo bench -p adacrop-model --bench dinov2`): forward time per image of a
+//! random ViT-S/14 at 224x308, batch 1 and 16, for both engines (the CPU kernels and the burn
+//! ops), alternating in rounds with PyTorch (`benches/dinov2_torch.py`, transformers
+//! `Dinov2Model`, SDPA) on the same weights when `python3` has torch + transformers; then the
+//! full-size parity (max |diff| of the outputs, 37x37 -> 16x22 interpolation, 12 blocks).
+//! Without Python it times the Rust engines on a random torch-hub-named checkpoint.
+//!
+//! Environment: `ADACROP_BENCH_ROUNDS` (default 2), `ADACROP_BENCH_REPS` (default 3, timed
+//! passes per reading, after one warm-up), `ADACROP_BENCH_BASE=1` adds dinov2-base at batch 16
+//! (PyTorch needed), `ADACROP_BENCH_ENGINE=cpu|burn` times one engine only (for profiling). The table's `best` is the fastest round (the host is shared: the least
+//! disturbed reading), ratios are best against best.
 
 use std::path::Path;
 use std::process::Command;
 use std::time::Instant;
 
 use adacrop_model::backend::default_device;
-use adacrop_model::encoder::Encoder;
-use adacrop_model::encoder::dinov2::Dinov2Encoder;
-use burn::tensor::{Distribution, Tensor, TensorData};
+use adacrop_model::encoder::dinov2::{Dinov2Encoder, Dinov2Engine};
+use burn::tensor::{Device, Distribution, Tensor, TensorData};
 use safetensors::tensor::TensorView;
 
 const SIZE: (usize, usize) = (224, 308);
-const BATCH: usize = 4;
-const REPS: usize = 3;
 
 type BenchResult<T> = Result<T, Box<dyn std::error::Error>>;
 
@@ -99,11 +103,11 @@ fn write_random_vits(path: &Path) -> BenchResult<()> {
     Ok(())
 }
 
-/// Median ms/image of `REPS` timed batches after one warm-up.
-fn time_forward(encoder: &Dinov2Encoder, images: &Tensor<4>) -> BenchResult<f64> {
+/// Median ms/image of `reps` timed passes after one warm-up.
+fn time_forward(encoder: &Dinov2Encoder, images: &Tensor<4>, reps: usize) -> BenchResult<f64> {
     let _ = encoder.try_encode(images.clone())?.into_data();
     let mut ms = Vec::new();
-    for _ in 0..REPS {
+    for _ in 0..reps.max(1) {
         let start = Instant::now();
         let _ = encoder.try_encode(images.clone())?.into_data();
         ms.push(start.elapsed().as_secs_f64() * 1e3 / images.dims()[0] as f64);
@@ -112,19 +116,27 @@ fn time_forward(encoder: &Dinov2Encoder, images: &Tensor<4>) -> BenchResult<f64>
     Ok(ms[ms.len() / 2])
 }
 
-/// Run the PyTorch side: writes `model.safetensors`, `config.json`, `io.safetensors` into `dir`
-/// and returns its printed ms/image. `None` when python3, torch or transformers is missing.
-fn run_torch(dir: &Path, threads: usize) -> Option<f64> {
+/// One reading of the PyTorch side: writes (first call) or loads the model in `dir`, and
+/// returns its ms/image per batch. `None` when python3, torch or transformers is missing.
+fn run_torch(
+    dir: &Path,
+    size: &str,
+    batches: &[usize],
+    threads: usize,
+    reps: usize,
+) -> Option<Vec<(usize, f64)>> {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/dinov2_torch.py");
+    let list: Vec<String> = batches.iter().map(|b| b.to_string()).collect();
     let out = Command::new("python3")
         .arg(&script)
+        .args(["--out", &dir.display().to_string(), "--size", size])
         .args([
-            "--out",
-            &dir.display().to_string(),
             "--threads",
             &threads.to_string(),
+            "--reps",
+            &reps.to_string(),
         ])
-        .args(["--batch", &BATCH.to_string(), "--reps", &REPS.to_string()])
+        .args(["--batches", &list.join(",")])
         .output()
         .ok()?;
     if !out.status.success() {
@@ -138,81 +150,151 @@ fn run_torch(dir: &Path, threads: usize) -> Option<f64> {
         return None;
     }
     let text = String::from_utf8_lossy(&out.stdout);
-    text.lines()
-        .find_map(|l| l.strip_prefix("torch_ms_per_image "))
-        .and_then(|v| v.trim().parse().ok())
+    let readings: Vec<(usize, f64)> = text
+        .lines()
+        .filter_map(|l| {
+            let mut parts = l.strip_prefix("torch_ms_per_image ")?.split_whitespace();
+            Some((parts.next()?.parse().ok()?, parts.next()?.parse().ok()?))
+        })
+        .collect();
+    (readings.len() == batches.len()).then_some(readings)
 }
 
-fn main() -> BenchResult<()> {
+fn env_usize(name: &str, default: usize) -> usize {
+    std::env::var(name)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+/// The reference input and output written by the PyTorch side.
+fn read_io(dir: &Path) -> BenchResult<(Vec<usize>, Vec<f32>, Vec<f32>)> {
+    let bytes = std::fs::read(dir.join("io.safetensors"))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes)?;
+    let f32s = |name: &str| -> BenchResult<(Vec<usize>, Vec<f32>)> {
+        let v = st.tensor(name)?;
+        let data = v
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        Ok((v.shape().to_vec(), data))
+    };
+    let (shape, pixels) = f32s("pixel_values")?;
+    Ok((shape, pixels, f32s("patch_tokens")?.1))
+}
+
+/// Time one model size at `batches`, alternating engines and PyTorch over `rounds`.
+fn bench(size: &str, batches: &[usize], rounds: usize, reps: usize) -> BenchResult<()> {
     let device = default_device();
     let threads = rayon::current_num_threads();
     let dir = tempfile::tempdir()?;
-    let torch_ms = run_torch(dir.path(), threads);
-    let (encoder, images, reference) = if torch_ms.is_some() {
-        // Same random weights and input as the PyTorch run.
-        let encoder = Dinov2Encoder::load(
-            "dinov2-small",
-            &dir.path().join("model.safetensors"),
-            Some(SIZE),
-            &device,
-        )?;
-        let bytes = std::fs::read(dir.path().join("io.safetensors"))?;
-        let st = safetensors::SafeTensors::deserialize(&bytes)?;
-        let f32s = |name: &str| -> BenchResult<(Vec<usize>, Vec<f32>)> {
-            let v = st.tensor(name)?;
-            let data = v
-                .data()
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect();
-            Ok((v.shape().to_vec(), data))
-        };
-        let (shape, pixels) = f32s("pixel_values")?;
-        let images = Tensor::<4>::from_data(TensorData::new(pixels, shape), &device);
-        (encoder, images, Some(f32s("patch_tokens")?.1))
-    } else {
+    let name = format!("dinov2-{size}");
+    let first_torch = run_torch(dir.path(), size, batches, threads, reps);
+    let weights = if first_torch.is_some() {
+        dir.path().join("model.safetensors")
+    } else if size == "small" {
         let path = dir.path().join("vits14_random.safetensors");
         write_random_vits(&path)?;
-        let encoder = Dinov2Encoder::load("dinov2-small", &path, Some(SIZE), &device)?;
-        let images = Tensor::<4>::random(
-            [BATCH, 3, SIZE.0, SIZE.1],
-            Distribution::Normal(0.0, 1.0),
-            &device,
-        );
-        (encoder, images, None)
+        path
+    } else {
+        println!("{name}: skipped (needs python3 with torch + transformers)");
+        return Ok(());
     };
-    if let Some(expected) = reference {
-        let ours = encoder
-            .try_encode(images.clone())?
-            .into_data()
-            .try_to_vec::<f32>()?;
-        let diff = ours
-            .iter()
-            .zip(&expected)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0f32, f32::max);
-        println!(
-            "dinov2-small parity at {}x{} (37x37 -> 16x22 bicubic): max |diff| vs PyTorch = {diff:.2e}",
-            SIZE.0, SIZE.1
-        );
+    let load = |engine| Dinov2Encoder::load_any_with(&weights, None, Some(SIZE), &device, engine);
+    let engines = [
+        ("adacrop cpu", load(Dinov2Engine::Cpu)?),
+        ("burn ops", load(Dinov2Engine::Burn)?),
+    ];
+    if first_torch.is_some() {
+        let (shape, pixels, expected) = read_io(dir.path())?;
+        for (label, encoder) in &engines {
+            let images =
+                Tensor::<4>::from_data(TensorData::new(pixels.clone(), shape.clone()), &device);
+            let ours = encoder
+                .try_encode(images)?
+                .into_data()
+                .try_to_vec::<f32>()?;
+            let diff = ours
+                .iter()
+                .zip(&expected)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0f32, f32::max);
+            println!(
+                "{name} parity ({label}) at {}x{} (37x37 -> 16x22 bicubic): max |diff| vs PyTorch = {diff:.2e}",
+                SIZE.0, SIZE.1
+            );
+        }
     }
-    let ms = time_forward(&encoder, &images)?;
+    let images: Vec<Tensor<4>> = batches.iter().map(|&b| random_images(b, &device)).collect();
+    // readings[impl][batch] over rounds; impl 0, 1: the engines, 2: PyTorch.
+    let mut readings = vec![vec![Vec::new(); batches.len()]; 3];
+    let mut torch = first_torch;
+    for round in 0..rounds {
+        if round > 0 && torch.is_some() {
+            torch = run_torch(dir.path(), size, batches, threads, reps);
+        }
+        if let Some(t) = &torch {
+            for (i, &(_, ms)) in t.iter().enumerate() {
+                readings[2][i].push(ms);
+            }
+        }
+        let order: [usize; 2] = if round % 2 == 0 { [0, 1] } else { [1, 0] };
+        let only = std::env::var("ADACROP_BENCH_ENGINE").ok();
+        for e in order {
+            match (only.as_deref(), e) {
+                (Some("cpu"), 1) | (Some("burn"), 0) => continue,
+                _ => {}
+            }
+            for (i, batch) in images.iter().enumerate() {
+                readings[e][i].push(time_forward(&engines[e].1, batch, reps)?);
+            }
+        }
+    }
+    let best = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
     println!(
-        "dinov2-small (burn flex) {}x{}, batch {BATCH}, {threads} threads: {:.1} ms/image ({:.2} images/s), D = {}",
-        SIZE.0,
-        SIZE.1,
-        ms,
-        1e3 / ms,
-        encoder.dim()
+        "\n{name} at {}x{}, {threads} threads, {rounds} rounds x {reps} passes (ms/image per round; best)",
+        SIZE.0, SIZE.1
     );
-    match torch_ms {
-        Some(t) => println!(
-            "dinov2-small (PyTorch {threads} threads, same weights/input): {t:.1} ms/image; burn/PyTorch time ratio {:.2}",
-            ms / t
-        ),
-        None => println!(
-            "PyTorch ViT-S/14 comparison: skipped (needs python3 with torch + transformers)"
-        ),
+    println!("| implementation | batch | rounds (ms/image) | best ms/image | vs PyTorch |");
+    println!("| --- | --- | --- | --- | --- |");
+    let labels = [engines[0].0, engines[1].0, "PyTorch (HF, SDPA)"];
+    for (k, label) in labels.iter().enumerate() {
+        for (i, &batch) in batches.iter().enumerate() {
+            let r = &readings[k][i];
+            if r.is_empty() {
+                continue;
+            }
+            let shown: Vec<String> = r.iter().map(|v| format!("{v:.1}")).collect();
+            let ratio = match readings[2][i].is_empty() {
+                true => "-".to_string(),
+                false => format!("{:.2}", best(r) / best(&readings[2][i])),
+            };
+            println!(
+                "| {label} | {batch} | {} | {:.1} | {ratio} |",
+                shown.join(", "),
+                best(r)
+            );
+        }
+    }
+    Ok(())
+}
+
+/// `batch` images of standard-normal pixels.
+fn random_images(batch: usize, device: &Device) -> Tensor<4> {
+    Tensor::<4>::random(
+        [batch, 3, SIZE.0, SIZE.1],
+        Distribution::Normal(0.0, 1.0),
+        device,
+    )
+}
+
+fn main() -> BenchResult<()> {
+    let rounds = env_usize("ADACROP_BENCH_ROUNDS", 2).max(1);
+    let reps = env_usize("ADACROP_BENCH_REPS", 3).max(1);
+    bench("small", &[1, 16], rounds, reps)?;
+    if std::env::var("ADACROP_BENCH_BASE").is_ok_and(|v| v == "1") {
+        bench("base", &[16], rounds, reps)?;
     }
     Ok(())
 }

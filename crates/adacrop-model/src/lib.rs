@@ -15,5 +15,6 @@ pub mod decoder;
 pub mod encoder;
 mod flex_raw;
 pub mod hash;
+mod linalg;
 pub mod norm;
 pub mod preprocess;

@@ -5,7 +5,9 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use adacrop_model::backend::default_device;
-use adacrop_model::encoder::dinov2::{Dinov2Encoder, Dinov2Error, KeyFormat, MlpKind};
+use adacrop_model::encoder::dinov2::{
+    Dinov2Encoder, Dinov2Engine, Dinov2Error, KeyFormat, MlpKind,
+};
 use adacrop_model::encoder::{Encoder, EncoderError, EncoderSpec, build_encoder};
 use burn::tensor::{Tensor, TensorData};
 use safetensors::SafeTensors;
@@ -75,20 +77,40 @@ fn max_diff_with_config(
         .clone();
     let device = default_device();
     let size = (in_shape[2], in_shape[3]);
-    let encoder = Dinov2Encoder::load_any(&dir.join(weights), config, Some(size), &device)?;
-    let images = Tensor::<4>::from_data(TensorData::new(pixels, in_shape.clone()), &device);
-    let out = encoder.try_encode(images)?;
-    let shape = out.dims().to_vec();
-    assert_eq!(shape, ref_shape, "output shape");
-    let ours = out.into_data().try_to_vec::<f32>()?;
-    let diff = ours
-        .iter()
-        .zip(&expected)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0f32, f32::max);
+    // Both engines against the reference; the default one (the CPU kernels on flex) is
+    // returned.
+    let mut worst = 0f32;
+    let mut shape = Vec::new();
+    for engine in [Dinov2Engine::Burn, Dinov2Engine::Cpu] {
+        let encoder =
+            Dinov2Encoder::load_any_with(&dir.join(weights), config, Some(size), &device, engine)?;
+        assert_eq!(encoder.engine(), engine);
+        let images =
+            Tensor::<4>::from_data(TensorData::new(pixels.clone(), in_shape.clone()), &device);
+        let out = encoder.try_encode(images)?;
+        shape = out.dims().to_vec();
+        assert_eq!(shape, ref_shape, "output shape");
+        let ours = out.into_data().try_to_vec::<f32>()?;
+        assert_eq!(ours.len(), expected.len());
+        let diff = ours
+            .iter()
+            .zip(&expected)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(!diff.is_nan(), "{engine:?}: NaN in the output");
+        eprintln!("{engine:?}: max |diff| = {diff:e}");
+        worst = worst.max(diff);
+    }
+    let diff = worst;
     // The reference is not trivially small: a diff bound means something.
     let scale = expected.iter().map(|v| v.abs()).fold(0f32, f32::max);
     assert!(scale > 0.5, "reference output suspiciously small ({scale})");
+    let encoder = Dinov2Encoder::load_any(&dir.join(weights), config, Some(size), &device)?;
+    assert_eq!(
+        encoder.engine(),
+        Dinov2Engine::Cpu,
+        "flex runs the CPU kernels"
+    );
     Ok((diff, shape, encoder))
 }
 

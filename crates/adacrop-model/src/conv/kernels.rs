@@ -241,93 +241,9 @@ impl Padded {
     }
 }
 
-/// A matrix operand of [`matmul`]: element `(i, j)` is `data[i * row_stride + j * col_stride]`.
-#[derive(Debug, Clone, Copy)]
-pub(super) struct Mat<'a> {
-    pub(super) data: &'a [f32],
-    pub(super) row_stride: usize,
-    pub(super) col_stride: usize,
-}
-
-impl Mat<'_> {
-    /// Whether every element of a `rows x cols` matrix lies inside `data` (without overflow),
-    /// and its strides fit the `gemm` crate's `isize`.
-    fn holds(&self, rows: usize, cols: usize) -> bool {
-        let strides_fit =
-            isize::try_from(self.row_stride).is_ok() && isize::try_from(self.col_stride).is_ok();
-        let last = (rows.saturating_sub(1))
-            .checked_mul(self.row_stride)
-            .zip(cols.saturating_sub(1).checked_mul(self.col_stride))
-            .and_then(|(a, b)| a.checked_add(b));
-        strides_fit && (rows == 0 || cols == 0 || last.is_some_and(|l| l < self.data.len()))
-    }
-}
-
-/// `dst = lhs rhs`, or `dst += lhs rhs` with `accumulate`: `lhs` `m x k`, `rhs` `k x n`, `dst`
-/// `m x n` row-major and contiguous; on the thread pool for products large enough
-/// ([`parallelism`]). A safe entry to the `gemm` crate for strided operands (the bounds are
-/// asserted). The `gemm` crate blocks the reduction by `k` only, so every element is the same
-/// sum in the same order whatever the thread count.
-pub(super) fn matmul(
-    m: usize,
-    n: usize,
-    k: usize,
-    lhs: Mat<'_>,
-    rhs: Mat<'_>,
-    dst: &mut [f32],
-    accumulate: bool,
-) {
-    assert!(
-        lhs.holds(m, k)
-            && rhs.holds(k, n)
-            && m.checked_mul(n).is_some_and(|len| len <= dst.len())
-            && isize::try_from(n).is_ok(),
-        "matmul operands out of bounds"
-    );
-    if m == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
-        if !accumulate {
-            dst[..m * n].fill(0.0);
-        }
-        return;
-    }
-    // SAFETY: the assertion bounds every element the call reads (lhs, rhs) and writes (dst,
-    // rows of n at row stride n).
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            accumulate,
-            lhs.data.as_ptr(),
-            lhs.col_stride as isize,
-            lhs.row_stride as isize,
-            rhs.data.as_ptr(),
-            rhs.col_stride as isize,
-            rhs.row_stride as isize,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            parallelism(m, n, k),
-        );
-    }
-}
-
-/// Whether the gemm calls of a product of this size should use the thread pool.
-fn parallelism(m: usize, n: usize, k: usize) -> gemm::Parallelism {
-    if m * n * k >= 1 << 18 && rayon::current_num_threads() > 1 {
-        gemm::Parallelism::Rayon(0)
-    } else {
-        gemm::Parallelism::None
-    }
-}
+// The GEMM entry shared with the other CPU kernels.
+use crate::linalg::parallelism;
+pub(super) use crate::linalg::{Mat, matmul};
 
 /// The forward convolution of `x` with `weight` (`[cout, cin, 3, 3]`), as `[n, cout, h, w]`.
 pub(crate) fn forward(x: &Padded, weight: &[f32], cout: usize) -> Vec<f32> {

@@ -5,13 +5,14 @@
 //! bicubically exactly as HF transformers does). See `docs/dinov2.md`.
 
 mod arch;
+mod cpu;
 mod interp;
 mod vit;
 mod weights;
 
 use std::path::{Path, PathBuf};
 
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Tensor, TensorData};
 use thiserror::Error;
 
 pub use arch::{Dinov2Arch, MlpKind};
@@ -163,9 +164,41 @@ pub struct Dinov2Encoder {
     weights_hash: String,
     format: KeyFormat,
     input_size: (usize, usize),
-    vit: vit::Vit,
-    /// Position embeddings for `input_size`, `[1, tokens, D]`.
-    pos: Tensor<3>,
+    arch: Dinov2Arch,
+    net: Net,
+    /// The trained patch position-embedding grid, `[M, M, D]` row-major.
+    pos_grid: Vec<f32>,
+    /// Position embeddings for `input_size`, `[tokens, D]`.
+    pos: Vec<f32>,
+    device: Device,
+}
+
+/// Which implementation of the forward pass runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Dinov2Engine {
+    /// The network through burn's tensor ops, on any device (the GPU backends' path).
+    Burn,
+    /// Plain `f32` kernels on the CPU (folded weights, fused passes, blocked attention); the
+    /// default on the flex CPU device.
+    Cpu,
+}
+
+impl Dinov2Engine {
+    /// The engine [`Dinov2Encoder::load`] picks for a device: [`Dinov2Engine::Cpu`] on burn's
+    /// flex CPU device, [`Dinov2Engine::Burn`] elsewhere.
+    pub fn for_device(device: &Device) -> Self {
+        if device.clone().without_autodiff() == Device::flex() {
+            Dinov2Engine::Cpu
+        } else {
+            Dinov2Engine::Burn
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+enum Net {
+    Burn(Box<vit::Vit>),
+    Cpu(Box<cpu::CpuVit>),
 }
 
 /// The DINOv2 name that accepts any DINOv2-family checkpoint (any width, with or without
@@ -210,11 +243,12 @@ impl Dinov2Encoder {
         if !is_dinov2_name(name) {
             return Err(Dinov2Error::UnknownName(name.to_string()));
         }
-        let encoder = Self::load_any(
+        let encoder = Self::load_any_with(
             weights,
             config_path_for(weights).as_deref(),
             input_size,
             device,
+            Dinov2Engine::for_device(device),
         )?;
         if name == ANY_DINOV2_NAME {
             return Ok(Self {
@@ -249,6 +283,24 @@ impl Dinov2Encoder {
         input_size: Option<(usize, usize)>,
         device: &Device,
     ) -> Result<Self, Dinov2Error> {
+        let engine = Dinov2Engine::for_device(device);
+        Self::load_any_with(weights, config, input_size, device, engine)
+    }
+
+    /// [`Dinov2Encoder::load_any`] with the engine chosen by the caller (both give the same
+    /// features within float rounding; the CPU engine needs the flex device).
+    pub fn load_any_with(
+        weights: &Path,
+        config: Option<&Path>,
+        input_size: Option<(usize, usize)>,
+        device: &Device,
+        engine: Dinov2Engine,
+    ) -> Result<Self, Dinov2Error> {
+        if engine == Dinov2Engine::Cpu && Dinov2Engine::for_device(device) != Dinov2Engine::Cpu {
+            return Err(Dinov2Error::Unsupported(
+                "the CPU engine runs on the flex CPU device only".into(),
+            ));
+        }
         let hf_config = match config {
             Some(path) => {
                 let text = std::fs::read_to_string(path).map_err(|source| Dinov2Error::Io {
@@ -293,21 +345,52 @@ impl Dinov2Encoder {
             format!("{}\n{}", weights::sha256_file(weights)?, arch.fingerprint()).as_bytes(),
         );
         let name = arch.family_name();
-        let vit = vit::Vit::new(arch, params, device)?;
-        let pos = vit.pos_embed((height / patch, width / patch));
+        let mut params = params;
+        let pos_embed = params
+            .remove("pos_embed")
+            .ok_or_else(|| Dinov2Error::Keys {
+                missing: vec!["pos_embed".into()],
+                unexpected: vec![],
+            })?;
+        let d = arch.dim;
+        let (cls_pos, pos_grid) = pos_embed.data.split_at(d.min(pos_embed.data.len()));
+        let net = match engine {
+            Dinov2Engine::Burn => Net::Burn(Box::new(vit::Vit::new(
+                arch.clone(),
+                cls_pos,
+                params,
+                device,
+            )?)),
+            Dinov2Engine::Cpu => {
+                Net::Cpu(Box::new(cpu::CpuVit::new(arch.clone(), cls_pos, params)?))
+            }
+        };
+        let pos_grid = pos_grid.to_vec();
+        let pos = pos_embed_for(&arch, &pos_grid, (height / patch, width / patch));
         Ok(Self {
             name,
             weights_hash,
             format,
             input_size: (height, width),
-            vit,
+            arch,
+            net,
+            pos_grid,
             pos,
+            device: device.clone(),
         })
     }
 
     /// The architecture of the loaded checkpoint.
     pub fn arch(&self) -> &Dinov2Arch {
-        self.vit.arch()
+        &self.arch
+    }
+
+    /// The implementation of the forward pass in use.
+    pub fn engine(&self) -> Dinov2Engine {
+        match self.net {
+            Net::Burn(_) => Dinov2Engine::Burn,
+            Net::Cpu(_) => Dinov2Engine::Cpu,
+        }
     }
 
     /// The naming scheme the checkpoint used.
@@ -335,12 +418,31 @@ impl Dinov2Encoder {
         }
         let grid = (h / p, w / p);
         let (ih, iw) = self.input_size;
+        let resampled;
         let pos = if grid == (ih / p, iw / p) {
-            self.pos.clone()
+            &self.pos
         } else {
-            self.vit.pos_embed(grid)
+            resampled = pos_embed_for(&self.arch, &self.pos_grid, grid);
+            &resampled
         };
-        Ok(self.vit.forward(images, pos))
+        Ok(match &self.net {
+            Net::Burn(vit) => vit.forward(images, pos),
+            Net::Cpu(vit) => {
+                let pixels = images
+                    .into_data()
+                    .convert::<f32>()
+                    .try_into_vec::<f32>()
+                    .map_err(|e| Dinov2Error::BadImages {
+                        shape: vec![n, c, h, w],
+                        reason: format!("reading the pixels: {e:?}"),
+                    })?;
+                let out = vit.forward(&pixels, (n, c, h, w), pos);
+                Tensor::from_data(
+                    TensorData::new(out, [n, self.arch.dim, grid.0, grid.1]),
+                    &self.device,
+                )
+            }
+        })
     }
 }
 
@@ -367,5 +469,17 @@ impl Encoder for Dinov2Encoder {
     fn encode(&self, images: Tensor<4>) -> Result<Tensor<4>, EncoderError> {
         check_input(images.dims(), self.input_size)?;
         Ok(self.try_encode(images)?)
+    }
+}
+
+/// Patch position embeddings for a `(rows, cols)` token grid, `[rows * cols, D]`: the trained
+/// `M x M` grid itself for a square grid of the trained token count (as the reference does),
+/// otherwise resampled bicubically as the reference does.
+fn pos_embed_for(arch: &Dinov2Arch, pos_grid: &[f32], (rows, cols): (usize, usize)) -> Vec<f32> {
+    let m = arch.pos_grid;
+    if rows == cols && rows * cols == m * m {
+        pos_grid.to_vec()
+    } else {
+        interp::resample_grid(pos_grid, (m, m), arch.dim, (rows, cols), arch.interpolation)
     }
 }

@@ -10,7 +10,6 @@ use burn::tensor::{Device, Tensor, TensorData};
 
 use super::Dinov2Error;
 use super::arch::{Dinov2Arch, MlpKind};
-use super::interp::resample_grid;
 use super::weights::{RawTensor, block_key};
 
 /// A linear layer `y = x W^T + b`, with `W^T` stored.
@@ -72,8 +71,6 @@ pub(crate) struct Vit {
     registers: Option<Tensor<3>>,
     /// Patch projection as a linear map over flattened `[C, p, p]` patches.
     patch: Linear,
-    /// The trained patch position-embedding grid, `[M, M, D]` row-major, on the host.
-    pos_grid: Vec<f32>,
     blocks: Vec<Block>,
     norm: Norm,
     device: Device,
@@ -135,9 +132,11 @@ impl Params<'_> {
 }
 
 impl Vit {
-    /// Build from our-name parameters (as produced by `weights::take_params`).
+    /// Build from our-name parameters (as produced by `weights::take_params`), without
+    /// `pos_embed`: `cls_pos` is its CLS entry (the caller keeps the patch grid).
     pub(crate) fn new(
         arch: Dinov2Arch,
+        cls_pos: &[f32],
         mut map: BTreeMap<String, RawTensor>,
         device: &Device,
     ) -> Result<Self, Dinov2Error> {
@@ -145,12 +144,9 @@ impl Vit {
             map: &mut map,
             device,
         };
-        let pos = p.raw("pos_embed")?;
         let d = arch.dim;
-        let cls_pos =
-            Tensor::<3>::from_data(TensorData::new(pos.data[..d].to_vec(), [1, 1, d]), device);
+        let cls_pos = Tensor::<3>::from_data(TensorData::new(cls_pos.to_vec(), [1, 1, d]), device);
         let cls = p.tokens("cls_token")? + cls_pos;
-        let pos_grid = pos.data[d..].to_vec();
         let registers = if arch.registers > 0 {
             Some(p.tokens("register_tokens")?)
         } else {
@@ -195,37 +191,10 @@ impl Vit {
             cls,
             registers,
             patch,
-            pos_grid,
             blocks,
             norm,
             device: device.clone(),
         })
-    }
-
-    /// The architecture.
-    pub(crate) fn arch(&self) -> &Dinov2Arch {
-        &self.arch
-    }
-
-    /// Patch position embeddings for a `(rows, cols)` token grid, `[1, rows * cols, D]`
-    /// (bicubic resampling of the trained grid exactly as the reference does).
-    pub(crate) fn pos_embed(&self, (rows, cols): (usize, usize)) -> Tensor<3> {
-        let m = self.arch.pos_grid;
-        let d = self.arch.dim;
-        // The reference returns the trained embeddings untouched for a square grid of the
-        // trained token count, and interpolates otherwise.
-        let data = if rows == cols && rows * cols == m * m {
-            self.pos_grid.clone()
-        } else {
-            resample_grid(
-                &self.pos_grid,
-                (m, m),
-                d,
-                (rows, cols),
-                self.arch.interpolation,
-            )
-        };
-        Tensor::from_data(TensorData::new(data, [1, rows * cols, d]), &self.device)
     }
 
     /// Encode a batch.
@@ -233,13 +202,15 @@ impl Vit {
     /// # Shapes
     /// - `images`: `[N, 3, H, W]` with `H, W >= patch`; trailing rows/columns that do not fill a
     ///   patch are dropped (as a stride-`p` convolution does)
-    /// - `pos`: `[1, (H / p) * (W / p), D]` from [`Vit::pos_embed`]
+    /// - `pos`: `[(H / p) * (W / p), D]` row-major
     /// - returns: `[N, D, H / p, W / p]`, the patch tokens after the final LayerNorm
-    pub(crate) fn forward(&self, images: Tensor<4>, pos: Tensor<3>) -> Tensor<4> {
+    pub(crate) fn forward(&self, images: Tensor<4>, pos: &[f32]) -> Tensor<4> {
         let [n, c, h, w] = images.dims();
         let (p, d) = (self.arch.patch, self.arch.dim);
         let (gh, gw) = (h / p, w / p);
         let tokens = gh * gw;
+        let pos =
+            Tensor::<3>::from_data(TensorData::new(pos.to_vec(), [1, tokens, d]), &self.device);
         let images = if h != gh * p || w != gw * p {
             images.narrow(2, 0, gh * p).narrow(3, 0, gw * p)
         } else {
