@@ -12,6 +12,9 @@ pub enum DemoError {
     /// Training, evaluation or adaptation failed.
     #[error(transparent)]
     Train(#[from] adacrop_train::TrainError),
+    /// The plan's encoder could not be loaded.
+    #[error("the demo's encoder")]
+    Encoder(#[from] adacrop_model::encoder::EncoderError),
     /// A dataset problem.
     #[error(transparent)]
     Data(#[from] adacrop_data::DataError),

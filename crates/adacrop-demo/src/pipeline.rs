@@ -157,6 +157,12 @@ pub fn run_demo(
         on_phase,
     };
     let source_rig = Rig::default_rig();
+    // Fail before the first phase, not after the data, on an encoder that cannot be loaded
+    // (a missing weight file, a name that does not match it, a bad input size).
+    plan.train_config()
+        .validate()
+        .map_err(adacrop_train::TrainError::from)?;
+    adacrop_model::encoder::build_encoder(&plan.encoder.spec(), &default_device())?;
 
     // 1. Data.
     let sizes = &plan.sizes;

@@ -127,6 +127,10 @@ pub struct Plan {
     pub targets: Vec<TargetPlan>,
     /// Val images per target in `figure.png`.
     pub figure_images: usize,
+    /// The frozen encoder (default: the built-in encoder at 112x154, as
+    /// `configs/train-source.json`).
+    #[serde(default)]
+    pub encoder: EncoderSection,
 }
 
 /// The orchard rig as shipped in `configs/rigs/orchard.json` (compiled in by adacrop-synth, so
@@ -157,14 +161,15 @@ impl Plan {
                 Preset::Quick => 2,
                 Preset::Default | Preset::Full => 3,
             },
+            encoder: EncoderSection::default(),
         }
     }
 
-    /// The source training config: `configs/train-source.json`'s defaults (built-in encoder at
-    /// 112x154) with the plan's epochs and seed.
+    /// The source training config: `configs/train-source.json`'s defaults with the plan's
+    /// encoder, epochs and seed.
     pub fn train_config(&self) -> SourceTrainConfig {
         SourceTrainConfig {
-            encoder: EncoderSection::default(),
+            encoder: self.encoder.clone(),
             epochs: self.sizes.epochs,
             seed: self.seed,
             ..SourceTrainConfig::default()

@@ -10,6 +10,7 @@ use std::path::PathBuf;
 use adacrop_demo::{Phase, Plan, Preset};
 use anyhow::Context;
 
+use crate::cmd::args::ConfigEncoderOverride;
 use crate::progress::Bar;
 
 /// Arguments.
@@ -29,6 +30,11 @@ pub struct Args {
     /// Seed of every dataset, of training and of adaptation.
     #[arg(long, value_name = "S", default_value_t = 1)]
     pub seed: u64,
+    /// Encoder flags (default: the built-in encoder at 112x154). With a DINOv2 checkpoint,
+    /// e.g. `--encoder dinov2-small --weights model.safetensors --input-size 224x308`, the
+    /// whole demo runs on its features (see docs/dinov2.md for the expected time).
+    #[command(flatten)]
+    pub encoder: ConfigEncoderOverride,
 }
 
 /// Run the subcommand.
@@ -38,7 +44,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         (_, true) => Preset::Full,
         _ => Preset::Default,
     };
-    let plan = Plan::new(preset, args.seed);
+    let mut plan = Plan::new(preset, args.seed);
+    args.encoder.apply(&mut plan.encoder)?;
     let folder = adacrop_demo::prepare_folder(&args.out)
         .with_context(|| format!("--out {}", args.out.display()))?;
     eprintln!(

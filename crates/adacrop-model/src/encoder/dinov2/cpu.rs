@@ -30,7 +30,7 @@ use super::weights::{RawTensor, block_key};
 use crate::linalg::{self, Mat, Threads};
 
 /// Queries per block of the attention's score buffer.
-const QUERY_BLOCK: usize = 64;
+const QUERY_BLOCK: usize = 128;
 /// Rows per task of the row-parallel elementwise passes.
 const ROW_CHUNK: usize = 16;
 
