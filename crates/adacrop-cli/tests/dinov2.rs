@@ -245,3 +245,38 @@ fn dinov2_cache_train_eval_adapt_eval_predict() -> R {
     assert!(json.get("latency").is_none(), "{json}");
     Ok(())
 }
+
+#[test]
+fn demo_with_a_missing_dinov2_checkpoint_fails_before_any_work() -> R {
+    let tmp = tempfile::tempdir()?;
+    let out = tmp.path().join("demo");
+    let missing = tmp.path().join("nowhere/model.safetensors");
+    let err = common::fails_cleanly(&[
+        "demo",
+        "--quick",
+        "--out",
+        s(&out),
+        "--encoder",
+        "dinov2-small",
+        "--weights",
+        s(&missing),
+        "--input-size",
+        "224x308",
+    ])?;
+    assert!(err.contains("nowhere/model.safetensors"), "{err}");
+    assert!(!out.exists(), "the output folder was created");
+    // A checkpoint whose width is not the size name's is refused as well.
+    let err = common::fails_cleanly(&[
+        "demo",
+        "--quick",
+        "--out",
+        s(&out),
+        "--encoder",
+        "dinov2-small",
+        "--weights",
+        s(&weights()?),
+    ])?;
+    assert!(err.contains("dinov2-small"), "{err}");
+    assert!(!out.exists(), "the output folder was created");
+    Ok(())
+}

@@ -32,6 +32,6 @@ pub mod report;
 
 pub use error::{DemoError, FolderError};
 pub use folder::{DemoFolder, MARKER, OUTPUTS, prepare_folder};
-pub use pipeline::{Phase, run_demo, write_report};
+pub use pipeline::{Phase, check_plan, run_demo, write_report};
 pub use plan::{Plan, Preset, Sizes, TargetPlan};
 pub use report::{DEMO_REPORT_FORMAT, DemoReport};

@@ -135,6 +135,17 @@ fn write_file(path: &Path, bytes: &[u8]) -> Result<(), DemoError> {
     })
 }
 
+/// Check what can fail in a plan before any work: its training config, and that its encoder
+/// loads (a missing weight file, a name that does not match the checkpoint, a bad input size).
+/// [`run_demo`] calls it first; a caller can call it before preparing the output folder.
+pub fn check_plan(plan: &Plan) -> Result<(), DemoError> {
+    plan.train_config()
+        .validate()
+        .map_err(adacrop_train::TrainError::from)?;
+    adacrop_model::encoder::build_encoder(&plan.encoder.spec(), &default_device())?;
+    Ok(())
+}
+
 /// Run the whole demo into `folder` (from [`crate::prepare_folder`]) with `plan`. `progress`
 /// renders the progress within each phase, `on_phase` hears each phase start and finish.
 /// Returns the report (also written as `report.json` and `report.md`).
@@ -157,12 +168,7 @@ pub fn run_demo(
         on_phase,
     };
     let source_rig = Rig::default_rig();
-    // Fail before the first phase, not after the data, on an encoder that cannot be loaded
-    // (a missing weight file, a name that does not match it, a bad input size).
-    plan.train_config()
-        .validate()
-        .map_err(adacrop_train::TrainError::from)?;
-    adacrop_model::encoder::build_encoder(&plan.encoder.spec(), &default_device())?;
+    check_plan(plan)?;
 
     // 1. Data.
     let sizes = &plan.sizes;

@@ -46,6 +46,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     let mut plan = Plan::new(preset, args.seed);
     args.encoder.apply(&mut plan.encoder)?;
+    adacrop_demo::check_plan(&plan)?;
     let folder = adacrop_demo::prepare_folder(&args.out)
         .with_context(|| format!("--out {}", args.out.display()))?;
     eprintln!(
