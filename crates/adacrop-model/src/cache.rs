@@ -47,6 +47,13 @@ pub const INDEX_FORMAT: &str = "adacrop-feature-cache/1";
 /// How old a temporary file must be before [`FeatureCache::open`] removes it as left over by a
 /// killed run (a younger one may be another process's write in progress).
 const STALE_TEMPORARY: std::time::Duration = std::time::Duration::from_secs(600);
+
+/// How often [`FeatureCache::fill`] rewrites `index.json` while it writes shards (and once at
+/// the end). Rewriting it after every shard made a long fill quadratic: the index grows with
+/// the cache (about 375 bytes an entry), and a 10,000-frame stereo recording with flips is
+/// 2,500 shards. A shard written since the last rewrite is adopted by the next
+/// [`FeatureCache::open`] if the run dies, so nothing computed is lost.
+const INDEX_REWRITE_INTERVAL: std::time::Duration = std::time::Duration::from_secs(30);
 /// Name of the default cache folder inside a dataset.
 pub const DEFAULT_CACHE_DIR: &str = ".adacrop-cache";
 
@@ -702,7 +709,9 @@ impl FeatureCache {
             input_size.1 / crate::encoder::PATCH,
         );
         let per = encoder.dim() * h * w;
-        for chunk in missing.chunks(batch) {
+        let mut last_rewrite = std::time::Instant::now();
+        let chunks = missing.len().div_ceil(batch);
+        for (c, chunk) in missing.chunks(batch).enumerate() {
             let images: Vec<std::borrow::Cow<'_, RgbImage>> = chunk
                 .par_iter()
                 .map(|(_, src)| src.load())
@@ -713,6 +722,7 @@ impl FeatureCache {
                 .map(|(img, (key, _))| (img.as_ref(), key.flipped))
                 .collect();
             let input = preprocess_items(&refs, input_size, &device)?;
+            drop(images);
             let features = encoder.encode(input)?;
             let values: Vec<f32> = features
                 .into_data()
@@ -726,7 +736,11 @@ impl FeatureCache {
                 });
             }
             let keys: Vec<FeatureKey> = chunk.iter().map(|(k, _)| k.clone()).collect();
-            self.write_shard(&keys, &values, [encoder.dim(), h, w])?;
+            let rewrite = c + 1 == chunks || last_rewrite.elapsed() >= INDEX_REWRITE_INTERVAL;
+            self.write_shard(&keys, &values, [encoder.dim(), h, w], rewrite)?;
+            if rewrite {
+                last_rewrite = std::time::Instant::now();
+            }
             progress.inc(chunk.len() as u64);
         }
         progress.finish();
@@ -749,14 +763,17 @@ impl FeatureCache {
                 expected: per,
             });
         }
-        self.write_shard(keys, values, shape)
+        self.write_shard(keys, values, shape, true)
     }
 
+    /// Write one shard and index its entries in memory; with `rewrite_index` also rewrite
+    /// `index.json` (which then lists every shard written so far).
     fn write_shard(
         &self,
         keys: &[FeatureKey],
         values: &[f32],
         shape: [usize; 3],
+        rewrite_index: bool,
     ) -> Result<(), CacheError> {
         let per: usize = shape.iter().product();
         let blobs: Vec<(String, Vec<u8>)> = keys
@@ -799,7 +816,10 @@ impl FeatureCache {
         for (name, entry) in entries {
             index.entries.insert(name, entry);
         }
-        write_json(&self.dir.join("index.json"), &*index)
+        if rewrite_index {
+            write_json(&self.dir.join("index.json"), &*index)?;
+        }
+        Ok(())
     }
 
     /// Serialise `blobs` atomically into the reserved shard file `path`; its index entries.

@@ -401,3 +401,37 @@ fn ensure_dataset_features_hashes_files_and_fills_left_right_and_flips()
     let _ = Dataset::image_path(dir.path(), "x");
     Ok(())
 }
+
+/// `fill` rewrites `index.json` at most every half minute and at the end: a fill that fails
+/// part-way (here on an image file that does not exist) loses none of the shards it wrote, and
+/// a complete fill leaves an index that lists every entry.
+#[test]
+fn a_fill_that_fails_part_way_keeps_its_shards() -> Result<(), Box<dyn std::error::Error>> {
+    let enc = encoder();
+    let all = items(3, true);
+    let dir = tempfile::tempdir()?;
+    let mut broken = all.clone();
+    broken.push((
+        FeatureKey {
+            content_hash: "0".repeat(64),
+            flipped: false,
+        },
+        ImageSource::Path(dir.path().join("missing.png")),
+    ));
+    let cache = FeatureCache::open(dir.path(), &enc.id(), CacheDtype::F16)?;
+    assert!(cache.fill(&enc, &broken, 2, &NoProgress).is_err());
+    let fdir = cache.dir().to_path_buf();
+    drop(cache);
+    assert_eq!(shard_names(&fdir).len(), 3, "the three shards before the failure");
+    let reopened = FeatureCache::open(dir.path(), &enc.id(), CacheDtype::F16)?;
+    assert_eq!(reopened.len(), 6, "every written entry adopted");
+    assert_eq!(reopened.fill(&enc, &all, 2, &NoProgress)?, 0);
+
+    let clean_dir = tempfile::tempdir()?;
+    let clean = FeatureCache::open(clean_dir.path(), &enc.id(), CacheDtype::F16)?;
+    assert_eq!(clean.fill(&enc, &all, 2, &NoProgress)?, 6);
+    let index: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(clean.dir().join("index.json"))?)?;
+    assert_eq!(index["entries"].as_object().map(|e| e.len()), Some(6));
+    Ok(())
+}
