@@ -6,8 +6,8 @@
 //! Without Python it times the Rust engines on a random torch-hub-named checkpoint.
 //!
 //! Environment: `ADACROP_BENCH_ROUNDS` (default 2), `ADACROP_BENCH_REPS` (default 3, timed
-//! passes per reading, after one warm-up), `ADACROP_BENCH_BASE=1` adds dinov2-base at batch 16
-//! (PyTorch needed), `ADACROP_BENCH_ENGINE=cpu|burn` times one engine only (for profiling). The table's `best` is the fastest round (the host is shared: the least
+//! passes per reading, after one warm-up), `ADACROP_BENCH_MODELS` (default `small`; `small,base`
+//! adds dinov2-base at batch 16, PyTorch needed), `ADACROP_BENCH_ENGINE=cpu|burn` times one engine only (for profiling). The table's `best` is the fastest round (the host is shared: the least
 //! disturbed reading), ratios are best against best.
 
 use std::path::Path;
@@ -292,9 +292,17 @@ fn random_images(batch: usize, device: &Device) -> Tensor<4> {
 fn main() -> BenchResult<()> {
     let rounds = env_usize("ADACROP_BENCH_ROUNDS", 2).max(1);
     let reps = env_usize("ADACROP_BENCH_REPS", 3).max(1);
-    bench("small", &[1, 16], rounds, reps)?;
-    if std::env::var("ADACROP_BENCH_BASE").is_ok_and(|v| v == "1") {
-        bench("base", &[16], rounds, reps)?;
+    let models = std::env::var("ADACROP_BENCH_MODELS").unwrap_or_else(|_| "small".into());
+    for model in models.split(',').map(str::trim) {
+        match model {
+            "small" => bench("small", &[1, 16], rounds, reps)?,
+            "base" => bench("base", &[16], rounds, reps)?,
+            other => {
+                return Err(
+                    format!("ADACROP_BENCH_MODELS: unknown model `{other}` (small, base)").into(),
+                );
+            }
+        }
     }
     Ok(())
 }
