@@ -422,7 +422,11 @@ fn a_fill_that_fails_part_way_keeps_its_shards() -> Result<(), Box<dyn std::erro
     assert!(cache.fill(&enc, &broken, 2, &NoProgress).is_err());
     let fdir = cache.dir().to_path_buf();
     drop(cache);
-    assert_eq!(shard_names(&fdir).len(), 3, "the three shards before the failure");
+    assert_eq!(
+        shard_names(&fdir).len(),
+        3,
+        "the three shards before the failure"
+    );
     let reopened = FeatureCache::open(dir.path(), &enc.id(), CacheDtype::F16)?;
     assert_eq!(reopened.len(), 6, "every written entry adopted");
     assert_eq!(reopened.fill(&enc, &all, 2, &NoProgress)?, 0);

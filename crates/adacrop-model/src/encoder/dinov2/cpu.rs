@@ -26,7 +26,7 @@ use rayon::prelude::*;
 
 use super::Dinov2Error;
 use super::arch::{Dinov2Arch, MlpKind};
-use super::weights::{RawTensor, block_key};
+use super::weights::{RawTensor, block_key, take_param};
 use crate::linalg::{self, Mat, Threads};
 
 /// Queries per block of the attention's score buffer.
@@ -149,12 +149,7 @@ struct Params<'a> {
 
 impl Params<'_> {
     fn raw(&mut self, key: &str) -> Result<RawTensor, Dinov2Error> {
-        // take_params guarantees presence; a miss here is an internal inconsistency, reported
-        // like any missing key rather than panicking.
-        self.map.remove(key).ok_or_else(|| Dinov2Error::Keys {
-            missing: vec![key.to_string()],
-            unexpected: vec![],
-        })
+        take_param(self.map, key)
     }
 
     fn vector(&mut self, key: &str) -> Result<Vec<f32>, Dinov2Error> {

@@ -346,12 +346,7 @@ impl Dinov2Encoder {
         );
         let name = arch.family_name();
         let mut params = params;
-        let pos_embed = params
-            .remove("pos_embed")
-            .ok_or_else(|| Dinov2Error::Keys {
-                missing: vec!["pos_embed".into()],
-                unexpected: vec![],
-            })?;
+        let pos_embed = weights::take_param(&mut params, "pos_embed")?;
         let d = arch.dim;
         let (cls_pos, pos_grid) = pos_embed.data.split_at(d.min(pos_embed.data.len()));
         let net = match engine {

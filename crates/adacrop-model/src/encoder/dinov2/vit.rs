@@ -10,7 +10,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 
 use super::Dinov2Error;
 use super::arch::{Dinov2Arch, MlpKind};
-use super::weights::{RawTensor, block_key};
+use super::weights::{RawTensor, block_key, take_param};
 
 /// A linear layer `y = x W^T + b`, with `W^T` stored.
 #[derive(Debug, Clone)]
@@ -83,12 +83,7 @@ struct Params<'a> {
 
 impl Params<'_> {
     fn raw(&mut self, key: &str) -> Result<RawTensor, Dinov2Error> {
-        // take_params guarantees presence; a miss here is an internal inconsistency, reported
-        // like any missing key rather than panicking.
-        self.map.remove(key).ok_or_else(|| Dinov2Error::Keys {
-            missing: vec![key.to_string()],
-            unexpected: vec![],
-        })
+        take_param(self.map, key)
     }
 
     fn vector(&mut self, key: &str) -> Result<Tensor<1>, Dinov2Error> {

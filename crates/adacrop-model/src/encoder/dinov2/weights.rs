@@ -233,6 +233,19 @@ impl KeyFormat {
 }
 
 /// Our name of a block tensor: `blocks.{i}.{rest}`.
+/// Remove parameter `key` from a map made by [`take_params`].
+pub(crate) fn take_param(
+    map: &mut BTreeMap<String, RawTensor>,
+    key: &str,
+) -> Result<RawTensor, Dinov2Error> {
+    // take_params guarantees presence; a miss here is an internal inconsistency, reported like
+    // any missing key rather than panicking.
+    map.remove(key).ok_or_else(|| Dinov2Error::Keys {
+        missing: vec![key.to_string()],
+        unexpected: vec![],
+    })
+}
+
 pub(crate) fn block_key(i: usize, rest: &str) -> String {
     format!("blocks.{i}.{rest}")
 }
