@@ -239,9 +239,18 @@ mod tests {
              \"targets\":[{\"domain\":\"late-green-corn\",\"rig\":null},\
              {\"domain\":\"late-brown-corn\",\"rig\":null},\
              {\"domain\":\"orchard\",\"rig\":\"configs/rigs/orchard.json\"}],\
-             \"figure_images\":2}"
+             \"figure_images\":2,\
+             \"encoder\":{\"name\":\"builtin\",\"weights\":null,\"input_size\":[112,154]}}"
         );
         assert_eq!(serde_json::from_str::<Plan>(&json)?, plan);
+        // A plan written before the encoder field (an older report.json) reads with the
+        // built-in encoder.
+        let older = json.replace(
+            ",\"encoder\":{\"name\":\"builtin\",\"weights\":null,\"input_size\":[112,154]}",
+            "",
+        );
+        assert_ne!(older, json);
+        assert_eq!(serde_json::from_str::<Plan>(&older)?, plan);
         Ok(())
     }
 
