@@ -1,8 +1,8 @@
 //! Opening a rosbag2 bag — a folder (`metadata.yaml` and its files), a single `.mcap` file or a
-//! single `.db3` file — listing its topics and streaming the messages of chosen topics.
+//! single `.db3` file — or a ROS 1 `.bag` file, listing its topics and streaming the messages of chosen topics.
 //!
 //! Messages are handed to a visitor one at a time, in the order the storage keeps them (receive
-//! time); nothing but the current message (MCAP: its chunk) is held in memory. A file that ends
+//! time); nothing but the current message (MCAP, ROS 1: its chunk) is held in memory. A file that ends
 //! early or is corrupt part-way yields the messages before the damage and a [`Truncation`].
 
 use std::collections::BTreeMap;
@@ -11,7 +11,7 @@ use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 
 use crate::error::BagError;
-use crate::{mcap, sqlite};
+use crate::{mcap, ros1, sqlite};
 
 /// The storage format of one bag file.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -20,14 +20,17 @@ pub enum Storage {
     Mcap,
     /// sqlite3 (`.db3`, rosbag2's default before Iron).
     Sqlite3,
+    /// A ROS 1 bag (`.bag`, format version 2.0).
+    Ros1,
 }
 
 impl Storage {
-    /// The rosbag2 storage identifier.
+    /// The rosbag2 storage identifier (`ros1` for a ROS 1 bag).
     pub fn as_str(&self) -> &'static str {
         match self {
             Storage::Mcap => "mcap",
             Storage::Sqlite3 => "sqlite3",
+            Storage::Ros1 => "ros1",
         }
     }
 }
@@ -37,9 +40,10 @@ impl Storage {
 pub struct TopicInfo {
     /// The topic name.
     pub name: String,
-    /// The message type, e.g. `sensor_msgs/msg/Image`.
+    /// The message type, e.g. `sensor_msgs/msg/Image` (ROS 1's `sensor_msgs/Image` is given
+    /// in this form too).
     pub type_name: String,
-    /// The serialisation format (`cdr` for ROS 2).
+    /// The serialisation format (`cdr` for ROS 2, `ros1` for a ROS 1 bag).
     pub serialization: String,
     /// Messages on the topic, when the bag's index says (MCAP summary, sqlite3 count).
     pub count: Option<u64>,
@@ -61,7 +65,7 @@ pub struct BagMessage<'a> {
     pub topic: usize,
     /// Receive time, nanoseconds.
     pub log_time_ns: u64,
-    /// The serialised (CDR) message.
+    /// The serialised message (CDR, or ROS 1 serialisation from a ROS 1 bag).
     pub data: &'a [u8],
 }
 
@@ -126,7 +130,7 @@ pub struct Bag {
 }
 
 impl Bag {
-    /// Open a bag folder, `.mcap` or `.db3` file and read its topic list (from the index; an
+    /// Open a bag folder, `.mcap`, `.db3` or ROS 1 `.bag` file and read its topic list (from the index; an
     /// MCAP file without a summary is scanned once).
     pub fn open(path: &Path) -> Result<Self, BagError> {
         let files = bag_files(path)?;
@@ -137,6 +141,7 @@ impl Bag {
             let index = match storage {
                 Storage::Mcap => mcap::index(file)?,
                 Storage::Sqlite3 => sqlite::index(file)?,
+                Storage::Ros1 => ros1::index(file)?,
             };
             if let Some(note) = index.note {
                 notes.push(note);
@@ -202,6 +207,7 @@ impl Bag {
             let part = match storage {
                 Storage::Mcap => mcap::read(file, topics, visit)?,
                 Storage::Sqlite3 => sqlite::read(file, topics, visit)?,
+                Storage::Ros1 => ros1::read(file, topics, visit)?,
             };
             outcome.messages += part.messages;
             outcome.truncated.extend(part.truncated);
@@ -232,7 +238,7 @@ pub(crate) fn file_name(path: &Path) -> String {
 
 const MCAP_MAGIC: &[u8] = b"\x89MCAP0\r\n";
 const SQLITE_MAGIC: &[u8] = b"SQLite format 3\0";
-const ROS1_MAGIC: &[u8] = b"#ROSBAG V2.0";
+const ROS1_MAGIC: &[u8] = b"#ROSBAG V2.0\n";
 
 /// The files of a bag and their storage.
 fn bag_files(path: &Path) -> Result<Vec<(PathBuf, Storage)>, BagError> {
@@ -273,14 +279,24 @@ fn file_storage(path: &Path) -> Result<Storage, BagError> {
         Ok(Storage::Mcap)
     } else if head.starts_with(SQLITE_MAGIC) {
         Ok(Storage::Sqlite3)
-    } else if head.starts_with(ROS1_MAGIC) || path.extension().is_some_and(|e| e == "bag") {
+    } else if head.starts_with(ROS1_MAGIC) {
+        Ok(Storage::Ros1)
+    } else if head.starts_with(b"#ROSBAG V") || path.extension().is_some_and(|e| e == "bag") {
+        let version = head
+            .strip_prefix(b"#ROSBAG V")
+            .map(|v| String::from_utf8_lossy(v.split(|&b| b == b'\n').next().unwrap_or(v)))
+            .map_or_else(
+                || "no `#ROSBAG V2.0` line".to_string(),
+                |v| format!("version {v}"),
+            );
         Err(BagError::Ros1 {
-            name: file_name(path),
+            file: file_name(path),
+            message: format!("{version}; only version 2.0 bags are read"),
         })
     } else {
         Err(BagError::NotABag {
             reason: format!(
-                "{} is neither MCAP nor sqlite3 ({} bytes, starting {:02x?})",
+                "{} is neither MCAP, sqlite3 nor a ROS 1 bag ({} bytes, starting {:02x?})",
                 file_name(path),
                 n,
                 head

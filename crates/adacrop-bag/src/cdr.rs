@@ -6,6 +6,10 @@
 //! *after* the header. Strings are a `u32` length that counts a terminating NUL, the bytes and
 //! the NUL; sequences are a `u32` element count and the elements; fixed arrays are the elements
 //! alone. Parameter-list and XCDR2 encapsulations are refused.
+//!
+//! The same reader and writer also do ROS 1's serialisation ([`CdrReader::ros1`],
+//! [`CdrWriter::ros1`]): little endian, no encapsulation header, no alignment, and strings
+//! without the terminating NUL (the length counts the bytes alone).
 
 use thiserror::Error;
 
@@ -55,6 +59,7 @@ pub struct CdrReader<'a> {
     body: &'a [u8],
     pos: usize,
     little: bool,
+    ros1: bool,
 }
 
 impl<'a> CdrReader<'a> {
@@ -72,7 +77,23 @@ impl<'a> CdrReader<'a> {
             body: &data[4..],
             pos: 0,
             little,
+            ros1: false,
         })
+    }
+
+    /// A reader of a ROS 1 serialised message (little endian, unaligned, no header).
+    pub fn ros1(data: &'a [u8]) -> Self {
+        Self {
+            body: data,
+            pos: 0,
+            little: true,
+            ros1: true,
+        }
+    }
+
+    /// Whether the message is ROS 1 serialised rather than CDR.
+    pub fn is_ros1(&self) -> bool {
+        self.ros1
     }
 
     /// Whether the message is little endian.
@@ -86,6 +107,7 @@ impl<'a> CdrReader<'a> {
     }
 
     fn take(&mut self, n: usize, align: usize) -> Result<&'a [u8], CdrError> {
+        let align = if self.ros1 { 1 } else { align };
         let start = self.pos.next_multiple_of(align);
         let end = start.checked_add(n).filter(|&e| e <= self.body.len());
         let Some(end) = end else {
@@ -174,6 +196,11 @@ impl<'a> CdrReader<'a> {
         let at = self.pos;
         let n = self.u32()? as usize;
         let bytes = self.take(n, 1)?;
+        if self.ros1 {
+            return std::str::from_utf8(bytes)
+                .map(str::to_string)
+                .map_err(|_| CdrError::BadString { at });
+        }
         // The length counts the terminating NUL; a zero length (no NUL) is read as "".
         let text = match bytes.split_last() {
             None => &[][..],
@@ -191,6 +218,7 @@ impl<'a> CdrReader<'a> {
 pub struct CdrWriter {
     buf: Vec<u8>,
     little: bool,
+    ros1: bool,
 }
 
 impl CdrWriter {
@@ -199,7 +227,22 @@ impl CdrWriter {
         Self {
             buf: vec![0, u8::from(little_endian), 0, 0],
             little: little_endian,
+            ros1: false,
         }
+    }
+
+    /// A writer of ROS 1 serialisation (little endian, unaligned, no header).
+    pub fn ros1() -> Self {
+        Self {
+            buf: Vec::new(),
+            little: true,
+            ros1: true,
+        }
+    }
+
+    /// Whether this writes ROS 1 serialisation.
+    pub fn is_ros1(&self) -> bool {
+        self.ros1
     }
 
     /// An `N`-byte primitive given in little-endian order, aligned to `N`, in the stream's order.
@@ -212,6 +255,9 @@ impl CdrWriter {
     }
 
     fn align(&mut self, n: usize) {
+        if self.ros1 {
+            return;
+        }
         let body = self.buf.len() - 4;
         self.buf.resize(4 + body.next_multiple_of(n), 0);
     }
@@ -262,6 +308,11 @@ impl CdrWriter {
 
     /// A `string`.
     pub fn string(&mut self, v: &str) {
+        if self.ros1 {
+            self.u32(len_u32(v.len()));
+            self.buf.extend_from_slice(v.as_bytes());
+            return;
+        }
         self.u32(len_u32(v.len() + 1));
         self.buf.extend_from_slice(v.as_bytes());
         self.buf.push(0);
@@ -319,6 +370,28 @@ mod tests {
         let data = [0, 1, 0, 0, 1, 0, 0, 0, 2, 0, 0, 0, 2, 0, 0, 0, b'a', 0];
         let mut r = CdrReader::new(&data)?;
         assert_eq!((r.i32()?, r.u32()?, r.string()?), (1, 2, "a".to_string()));
+        Ok(())
+    }
+
+    #[test]
+    fn ros1_is_unaligned_without_header_or_nul() -> Result<(), CdrError> {
+        let mut w = CdrWriter::ros1();
+        w.u8(7);
+        w.f64(1.5);
+        w.string("ab");
+        w.u32(42);
+        let data = w.finish();
+        let mut expect = vec![7u8];
+        expect.extend_from_slice(&1.5f64.to_le_bytes());
+        expect.extend_from_slice(&[2, 0, 0, 0, b'a', b'b', 42, 0, 0, 0]);
+        assert_eq!(data, expect);
+        let mut r = CdrReader::ros1(&data);
+        assert_eq!(r.u8()?, 7);
+        assert_eq!(r.f64()?, 1.5);
+        assert_eq!(r.string()?, "ab");
+        assert_eq!(r.u32()?, 42);
+        let err = CdrReader::ros1(&[5, 0, 0, 0, b'a']).string();
+        assert!(matches!(err, Err(CdrError::Truncated { .. })), "{err:?}");
         Ok(())
     }
 

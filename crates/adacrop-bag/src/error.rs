@@ -34,14 +34,24 @@ pub enum BagError {
         /// What was found instead.
         reason: String,
     },
-    /// A ROS 1 bag.
-    #[error(
-        "ROS 1 bags (.bag) are not supported yet: convert it to a rosbag2 bag first \
-         (e.g. `rosbags-convert --src {name}`, from the Python package rosbags)"
-    )]
+    /// A ROS 1 bag (`.bag`) that is not a readable version 2.0 bag.
+    #[error("{file}: ROS 1 bag: {message}")]
     Ros1 {
         /// The bag's file name.
-        name: String,
+        file: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// A ROS 1 bag whose chunks are compressed.
+    #[error(
+        "{file}: ROS 1 bag with {compression}-compressed chunks, which are not read: decompress \
+         it first with `rosbag decompress {file}` (ROS 1) or convert it with `rosbags-convert`"
+    )]
+    Ros1Compressed {
+        /// The bag's file name.
+        file: String,
+        /// The chunks' compression (`bz2`, `lz4`).
+        compression: String,
     },
     /// A rosbag2 folder whose `metadata.yaml` names no readable storage.
     #[error("metadata.yaml: {message}")]
@@ -87,8 +97,8 @@ pub enum BagError {
         /// What was expected.
         expected: String,
     },
-    /// A topic's messages are not CDR.
-    #[error("topic {topic} is serialised as `{found}`, expected `cdr`")]
+    /// A topic's messages are neither CDR nor ROS 1 serialised.
+    #[error("topic {topic} is serialised as `{found}`, expected `cdr` (or `ros1`)")]
     WrongSerialization {
         /// The topic.
         topic: String,

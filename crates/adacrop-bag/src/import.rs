@@ -17,7 +17,7 @@ use rayon::prelude::*;
 use crate::bag::{Bag, BagMessage, Storage, Truncation};
 use crate::camera::{RigParts, stereo_camera};
 use crate::error::BagError;
-use crate::messages::{self, CameraInfo, CompressedImage, Header, Image, Imu};
+use crate::messages::{self, CameraInfo, CompressedImage, Header, Image, Imu, Wire};
 use crate::pair::{Pair, Pairer, Stamped};
 use crate::pixels::{compressed_to_rgb, raw_to_rgb};
 use crate::roll::{Attitude, ImuMount, MAX_GAP_NS, RollTrack};
@@ -319,7 +319,7 @@ fn check_topics(
                 expected: types.join(" or "),
             });
         }
-        if !topic.serialization.is_empty() && topic.serialization != "cdr" {
+        if Wire::from_serialization(&topic.serialization).is_none() {
             return Err(BagError::WrongSerialization {
                 topic: name.to_string(),
                 found: topic.serialization.clone(),
@@ -333,6 +333,13 @@ fn check_topics(
     Ok([kind(&spec.left), kind(&spec.right)])
 }
 
+/// How a topic's messages are serialised (CDR unless the bag says ROS 1).
+fn wire(bag: &Bag, topic: &str) -> Wire {
+    bag.topic(topic)
+        .and_then(|t| Wire::from_serialization(&t.serialization))
+        .unwrap_or_default()
+}
+
 /// The first camera_info message of each of the two topics.
 fn first_camera_infos(
     bag: &Bag,
@@ -341,12 +348,15 @@ fn first_camera_infos(
 ) -> Result<(CameraInfo, CameraInfo), BagError> {
     let mut found: [Option<CameraInfo>; 2] = [None, None];
     let topics = [left, right];
+    let wires = topics.map(|t| wire(bag, t));
     let mut visit = |m: BagMessage<'_>| -> Result<ControlFlow<()>, BagError> {
         if found[m.topic].is_none() {
-            let info = CameraInfo::decode(m.data).map_err(|source| BagError::Message {
-                topic: topics[m.topic].to_string(),
-                index: 0,
-                source,
+            let info = CameraInfo::decode_as(m.data, wires[m.topic]).map_err(|source| {
+                BagError::Message {
+                    topic: topics[m.topic].to_string(),
+                    index: 0,
+                    source,
+                }
             })?;
             found[m.topic] = Some(info);
         }
@@ -561,6 +571,8 @@ struct Written {
 struct Run<'a> {
     topics: Vec<String>,
     kinds: [ImageKind; 2],
+    /// Serialisation of the left, right and IMU topics.
+    wires: [Wire; 3],
     camera_size: (u32, u32),
     camera_name: String,
     dir: &'a Path,
@@ -596,9 +608,11 @@ impl<'a> Run<'a> {
         if let Some(imu) = &spec.imu {
             topics.push(imu.clone());
         }
+        let wires = [0, 1, 2].map(|i| topics.get(i).map_or(Wire::Cdr, |t| wire(bag, t)));
         Self {
             topics,
             kinds,
+            wires,
             camera_size: (rig.camera.width, rig.camera.height),
             camera_name,
             dir,
@@ -636,7 +650,7 @@ impl<'a> Run<'a> {
             source,
         };
         if m.topic == 2 {
-            let imu = Imu::decode(m.data).map_err(decode_error)?;
+            let imu = Imu::decode_as(m.data, self.wires[2]).map_err(decode_error)?;
             match Attitude::from_imu(&imu, &self.mount) {
                 Some(att) => {
                     if let Some(track) = &mut self.track {
@@ -646,7 +660,7 @@ impl<'a> Run<'a> {
                 None => self.imu_unusable += 1,
             }
         } else {
-            let header = Header::peek(m.data).map_err(decode_error)?;
+            let header = Header::peek_as(m.data, self.wires[m.topic]).map_err(decode_error)?;
             self.latest_image_ns = Some(
                 self.latest_image_ns
                     .map_or(header.stamp_ns, |l| l.max(header.stamp_ns)),
@@ -781,11 +795,12 @@ impl<'a> Run<'a> {
         };
         match self.kinds[side] {
             ImageKind::Raw => {
-                let image = Image::decode(&m.data).map_err(message_error)?;
+                let image = Image::decode_as(&m.data, self.wires[side]).map_err(message_error)?;
                 raw_to_rgb(&image).map_err(pixel_error)
             }
             ImageKind::Compressed => {
-                let image = CompressedImage::decode(&m.data).map_err(message_error)?;
+                let image =
+                    CompressedImage::decode_as(&m.data, self.wires[side]).map_err(message_error)?;
                 compressed_to_rgb(&image).map_err(pixel_error)
             }
         }

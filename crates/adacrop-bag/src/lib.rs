@@ -1,9 +1,9 @@
 //! ROS 2 bags to adacrop datasets: read a rosbag2 recording (a folder, an `.mcap` or a `.db3`
-//! file) of a stereo camera and an IMU, pair left and right images by stamp, attach the IMU
+//! file), or a ROS 1 `.bag` file, of a stereo camera and an IMU, pair left and right images by stamp, attach the IMU
 //! roll, and write an `adacrop-dataset/1` folder whose frames are unlabelled.
 //!
-//! Containers are read with the `mcap` and `rusqlite` crates ([`bag`]); the messages' CDR bytes
-//! are decoded here ([`cdr`], [`messages`], [`pixels`]). The import itself is [`import()`]:
+//! Containers are read with the `mcap` and `rusqlite` crates, ROS 1 bags by this crate
+//! ([`bag`]); the messages' CDR (or ROS 1) bytes are decoded here ([`cdr`], [`messages`], [`pixels`]). The import itself is [`import()`]:
 //!
 //! ```no_run
 //! # fn main() -> Result<(), adacrop_bag::BagError> {
@@ -41,6 +41,7 @@ pub mod messages;
 pub mod pair;
 pub mod pixels;
 pub mod roll;
+mod ros1;
 mod sqlite;
 
 pub use bag::{Bag, BagMessage, ReadOutcome, Storage, TopicInfo, Truncation};

@@ -1,8 +1,47 @@
 //! The ROS 2 messages the importer reads, decoded from (and encoded to) CDR:
 //! `sensor_msgs/msg/Image`, `CompressedImage`, `CameraInfo` and `Imu`, with their
 //! `std_msgs/msg/Header`.
+//!
+//! The same types come from ROS 1 bags in ROS 1 serialisation ([`Wire::Ros1`]): the fields
+//! are the same and in the same order, except that ROS 1's header starts with a `uint32 seq`
+//! and its stamp's seconds are unsigned.
 
 use crate::cdr::{CdrError, CdrReader, CdrWriter};
+
+/// How a message is serialised.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Wire {
+    /// CDR (ROS 2).
+    #[default]
+    Cdr,
+    /// ROS 1 serialisation (ROS 1 bags).
+    Ros1,
+}
+
+impl Wire {
+    /// The wire of a bag topic's serialisation format (`cdr`, `ros1`; empty reads as CDR).
+    pub fn from_serialization(format: &str) -> Option<Self> {
+        match format {
+            "" | "cdr" => Some(Wire::Cdr),
+            "ros1" => Some(Wire::Ros1),
+            _ => None,
+        }
+    }
+
+    fn reader(self, data: &[u8]) -> Result<CdrReader<'_>, CdrError> {
+        match self {
+            Wire::Cdr => CdrReader::new(data),
+            Wire::Ros1 => Ok(CdrReader::ros1(data)),
+        }
+    }
+
+    fn writer(self, little_endian: bool) -> CdrWriter {
+        match self {
+            Wire::Cdr => CdrWriter::new(little_endian),
+            Wire::Ros1 => CdrWriter::ros1(),
+        }
+    }
+}
 
 /// `sensor_msgs/msg/Image`.
 pub const IMAGE: &str = "sensor_msgs/msg/Image";
@@ -25,11 +64,16 @@ pub struct Header {
 
 impl Header {
     fn read(r: &mut CdrReader<'_>) -> Result<Self, CdrError> {
-        let sec = r.i32()?;
+        let sec = if r.is_ros1() {
+            let _seq = r.u32()?;
+            i64::from(r.u32()?)
+        } else {
+            i64::from(r.i32()?)
+        };
         let nanosec = r.u32()?;
         let frame_id = r.string()?;
         Ok(Self {
-            stamp_ns: i64::from(sec) * 1_000_000_000 + i64::from(nanosec),
+            stamp_ns: sec * 1_000_000_000 + i64::from(nanosec),
             frame_id,
         })
     }
@@ -37,7 +81,12 @@ impl Header {
     fn write(&self, w: &mut CdrWriter) {
         let sec = self.stamp_ns.div_euclid(1_000_000_000);
         let nanosec = self.stamp_ns.rem_euclid(1_000_000_000);
-        w.i32(i32::try_from(sec).unwrap_or(i32::MAX));
+        if w.is_ros1() {
+            w.u32(0);
+            w.u32(u32::try_from(sec).unwrap_or(0));
+        } else {
+            w.i32(i32::try_from(sec).unwrap_or(i32::MAX));
+        }
         w.u32(u32::try_from(nanosec).unwrap_or(0));
         w.string(&self.frame_id);
     }
@@ -45,7 +94,12 @@ impl Header {
     /// The header alone, from the start of any message that begins with one (Image,
     /// CompressedImage, CameraInfo, Imu): cheap, the payload is not read.
     pub fn peek(data: &[u8]) -> Result<Self, CdrError> {
-        Self::read(&mut CdrReader::new(data)?)
+        Self::peek_as(data, Wire::Cdr)
+    }
+
+    /// [`Header::peek`] of a message serialised as `wire`.
+    pub fn peek_as(data: &[u8], wire: Wire) -> Result<Self, CdrError> {
+        Self::read(&mut wire.reader(data)?)
     }
 }
 
@@ -71,7 +125,12 @@ pub struct Image<'a> {
 impl<'a> Image<'a> {
     /// Decode from CDR.
     pub fn decode(data: &'a [u8]) -> Result<Self, CdrError> {
-        let mut r = CdrReader::new(data)?;
+        Self::decode_as(data, Wire::Cdr)
+    }
+
+    /// Decode from `wire`.
+    pub fn decode_as(data: &'a [u8], wire: Wire) -> Result<Self, CdrError> {
+        let mut r = wire.reader(data)?;
         Ok(Self {
             header: Header::read(&mut r)?,
             height: r.u32()?,
@@ -85,7 +144,12 @@ impl<'a> Image<'a> {
 
     /// Encode to CDR.
     pub fn encode(&self, little_endian: bool) -> Vec<u8> {
-        let mut w = CdrWriter::new(little_endian);
+        self.encode_as(Wire::Cdr, little_endian)
+    }
+
+    /// Encode to `wire` (`little_endian` matters for CDR only).
+    pub fn encode_as(&self, wire: Wire, little_endian: bool) -> Vec<u8> {
+        let mut w = wire.writer(little_endian);
         self.header.write(&mut w);
         w.u32(self.height);
         w.u32(self.width);
@@ -111,7 +175,12 @@ pub struct CompressedImage<'a> {
 impl<'a> CompressedImage<'a> {
     /// Decode from CDR.
     pub fn decode(data: &'a [u8]) -> Result<Self, CdrError> {
-        let mut r = CdrReader::new(data)?;
+        Self::decode_as(data, Wire::Cdr)
+    }
+
+    /// Decode from `wire`.
+    pub fn decode_as(data: &'a [u8], wire: Wire) -> Result<Self, CdrError> {
+        let mut r = wire.reader(data)?;
         Ok(Self {
             header: Header::read(&mut r)?,
             format: r.string()?,
@@ -121,7 +190,12 @@ impl<'a> CompressedImage<'a> {
 
     /// Encode to CDR.
     pub fn encode(&self, little_endian: bool) -> Vec<u8> {
-        let mut w = CdrWriter::new(little_endian);
+        self.encode_as(Wire::Cdr, little_endian)
+    }
+
+    /// Encode to `wire` (`little_endian` matters for CDR only).
+    pub fn encode_as(&self, wire: Wire, little_endian: bool) -> Vec<u8> {
+        let mut w = wire.writer(little_endian);
         self.header.write(&mut w);
         w.string(&self.format);
         w.bytes(self.data);
@@ -175,7 +249,12 @@ pub struct CameraInfo {
 impl CameraInfo {
     /// Decode from CDR.
     pub fn decode(data: &[u8]) -> Result<Self, CdrError> {
-        let mut r = CdrReader::new(data)?;
+        Self::decode_as(data, Wire::Cdr)
+    }
+
+    /// Decode from `wire`.
+    pub fn decode_as(data: &[u8], wire: Wire) -> Result<Self, CdrError> {
+        let mut r = wire.reader(data)?;
         Ok(Self {
             header: Header::read(&mut r)?,
             height: r.u32()?,
@@ -199,7 +278,12 @@ impl CameraInfo {
 
     /// Encode to CDR.
     pub fn encode(&self, little_endian: bool) -> Vec<u8> {
-        let mut w = CdrWriter::new(little_endian);
+        self.encode_as(Wire::Cdr, little_endian)
+    }
+
+    /// Encode to `wire` (`little_endian` matters for CDR only).
+    pub fn encode_as(&self, wire: Wire, little_endian: bool) -> Vec<u8> {
+        let mut w = wire.writer(little_endian);
         self.header.write(&mut w);
         w.u32(self.height);
         w.u32(self.width);
@@ -242,7 +326,12 @@ pub struct Imu {
 impl Imu {
     /// Decode from CDR.
     pub fn decode(data: &[u8]) -> Result<Self, CdrError> {
-        let mut r = CdrReader::new(data)?;
+        Self::decode_as(data, Wire::Cdr)
+    }
+
+    /// Decode from `wire`.
+    pub fn decode_as(data: &[u8], wire: Wire) -> Result<Self, CdrError> {
+        let mut r = wire.reader(data)?;
         Ok(Self {
             header: Header::read(&mut r)?,
             orientation: r.f64_array()?,
@@ -256,7 +345,12 @@ impl Imu {
 
     /// Encode to CDR.
     pub fn encode(&self, little_endian: bool) -> Vec<u8> {
-        let mut w = CdrWriter::new(little_endian);
+        self.encode_as(Wire::Cdr, little_endian)
+    }
+
+    /// Encode to `wire` (`little_endian` matters for CDR only).
+    pub fn encode_as(&self, wire: Wire, little_endian: bool) -> Vec<u8> {
+        let mut w = wire.writer(little_endian);
         self.header.write(&mut w);
         w.f64_array(&self.orientation);
         w.f64_array(&self.orientation_covariance);
@@ -349,6 +443,54 @@ mod tests {
             assert_eq!(Imu::decode(&imu.encode(little))?, imu);
             assert_eq!(Header::peek(&imu.encode(little))?, header);
         }
+        Ok(())
+    }
+
+    #[test]
+    fn ros1_messages_round_trip_and_read_known_bytes() -> Result<(), CdrError> {
+        let header = Header {
+            stamp_ns: 1_700_000_000_123_456_789,
+            frame_id: "imu".into(),
+        };
+        let imu = Imu {
+            header: header.clone(),
+            orientation: [0.1, 0.2, 0.3, 0.9],
+            ..Imu::default()
+        };
+        let data = imu.encode_as(Wire::Ros1, true);
+        // seq, sec, nsec, frame_id (3 bytes, no NUL), 4 + 9 + 3 + 9 + 3 + 9 float64s.
+        assert_eq!(data.len(), 12 + 4 + 3 + 37 * 8);
+        assert_eq!(Imu::decode_as(&data, Wire::Ros1)?, imu);
+        // A header written by hand: seq 7, 2 s 5 ns, frame "ab".
+        let bytes = [7, 0, 0, 0, 2, 0, 0, 0, 5, 0, 0, 0, 2, 0, 0, 0, b'a', b'b'];
+        let h = Header::peek_as(&bytes, Wire::Ros1)?;
+        assert_eq!((h.stamp_ns, h.frame_id.as_str()), (2_000_000_005, "ab"));
+        let pixels = [9u8, 8, 7];
+        let image = Image {
+            header: header.clone(),
+            height: 1,
+            width: 1,
+            encoding: "rgb8".into(),
+            is_bigendian: 0,
+            step: 3,
+            data: &pixels,
+        };
+        assert_eq!(
+            Image::decode_as(&image.encode_as(Wire::Ros1, true), Wire::Ros1)?,
+            image
+        );
+        let info = CameraInfo {
+            header,
+            d: vec![0.0; 5],
+            k: [1.0; 9],
+            ..CameraInfo::default()
+        };
+        assert_eq!(
+            CameraInfo::decode_as(&info.encode_as(Wire::Ros1, true), Wire::Ros1)?,
+            info
+        );
+        assert_eq!(Wire::from_serialization("ros1"), Some(Wire::Ros1));
+        assert_eq!(Wire::from_serialization("json"), None);
         Ok(())
     }
 

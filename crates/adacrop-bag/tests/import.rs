@@ -517,14 +517,14 @@ fn not_a_bag_ros1_and_an_existing_output_are_errors() -> TestResult {
     };
     let msg = e(&spec(dir.path(), text)?);
     assert!(
-        msg.starts_with("not a rosbag2 bag: notes.txt is neither MCAP nor sqlite3"),
+        msg.starts_with("not a rosbag2 bag: notes.txt is neither MCAP, sqlite3 nor a ROS 1 bag"),
         "{msg}"
     );
     let ros1 = dir.path().join("old.bag");
     std::fs::write(&ros1, "#ROSBAG V2.0\n")?;
     let msg = e(&spec(dir.path(), ros1)?);
     assert!(
-        msg.starts_with("ROS 1 bags (.bag) are not supported yet"),
+        msg.starts_with("old.bag: ROS 1 bag: no bag header record"),
         "{msg}"
     );
     let bag = write_bag(dir.path(), &Recording::default(), false)?;

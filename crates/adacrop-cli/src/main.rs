@@ -48,7 +48,7 @@ enum Command {
     Adapt(cmd::adapt::Args),
     /// The main job end to end: synthesise source and target fields, train, adapt, evaluate, report.
     Demo(cmd::demo::Args),
-    /// Import a robot recording (a ROS 2 bag) as an unlabelled stereo dataset.
+    /// Import a robot recording (a ROS 2 or ROS 1 bag) as an unlabelled stereo dataset.
     Import(cmd::import::Args),
     /// Crop-row labels to and from annotation tools (CVAT, Label Studio).
     Labels(cmd::labels::Args),

@@ -1,5 +1,5 @@
 //! `adacrop import`: bring a robot recording into the dataset format. `import rosbag` reads a
-//! rosbag2 bag (folder, .mcap or .db3) of a rectified stereo camera and an IMU.
+//! rosbag2 bag (folder, .mcap or .db3) or a ROS 1 .bag of a rectified stereo camera and an IMU.
 
 use std::path::PathBuf;
 
@@ -18,7 +18,8 @@ pub struct Args {
 /// What to import from.
 #[derive(Debug, clap::Subcommand)]
 pub enum Source {
-    /// A ROS 2 bag (rosbag2 folder, .mcap or .db3) of a rectified stereo camera and an IMU
+    /// A ROS 2 bag (rosbag2 folder, .mcap or .db3) or a ROS 1 .bag of a rectified stereo camera
+    /// and an IMU
     ///
     /// Pairs left and right images by header stamp, attaches the IMU roll at each left stamp
     /// and writes an unlabelled dataset (PNG pairs, dataset.json with the full rig). The camera
@@ -30,7 +31,8 @@ pub enum Source {
 /// Arguments of `import rosbag`.
 #[derive(Debug, clap::Args)]
 pub struct RosbagArgs {
-    /// The bag: a rosbag2 folder (metadata.yaml and its files), a .mcap or a .db3 file.
+    /// The bag: a rosbag2 folder (metadata.yaml and its files), a .mcap or a .db3 file, or a
+    /// ROS 1 .bag file (version 2.0, uncompressed chunks).
     pub bag: PathBuf,
     /// Left image topic (sensor_msgs/msg/Image or CompressedImage).
     #[arg(long)]
