@@ -17,31 +17,6 @@ fn frames() -> &'static [(RgbImage, RgbImage)] {
     FRAMES.get_or_init(|| render_frames(6).unwrap_or_default())
 }
 
-fn spec(dir: &Path, bag: PathBuf) -> Result<ImportSpec, BagError> {
-    let parts = dir.join("parts.json");
-    std::fs::write(&parts, rig_parts_json(false)).map_err(|source| BagError::Write {
-        path: parts.clone(),
-        source,
-    })?;
-    Ok(ImportSpec {
-        bag,
-        left: LEFT.into(),
-        right: RIGHT.into(),
-        imu: Some(IMU_TOPIC.into()),
-        left_info: None,
-        right_info: None,
-        rig_parts: RigParts::from_file(&parts)?,
-        out: dir.join("out"),
-        name: None,
-        every: 1,
-        start_s: None,
-        end_s: None,
-        max_skew_ms: 5.0,
-        splits: SplitPlan::default(),
-        imu_mount: ImuMount::default(),
-    })
-}
-
 fn write_bag(
     dir: &Path,
     rec: &Recording,

@@ -6,10 +6,10 @@
 mod common;
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use adacrop_bag::messages::{self, CameraInfo, CompressedImage, Image, Imu, Wire};
-use adacrop_bag::{Bag, BagError, ImportSpec, ImuMount, RigParts, SplitPlan, Storage, import};
+use adacrop_bag::{Bag, BagError, Storage, import};
 use adacrop_data::{Dataset, NoProgress};
 use approx::assert_relative_eq;
 use common::*;
@@ -192,28 +192,6 @@ fn write_ros1(path: &Path, msgs: &[Msg], chunk_bytes: usize, compression: &str) 
     bag_header(&mut out, index_pos, conns.len() as u32, infos.len() as u32);
     std::fs::write(path, out)?;
     Ok(())
-}
-
-fn spec(dir: &Path, bag: PathBuf) -> Result<ImportSpec, Box<dyn std::error::Error>> {
-    let parts = dir.join("parts.json");
-    std::fs::write(&parts, rig_parts_json(false))?;
-    Ok(ImportSpec {
-        bag,
-        left: LEFT.into(),
-        right: RIGHT.into(),
-        imu: Some(IMU_TOPIC.into()),
-        left_info: None,
-        right_info: None,
-        rig_parts: RigParts::from_file(&parts)?,
-        out: dir.join("out"),
-        name: None,
-        every: 1,
-        start_s: None,
-        end_s: None,
-        max_skew_ms: 5.0,
-        splits: SplitPlan::default(),
-        imu_mount: ImuMount::default(),
-    })
 }
 
 /// The written dataset: rig, pixel-exact images at the right stamps, roll.

@@ -5,9 +5,10 @@
 #![allow(dead_code)]
 
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use adacrop_bag::messages::{self, CameraInfo, CompressedImage, Header, Image, Imu};
+use adacrop_bag::{BagError, ImportSpec, ImuMount, RigParts, SplitPlan};
 use adacrop_geometry::{Field, Mount, Pose, Rig, StereoCamera};
 use image::RgbImage;
 use nalgebra::{UnitQuaternion, Vector3};
@@ -422,4 +423,31 @@ pub fn write_db3(path: &Path, msgs: &[Msg]) -> TestResult {
     }
     tx.commit()?;
     Ok(())
+}
+
+/// The import of `bag` into `dir/out` with the test topics and rig parts (written to
+/// `dir/parts.json`), every frame, no splits.
+pub fn spec(dir: &Path, bag: PathBuf) -> Result<ImportSpec, BagError> {
+    let parts = dir.join("parts.json");
+    std::fs::write(&parts, rig_parts_json(false)).map_err(|source| BagError::Write {
+        path: parts.clone(),
+        source,
+    })?;
+    Ok(ImportSpec {
+        bag,
+        left: LEFT.into(),
+        right: RIGHT.into(),
+        imu: Some(IMU_TOPIC.into()),
+        left_info: None,
+        right_info: None,
+        rig_parts: RigParts::from_file(&parts)?,
+        out: dir.join("out"),
+        name: None,
+        every: 1,
+        start_s: None,
+        end_s: None,
+        max_skew_ms: 5.0,
+        splits: SplitPlan::default(),
+        imu_mount: ImuMount::default(),
+    })
 }
