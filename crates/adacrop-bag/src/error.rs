@@ -67,6 +67,12 @@ pub enum BagError {
         /// The cause.
         source: mcap::McapError,
     },
+    /// An MCAP file could not be encoded.
+    #[error("MCAP: cannot encode: {source}")]
+    McapWrite {
+        /// The cause.
+        source: mcap::McapError,
+    },
     /// The sqlite3 container could not be read (before any message).
     #[error("{file}: sqlite3: {source}")]
     Sqlite {

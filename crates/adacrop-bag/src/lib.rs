@@ -1,6 +1,7 @@
 //! ROS 2 bags to adacrop datasets: read a rosbag2 recording (a folder, an `.mcap` or a `.db3`
 //! file), or a ROS 1 `.bag` file, of a stereo camera and an IMU, pair left and right images by stamp, attach the IMU
 //! roll, and write an `adacrop-dataset/1` folder whose frames are unlabelled.
+//! [`foxglove`] writes `adacrop predict`'s predictions as an MCAP file for Foxglove.
 //!
 //! Containers are read with the `mcap` and `rusqlite` crates, ROS 1 bags by this crate
 //! ([`bag`]); the messages' CDR (or ROS 1) bytes are decoded here ([`cdr`], [`messages`], [`pixels`]). The import itself is [`import()`]:
@@ -35,6 +36,7 @@ pub mod bag;
 pub mod camera;
 pub mod cdr;
 pub mod error;
+pub mod foxglove;
 pub mod import;
 mod mcap;
 pub mod messages;
@@ -47,5 +49,6 @@ mod sqlite;
 pub use bag::{Bag, BagMessage, ReadOutcome, Storage, TopicInfo, Truncation};
 pub use camera::{RigParts, stereo_camera};
 pub use error::BagError;
+pub use foxglove::{FramePrediction, write_predictions_mcap};
 pub use import::{CameraSource, ImportSpec, ImportSummary, SplitPlan, import, sibling_camera_info};
 pub use roll::{Attitude, ImuMount};

@@ -1,7 +1,8 @@
 //! `adacrop predict`: keypoints, confidences, heading and lateral offset per image of a dataset
 //! split or of loose image files, as JSON (written atomically) plus overlay PNGs; with
 //! `--latency`, per-frame latency at batch 1 (encoder, decoder, codec + geometry: p50 / p99 /
-//! max).
+//! max); with `--mcap`, the left images' predictions as an MCAP file for Foxglove
+//! ([`adacrop_bag::foxglove`]).
 
 use std::path::{Path, PathBuf};
 
@@ -49,6 +50,13 @@ pub struct Args {
     /// each and of the total (printed, and as `latency` in predictions.json).
     #[arg(long)]
     pub latency: bool,
+    /// Also write the left images' predictions (frames in dataset order) as an MCAP file for
+    /// Foxglove: `foxglove.ImageAnnotations` on /adacrop/annotations (keypoints and row lines)
+    /// and `adacrop.RowEstimate` on /adacrop/rows, at each frame's `stamp_ns`. When a predicted
+    /// frame has no `stamp_ns`, every frame gets the synthetic time index x 100 ms (said on
+    /// stderr).
+    #[arg(long, value_name = "OUT.mcap", requires = "data")]
+    pub mcap: Option<PathBuf>,
     /// Encoder override (must equal the checkpoint's encoder).
     #[command(flatten)]
     pub encoder: EncoderOverride,
@@ -68,6 +76,9 @@ struct PredictJson<'a> {
 
 /// Run the subcommand.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if let Some(mcap) = &args.mcap {
+        check_output_folder(mcap)?;
+    }
     let model = TrainedModel::load(&args.checkpoint, &default_device())
         .with_context(|| format!("loading checkpoint {}", args.checkpoint.display()))?;
     let spec = args.encoder.spec()?;
@@ -132,7 +143,80 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(l) = &latency {
         print_latency(l);
     }
+    if let (Some(mcap), Some(data)) = (&args.mcap, &base) {
+        let frames = mcap_frames(data, &predictions)?;
+        adacrop_bag::write_predictions_mcap(mcap, &frames)
+            .with_context(|| format!("writing {}", mcap.display()))?;
+        println!(
+            "{} left-image predictions -> {} (topics {}, {})",
+            frames.len(),
+            mcap.display(),
+            adacrop_bag::foxglove::ANNOTATIONS_TOPIC,
+            adacrop_bag::foxglove::ROWS_TOPIC
+        );
+    }
     Ok(())
+}
+
+/// Fail before predicting when `--mcap`'s folder does not exist.
+fn check_output_folder(path: &Path) -> anyhow::Result<()> {
+    let dir = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    if !dir.is_dir() {
+        anyhow::bail!(
+            "--mcap {}: folder {} does not exist",
+            path.display(),
+            dir.display()
+        );
+    }
+    Ok(())
+}
+
+/// The left images' predictions with their frames' stamps, in dataset order. Frames without a
+/// `stamp_ns`: every frame gets the synthetic time `index x 100 ms` instead (said once on
+/// stderr), so the times stay ordered and of one kind.
+fn mcap_frames(
+    data: &Path,
+    predictions: &[ImagePrediction],
+) -> anyhow::Result<Vec<adacrop_bag::FramePrediction>> {
+    let dataset = adacrop_data::Dataset::read(data)?;
+    let stamps: std::collections::HashMap<&str, Option<i64>> = dataset
+        .frames
+        .iter()
+        .map(|f| (f.id.as_str(), f.stamp_ns))
+        .collect();
+    let left: Vec<&ImagePrediction> = predictions.iter().filter(|p| p.side == "left").collect();
+    let found: Vec<Option<i64>> = left
+        .iter()
+        .map(|p| stamps.get(p.frame_id.as_str()).copied().flatten())
+        .collect();
+    let real = found.iter().all(Option::is_some);
+    if !real {
+        let missing = found.iter().filter(|s| s.is_none()).count();
+        eprintln!(
+            "note: {missing} of {} predicted frames have no stamp_ns; the MCAP uses the synthetic \
+             time index x 100 ms for every frame",
+            left.len()
+        );
+    }
+    Ok(left
+        .iter()
+        .zip(found)
+        .enumerate()
+        .map(|(i, (p, stamp))| adacrop_bag::FramePrediction {
+            frame_id: p.frame_id.clone(),
+            stamp_ns: match (real, stamp) {
+                (true, Some(s)) => s,
+                _ => i as i64 * 100_000_000,
+            },
+            keypoints: p.keypoints.to_array(),
+            confidence: p.confidence,
+            heading_deg: p.heading_deg,
+            lateral_offset_m: p.lateral_offset_m,
+        })
+        .collect())
 }
 
 /// The latency table: one row per part, p50 / p99 / max in milliseconds.
