@@ -169,6 +169,10 @@ macro_rules! multiversion {
         $vis fn $name($($arg: $ty),*) {
             #[inline(always)]
             fn body($($arg: $ty),*) $body
+            #[cfg(test)]
+            if tests::FORCE_BASELINE.load(std::sync::atomic::Ordering::SeqCst) {
+                return body($($arg),*);
+            }
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
@@ -336,6 +340,40 @@ multiversion! {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::sync::atomic::{AtomicBool, Ordering};
+
+    /// Makes every [`multiversion!`] function run its baseline body (for the test below; the
+    /// other tests get the same bits either way, which is what that test checks).
+    pub(super) static FORCE_BASELINE: AtomicBool = AtomicBool::new(false);
+
+    #[test]
+    fn the_simd_variants_give_the_baseline_s_bits() {
+        let xs: Vec<f32> = (0..1000)
+            .map(|i| ((i * 7919) % 1009) as f32 * 0.013 - 6.5)
+            .collect();
+        let w: Vec<f32> = (0..1000).map(|i| 1.0 + (i % 13) as f32 * 0.01).collect();
+        let b: Vec<f32> = (0..1000).map(|i| (i % 7) as f32 * -0.02).collect();
+        let run = || {
+            let mut gelu = xs.clone();
+            gelu_in_place(&mut gelu);
+            let mut soft = xs[..353].to_vec();
+            softmax_in_place(&mut soft);
+            let mut ln = vec![0.0f32; 1000];
+            layer_norm_row(&xs, &w, &b, 1e-6, &mut ln);
+            let mut gate = xs.clone();
+            silu_gate(&mut gate, &w);
+            [gelu, soft, ln, gate]
+                .concat()
+                .iter()
+                .map(|v| v.to_bits())
+                .collect::<Vec<u32>>()
+        };
+        let dispatched = run();
+        FORCE_BASELINE.store(true, Ordering::SeqCst);
+        let baseline = run();
+        FORCE_BASELINE.store(false, Ordering::SeqCst);
+        assert_eq!(dispatched, baseline);
+    }
 
     #[test]
     fn exp_matches_f64_over_the_softmax_range() {
