@@ -423,3 +423,97 @@ fn write_domain_into_a_missing_folder_fails_in_one_line() -> TestResult {
     assert!(!out.join("dataset.json").exists());
     Ok(())
 }
+
+#[test]
+fn sequence_writes_stamped_frames_and_an_imu_file() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let rig = write_rig(dir.path())?;
+    let out = dir.path().join("drive");
+    let out_s = out.to_str().ok_or("path")?;
+    let o = adacrop(&[
+        "synth",
+        "--domain",
+        "early-corn",
+        "--sequence",
+        "--seconds",
+        "0.4",
+        "--fps",
+        "15",
+        "--seed",
+        "3",
+        "--rig",
+        &rig,
+        "--supersample",
+        "1",
+        "--out",
+        out_s,
+    ])?;
+    assert!(o.status.success(), "synth failed: {}", stderr_of(&o));
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("dataset.json"))?)?;
+    let frames = v["frames"].as_array().ok_or("frames")?;
+    assert_eq!(frames.len(), 6);
+    let stamps: Vec<i64> = frames
+        .iter()
+        .filter_map(|f| f["stamp_ns"].as_i64())
+        .collect();
+    assert_eq!(stamps.len(), 6);
+    for w in stamps.windows(2) {
+        assert!((w[1] - w[0] - 66_666_667).abs() <= 1, "{w:?}");
+    }
+    assert!(frames.iter().all(|f| f["imu_roll_deg"].is_f64()));
+    let imu = std::fs::read_to_string(out.join("imu.jsonl"))?;
+    let lines: Vec<serde_json::Value> = imu
+        .lines()
+        .map(serde_json::from_str)
+        .collect::<Result<_, _>>()?;
+    assert!(lines.len() >= 67, "{} IMU samples", lines.len());
+    assert_eq!(lines[1]["stamp_ns"], 5_000_000);
+    assert!(lines[1]["roll_deg"].is_f64() && lines[1]["pitch_deg"].is_f64());
+
+    // --frames with --sequence, --sequence without --seconds, and bad values fail in one line.
+    let cases: [(&[&str], &str); 4] = [
+        (
+            &["--sequence", "--seconds", "1", "--frames", "3"],
+            "cannot be used with",
+        ),
+        (&["--sequence"], "--seconds"),
+        (
+            &["--sequence", "--seconds", "1", "--fps", "0"],
+            "--fps must",
+        ),
+        (
+            &["--sequence", "--seconds", "1", "--imu-hz", "5"],
+            "--imu-hz must",
+        ),
+    ];
+    let bad_out = dir.path().join("bad");
+    for (extra, want) in cases {
+        let mut args = vec!["synth", "--domain", "early-corn", "--out"];
+        args.push(bad_out.to_str().ok_or("path")?);
+        args.extend_from_slice(extra);
+        let o = adacrop(&args)?;
+        let err = stderr_of(&o);
+        assert!(!o.status.success(), "{extra:?} succeeded");
+        assert!(err.contains(want), "{extra:?}: {err}");
+        assert!(!bad_out.join("dataset.json").exists());
+    }
+    let o = adacrop(&[
+        "synth",
+        "--domain",
+        "early-corn",
+        "--out",
+        out_s,
+        "--sequence",
+        "--seconds",
+        "0",
+    ])?;
+    assert_eq!(
+        stderr_of(&o).trim_end().lines().count(),
+        1,
+        "{}",
+        stderr_of(&o)
+    );
+    assert!(!o.status.success());
+    Ok(())
+}

@@ -18,6 +18,7 @@ use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
 
 use crate::domain::Domain;
+use crate::drive::{ImuTrace, SequenceTiming, T0_NS, Trajectory};
 use crate::error::SynthError;
 use crate::render::{finish, render_view};
 use crate::scene::{Look, build};
@@ -381,69 +382,82 @@ pub fn generate(
         return Err(SynthError::Request("--frames must be at least 1".into()));
     }
     let splits = spec.splits.assign(spec.frames)?;
-    let physical = synth.rig.field.max_lateral_offset_m();
-    if let Some(m) = spec.poses.max_offset_m
-        && !(m <= physical)
-    {
-        return Err(SynthError::Request(format!(
-            "--max-offset-m {m} is beyond the physical bound {physical:.3} m of this rig \
-             (row spacing / 2 - robot width / 2, where a wheel touches a row)"
-        )));
-    }
+    check_offset_bound(synth, &spec.poses)?;
+    prepare_out(synth, out)?;
+    progress.start(spec.frames as u64, "rendering");
+    let frames: Result<Vec<Frame>, SynthError> = (0..spec.frames)
+        .into_par_iter()
+        .map(|i| {
+            let r = synth.render_frame(spec.seed, i as u64, &spec.poses)?;
+            let frame = write_frame(out, i, &r, splits[i], None)?;
+            progress.inc(1);
+            Ok(frame)
+        })
+        .collect();
+    let frames = frames?;
+    progress.finish();
+    finish_out(synth, out, frames)
+}
+
+/// Remove a stale `dataset.json` and `imu.jsonl` and create the image folders.
+fn prepare_out(synth: &Synthesizer, out: &Path) -> Result<(), SynthError> {
     let stereo = synth.rig.camera.is_stereo();
     // A dataset.json already there describes the images about to be replaced: remove it first,
     // so that a run killed while rendering leaves no dataset whose labels are not its images'.
-    let manifest = out.join("dataset.json");
-    match std::fs::remove_file(&manifest) {
-        Ok(()) => {}
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-        Err(source) => {
-            return Err(SynthError::Io {
-                path: manifest,
-                source,
-            });
+    // An imu.jsonl of an earlier sequence does not belong to the new frames either.
+    for stale in ["dataset.json", IMU_FILE] {
+        let path = out.join(stale);
+        match std::fs::remove_file(&path) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(source) => return Err(SynthError::Io { path, source }),
         }
     }
     for sub in ["left", "right"].iter().take(if stereo { 2 } else { 1 }) {
         let dir = out.join(sub);
         std::fs::create_dir_all(&dir).map_err(|source| SynthError::Io { path: dir, source })?;
     }
-    progress.start(spec.frames as u64, "rendering");
-    let frames: Result<Vec<Frame>, SynthError> = (0..spec.frames)
-        .into_par_iter()
-        .map(|i| {
-            let r = synth.render_frame(spec.seed, i as u64, &spec.poses)?;
-            let id = format!("{i:06}");
-            let left_rel = format!("left/{id}.png");
-            let left_path = out.join(&left_rel);
-            write_file(&left_path, &encode_png(&r.images.left, &left_path)?)?;
-            let right_rel = match &r.images.right {
-                Some(img) => {
-                    let rel = format!("right/{id}.png");
-                    let path = out.join(&rel);
-                    write_file(&path, &encode_png(img, &path)?)?;
-                    Some(rel)
-                }
-                None => None,
-            };
-            progress.inc(1);
-            Ok(Frame {
-                id,
-                left: left_rel,
-                right: right_rel,
-                imu_roll_deg: Some(r.imu_roll_deg),
-                split: splits[i],
-                keypoints: Some(FrameKeypoints {
-                    left: r.keypoints.left,
-                    right: r.keypoints.right,
-                }),
-                pose: Some(PoseRecord::from_pose(&r.pose)),
-                stamp_ns: None,
-            })
-        })
-        .collect();
-    let frames = frames?;
-    progress.finish();
+    Ok(())
+}
+
+/// Write frame `i`'s images and return its `dataset.json` record.
+fn write_frame(
+    out: &Path,
+    i: usize,
+    r: &RenderedFrame,
+    split: Split,
+    stamp_ns: Option<i64>,
+) -> Result<Frame, SynthError> {
+    let id = format!("{i:06}");
+    let left_rel = format!("left/{id}.png");
+    let left_path = out.join(&left_rel);
+    write_file(&left_path, &encode_png(&r.images.left, &left_path)?)?;
+    let right_rel = match &r.images.right {
+        Some(img) => {
+            let rel = format!("right/{id}.png");
+            let path = out.join(&rel);
+            write_file(&path, &encode_png(img, &path)?)?;
+            Some(rel)
+        }
+        None => None,
+    };
+    Ok(Frame {
+        id,
+        left: left_rel,
+        right: right_rel,
+        imu_roll_deg: Some(r.imu_roll_deg),
+        split,
+        keypoints: Some(FrameKeypoints {
+            left: r.keypoints.left,
+            right: r.keypoints.right,
+        }),
+        pose: Some(PoseRecord::from_pose(&r.pose)),
+        stamp_ns,
+    })
+}
+
+/// Write `domain.json` and, last, `dataset.json`.
+fn finish_out(synth: &Synthesizer, out: &Path, frames: Vec<Frame>) -> Result<Dataset, SynthError> {
     let dataset = Dataset {
         format: FORMAT_VERSION.to_string(),
         name: synth.domain.name.clone(),
@@ -458,4 +472,105 @@ pub fn generate(
         .map_err(|e| SynthError::Request(format!("cannot serialise dataset.json: {e}")))?;
     write_file(&out.join("dataset.json"), json.as_bytes())?;
     Ok(dataset)
+}
+
+/// The IMU file of a sequence dataset (JSON lines of [`ImuSample`]).
+pub const IMU_FILE: &str = "imu.jsonl";
+
+fn check_offset_bound(synth: &Synthesizer, poses: &PoseRanges) -> Result<(), SynthError> {
+    let physical = synth.rig.field.max_lateral_offset_m();
+    if let Some(m) = poses.max_offset_m
+        && !(m <= physical)
+    {
+        return Err(SynthError::Request(format!(
+            "--max-offset-m {m} is beyond the physical bound {physical:.3} m of this rig \
+             (row spacing / 2 - robot width / 2, where a wheel touches a row)"
+        )));
+    }
+    Ok(())
+}
+
+/// What to render as a continuous drive.
+#[derive(Debug, Clone)]
+pub struct SequenceSpec {
+    /// Sequence seed (trajectory, IMU and every frame's scene).
+    pub seed: u64,
+    /// Duration and rates.
+    pub timing: SequenceTiming,
+    /// Split assignment (consecutive blocks of frames, in time order).
+    pub splits: SplitPlan,
+    /// Bounds of the drive and the IMU noise.
+    pub poses: PoseRanges,
+}
+
+impl Synthesizer {
+    /// Labels and images at a given `pose` (labels exactly as [`Synthesizer::render_frame`]
+    /// computes them: `stereo_keypoints` of the rig at the pose). `index` names the frame in
+    /// errors.
+    pub fn render_at(
+        &self,
+        pose: Pose,
+        imu_roll_deg: f64,
+        seed: u64,
+        index: u64,
+    ) -> Result<RenderedFrame, SynthError> {
+        let keypoints =
+            stereo_keypoints(&self.rig, &pose).map_err(|source| SynthError::Geometry {
+                frame: index,
+                source,
+            })?;
+        let images = self.render_pose(&pose, seed);
+        Ok(RenderedFrame {
+            pose,
+            imu_roll_deg,
+            keypoints,
+            images,
+        })
+    }
+}
+
+/// Render a continuous drive into `out`: frames at `timing.fps` with `stamp_ns`, each at the
+/// trajectory's pose at its stamp, `imu_roll_deg` the IMU roll interpolated at the stamp, and
+/// the IMU samples in `imu.jsonl`. Frame `i`'s scene is drawn from `frame_seed(seed, i)`.
+pub fn generate_sequence(
+    synth: &Synthesizer,
+    spec: &SequenceSpec,
+    out: &Path,
+    progress: &dyn Progress,
+) -> Result<(Dataset, ImuTrace), SynthError> {
+    spec.poses.validate()?;
+    spec.timing.validate()?;
+    let n = spec.timing.frames();
+    let splits = spec.splits.assign(n)?;
+    check_offset_bound(synth, &spec.poses)?;
+    let trajectory = Trajectory::new(
+        spec.seed,
+        &spec.poses,
+        synth.rig.field.max_lateral_offset_m(),
+    )?;
+    let imu = ImuTrace::simulate(
+        &trajectory,
+        &spec.timing,
+        spec.poses.imu_sigma_deg,
+        spec.seed,
+    );
+    prepare_out(synth, out)?;
+    progress.start(n as u64, "rendering");
+    let frames: Result<Vec<Frame>, SynthError> = (0..n)
+        .into_par_iter()
+        .map(|i| {
+            let stamp = spec.timing.frame_stamp_ns(i);
+            let pose = trajectory.pose_at((stamp - T0_NS) as f64 * 1e-9);
+            let roll = imu.roll_at(stamp).unwrap_or(pose.roll.to_degrees());
+            let r = synth.render_at(pose, roll, frame_seed(spec.seed, i as u64), i as u64)?;
+            let frame = write_frame(out, i, &r, splits[i], Some(stamp))?;
+            progress.inc(1);
+            Ok(frame)
+        })
+        .collect();
+    let frames = frames?;
+    progress.finish();
+    write_file(&out.join(IMU_FILE), imu.to_jsonl()?.as_bytes())?;
+    let dataset = finish_out(synth, out, frames)?;
+    Ok((dataset, imu))
 }

@@ -10,13 +10,15 @@
 //! geometry that places the plants, so pixels and labels agree.
 //!
 //! [`generate()`] writes an `adacrop-dataset/1` folder, in parallel and deterministically: frame
-//! `i` depends only on `(seed, i)`.
+//! `i` depends only on `(seed, i)`. [`generate_sequence`] renders a continuous drive instead
+//! (trajectory and IMU in [`drive`]): stamped frames and an `imu.jsonl`.
 //!
 //! [`random_domain`] draws a plausible random field for a seed from the ranges in
 //! [`RANDOM_RANGES`] (corn or orchard, growth, senescence, soil, light, sensor).
 
 pub mod color;
 pub mod domain;
+pub mod drive;
 pub mod error;
 pub mod generate;
 mod math;
@@ -26,10 +28,11 @@ mod scene;
 pub mod texture;
 
 pub use domain::{Domain, Plant, available_domains, domain_dirs};
+pub use drive::{ImuSample, ImuTrace, SequenceTiming, Trajectory};
 pub use error::SynthError;
 pub use generate::{
-    GenerateSpec, PoseRanges, RenderOptions, RenderedFrame, SplitPlan, StereoImages, Synthesizer,
-    frame_seed, generate,
+    GenerateSpec, IMU_FILE, PoseRanges, RenderOptions, RenderedFrame, SequenceSpec, SplitPlan,
+    StereoImages, Synthesizer, frame_seed, generate, generate_sequence,
 };
 pub use random::{
     ORCHARD_RIG_JSON, RANDOM_RANGES, RandomRanges, needs_orchard_rig, orchard_rig, random_domain,

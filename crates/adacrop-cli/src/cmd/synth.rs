@@ -1,10 +1,14 @@
 //! `adacrop synth`: render a synthetic stereo under-canopy field dataset with exact labels, from a
-//! shipped domain, a domain file or a random field (`--domain random`).
+//! shipped domain, a domain file or a random field (`--domain random`); independent random poses
+//! (`--frames`) or a continuous drive along the rows (`--sequence --seconds`).
 
 use std::path::PathBuf;
 
 use adacrop_geometry::Rig;
-use adacrop_synth::{Domain, GenerateSpec, PoseRanges, RenderOptions, SplitPlan, Synthesizer};
+use adacrop_synth::{
+    Domain, GenerateSpec, PoseRanges, RenderOptions, SequenceSpec, SequenceTiming, SplitPlan,
+    Synthesizer,
+};
 use anyhow::Context;
 
 use crate::progress::Bar;
@@ -18,9 +22,26 @@ pub struct Args {
     /// given).
     #[arg(long)]
     pub domain: String,
-    /// Number of frames to render (1 to 10,000,000).
-    #[arg(long, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=10_000_000))]
-    pub frames: usize,
+    /// Number of frames to render at independent random poses (1 to 10,000,000).
+    #[arg(long, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=10_000_000),
+          required_unless_present = "sequence", conflicts_with = "sequence")]
+    pub frames: Option<usize>,
+    /// Render a continuous drive along the rows instead of independent poses: the lateral offset
+    /// follows smooth low-frequency waves at 0.5 m/s with heading = the path's slope, pitch and
+    /// roll follow ground bumps (all within the range flags); frames carry `stamp_ns` at --fps,
+    /// and the IMU (roll, pitch; noise --imu-sigma-deg plus a bias per sequence of at most
+    /// that size) is written to imu.jsonl at --imu-hz. Needs --seconds.
+    #[arg(long, requires = "seconds")]
+    pub sequence: bool,
+    /// Length of the drive, seconds (--sequence; > 0).
+    #[arg(long, requires = "sequence")]
+    pub seconds: Option<f64>,
+    /// Camera frame rate of the drive, Hz (--sequence; > 0).
+    #[arg(long, default_value_t = 15.0)]
+    pub fps: f64,
+    /// IMU sample rate of the drive, Hz (--sequence; at least --fps).
+    #[arg(long, default_value_t = 200.0)]
+    pub imu_hz: f64,
     /// Dataset seed (same seed, domain and rig = byte-identical output).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -43,7 +64,7 @@ pub struct Args {
     /// s/2 - robot_width/2, where a wheel touches a row; larger values are refused).
     #[arg(long)]
     pub max_offset_m: Option<f64>,
-    /// Largest |heading|, degrees.
+    /// Largest |heading|, degrees (a bound, never exceeded, with --sequence).
     #[arg(long, default_value_t = 15.0)]
     pub heading_deg: f64,
     /// Largest |pitch|, degrees.
@@ -62,7 +83,23 @@ pub struct Args {
 
 /// Run the subcommand.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    anyhow::ensure!(args.frames >= 1, "--frames must be at least 1");
+    let sequence = if args.sequence {
+        let timing = SequenceTiming {
+            seconds: args.seconds.unwrap_or(0.0),
+            fps: args.fps,
+            imu_hz: args.imu_hz,
+        };
+        timing.validate()?;
+        Some(timing)
+    } else {
+        None
+    };
+    let frames = match (&sequence, args.frames) {
+        (Some(t), _) => t.frames(),
+        (None, Some(n)) => n,
+        (None, None) => anyhow::bail!("--frames N or --sequence --seconds S is required"),
+    };
+    anyhow::ensure!(frames >= 1, "--frames must be at least 1");
     let random = args.domain == "random";
     let domain = if random {
         adacrop_synth::random_domain(args.seed)
@@ -84,7 +121,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         None => SplitPlan::default(),
     };
     let spec = GenerateSpec {
-        frames: args.frames,
+        frames,
         seed: args.seed,
         splits,
         poses: PoseRanges {
@@ -138,8 +175,28 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         String::new()
     };
     let bar = Bar::new();
-    let dataset = adacrop_synth::generate(&synth, &spec, &args.out, &bar)
-        .with_context(|| format!("rendering into {}", args.out.display()))?;
+    let dataset = match sequence {
+        Some(timing) => {
+            let seq = SequenceSpec {
+                seed: spec.seed,
+                timing,
+                splits: spec.splits.clone(),
+                poses: spec.poses,
+            };
+            let (dataset, imu) = adacrop_synth::generate_sequence(&synth, &seq, &args.out, &bar)
+                .with_context(|| format!("rendering into {}", args.out.display()))?;
+            eprintln!(
+                "wrote {} IMU samples at {} Hz to {} (roll bias {:+.3} deg)",
+                imu.samples.len(),
+                timing.imu_hz,
+                args.out.join(adacrop_synth::IMU_FILE).display(),
+                imu.roll_bias_deg
+            );
+            dataset
+        }
+        None => adacrop_synth::generate(&synth, &spec, &args.out, &bar)
+            .with_context(|| format!("rendering into {}", args.out.display()))?,
+    };
     let count = |s: adacrop_data::Split| dataset.frames.iter().filter(|f| f.split == s).count();
     eprintln!(
         "wrote {} frames of `{}`{what} to {} (train {}, adapt {}, val {}; row spacing {} m)",
