@@ -474,7 +474,7 @@ fn finish_out(synth: &Synthesizer, out: &Path, frames: Vec<Frame>) -> Result<Dat
     Ok(dataset)
 }
 
-/// The IMU file of a sequence dataset (JSON lines of [`ImuSample`]).
+/// The IMU file of a sequence dataset (JSON lines of [`crate::drive::ImuSample`]).
 pub const IMU_FILE: &str = "imu.jsonl";
 
 fn check_offset_bound(synth: &Synthesizer, poses: &PoseRanges) -> Result<(), SynthError> {
