@@ -45,6 +45,7 @@ pub mod pixels;
 pub mod roll;
 mod ros1;
 mod sqlite;
+pub mod writer;
 
 pub use bag::{Bag, BagMessage, ReadOutcome, Storage, TopicInfo, Truncation};
 pub use camera::{RigParts, stereo_camera};
@@ -52,3 +53,4 @@ pub use error::BagError;
 pub use foxglove::{FramePrediction, write_predictions_mcap};
 pub use import::{CameraSource, ImportSpec, ImportSummary, SplitPlan, import, sibling_camera_info};
 pub use roll::{Attitude, ImuMount};
+pub use writer::{BagSummary, BagWriter, ImuReading, WriterError, write_sequence_bag};
