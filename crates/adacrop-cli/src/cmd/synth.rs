@@ -1,9 +1,11 @@
 //! `adacrop synth`: render a synthetic stereo under-canopy field dataset with exact labels, from a
 //! shipped domain, a domain file or a random field (`--domain random`); independent random poses
-//! (`--frames`) or a continuous drive along the rows (`--sequence --seconds`).
+//! (`--frames`) or a continuous drive along the rows (`--sequence --seconds`), optionally also
+//! written as a rosbag2 MCAP file (`--bag`).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
+use adacrop_bag::ImuReading;
 use adacrop_geometry::Rig;
 use adacrop_synth::{
     Domain, GenerateSpec, PoseRanges, RenderOptions, SequenceSpec, SequenceTiming, SplitPlan,
@@ -42,6 +44,14 @@ pub struct Args {
     /// IMU sample rate of the drive, Hz (--sequence; at least --fps).
     #[arg(long, default_value_t = 200.0)]
     pub imu_hz: f64,
+    /// Also write the drive as a rosbag2 MCAP file (--sequence only), as `ros2 bag record -s
+    /// mcap` would have recorded it: sensor_msgs/Image rgb8 on /stereo/left/image_raw and
+    /// /stereo/right/image_raw, sensor_msgs/CameraInfo (zero distortion, the rig's P) on
+    /// /stereo/left/camera_info and /stereo/right/camera_info once per frame at its stamp, and
+    /// sensor_msgs/Imu (orientation from the IMU's roll and pitch, gravity in
+    /// linear_acceleration) on /imu/data per IMU sample. `adacrop import rosbag` reads it back.
+    #[arg(long, value_name = "OUT.mcap", requires = "sequence")]
+    pub bag: Option<PathBuf>,
     /// Dataset seed (same seed, domain and rig = byte-identical output).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -134,6 +144,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     // Validate everything cheap before the texture is painted.
     spec.poses.validate()?;
+    if let Some(path) = &args.bag {
+        check_bag_path(path)?;
+    }
     spec.splits.assign(spec.frames)?;
     let synth = Synthesizer::new(
         domain,
@@ -192,6 +205,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 args.out.join(adacrop_synth::IMU_FILE).display(),
                 imu.roll_bias_deg
             );
+            if let Some(path) = &args.bag {
+                write_bag(&args.out, &dataset, &imu, path)?;
+            }
             dataset
         }
         None => adacrop_synth::generate(&synth, &spec, &args.out, &bar)
@@ -207,6 +223,58 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         count(adacrop_data::Split::Adapt),
         count(adacrop_data::Split::Val),
         dataset.rig.field.row_spacing_m
+    );
+    Ok(())
+}
+
+/// Refuse a `--bag` path whose folder does not exist or that is a folder, before rendering.
+fn check_bag_path(path: &Path) -> anyhow::Result<()> {
+    let dir = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    anyhow::ensure!(
+        dir.is_dir(),
+        "--bag {}: the folder {} does not exist",
+        path.display(),
+        dir.display()
+    );
+    anyhow::ensure!(
+        !path.is_dir(),
+        "--bag {}: is a folder; give the .mcap file to write",
+        path.display()
+    );
+    Ok(())
+}
+
+/// Write the drive in `out` as the rosbag2 MCAP file `path`.
+fn write_bag(
+    out: &Path,
+    dataset: &adacrop_data::Dataset,
+    imu: &adacrop_synth::ImuTrace,
+    path: &Path,
+) -> anyhow::Result<()> {
+    let readings: Vec<ImuReading> = imu
+        .samples
+        .iter()
+        .map(|s| ImuReading {
+            stamp_ns: s.stamp_ns,
+            roll_deg: s.roll_deg,
+            pitch_deg: s.pitch_deg,
+        })
+        .collect();
+    let summary = adacrop_bag::write_sequence_bag(out, dataset, &readings, path, &Bar::new())
+        .with_context(|| format!("writing the bag {}", path.display()))?;
+    let topics: Vec<String> = summary
+        .topics
+        .iter()
+        .map(|(topic, n)| format!("{topic} {n}"))
+        .collect();
+    eprintln!(
+        "wrote {} messages to {} ({})",
+        summary.messages,
+        path.display(),
+        topics.join(", ")
     );
     Ok(())
 }
