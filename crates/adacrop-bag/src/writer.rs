@@ -93,6 +93,14 @@ pub enum WriterError {
         /// The type asked for.
         requested: String,
     },
+    /// A message type this writer has no schema for.
+    #[error("{topic}: no schema for message type {type_name}")]
+    UnknownType {
+        /// The topic.
+        topic: String,
+        /// The type asked for.
+        type_name: String,
+    },
     /// A dataset image could not be read.
     #[error("{path}: cannot read the image: {message}")]
     Image {
@@ -276,8 +284,9 @@ impl BagWriter {
     /// schema and channel.
     ///
     /// Errors: [`WriterError::Stamp`] for a stamp outside `0 ..= 2^31 s`,
-    /// [`WriterError::TopicType`] when the topic already carries another type or the type is
-    /// none of the four, [`WriterError::Mcap`] when the encoder fails.
+    /// [`WriterError::TopicType`] when the topic already carries another type,
+    /// [`WriterError::UnknownType`] for a type that is none of the four, [`WriterError::Mcap`]
+    /// when the encoder fails.
     pub fn write_message(
         &mut self,
         topic: &str,
@@ -304,10 +313,9 @@ impl BagWriter {
                 });
             }
             None => {
-                let text = full_schema_text(type_name).ok_or_else(|| WriterError::TopicType {
+                let text = full_schema_text(type_name).ok_or_else(|| WriterError::UnknownType {
                     topic: topic.to_string(),
-                    existing: "(none)".into(),
-                    requested: format!("{type_name} (not a type this writer knows)"),
+                    type_name: type_name.to_string(),
                 })?;
                 let schema = writer.add_schema(type_name, "ros2msg", text.as_bytes())?;
                 let metadata =

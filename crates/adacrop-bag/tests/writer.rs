@@ -180,7 +180,7 @@ fn bad_messages_fail_typed_and_leave_no_file() -> TestResult {
     );
     assert!(matches!(
         bag.write_message("/x", "std_msgs/msg/String", 0, &[]),
-        Err(WriterError::TopicType { .. })
+        Err(WriterError::UnknownType { .. })
     ));
     // Dropped unfinished: neither the bag nor its temporary file remains.
     assert_eq!(names(dir.path())?.len(), 1);
