@@ -1,5 +1,6 @@
-//! The rig of an imported dataset: the stereo camera from the bag's `camera_info` (rectified
-//! streams only) or from the rig parts file, plus the parts a bag cannot know (mount, field).
+//! The rig of an imported dataset: the stereo camera from the bag's `camera_info` (the
+//! rectified camera `P`; raw streams are rectified to it on import, [`crate::rectify`]) or from
+//! the rig parts file, plus the parts a bag cannot know (mount, field).
 //!
 //! A rig parts file is a JSON object with `mount` and `field` (as in the rig schema,
 //! `configs/rigs/*.json`) and optionally `camera`; when `camera` is given it is used and the
@@ -91,13 +92,15 @@ impl RigParts {
 
 /// The rectified stereo camera a pair of camera_info messages describes: `fx, fy, cx, cy` from
 /// the left `P`, baseline `(P_left[3] - P_right[3]) / fx` (ROS puts `-fx * B` in the right
-/// camera's `P[3]` and 0 in the left's).
+/// camera's `P[3]` and 0 in the left's). This is the camera of the images as written: raw
+/// streams (non-zero `D`) are rectified to `P` on import
+/// ([`crate::rectify::stereo_rectification`], which checks their distortion).
 pub fn stereo_camera(
     left: (&str, &CameraInfo),
     right: (&str, &CameraInfo),
 ) -> Result<StereoCamera, BagError> {
     for (topic, info) in [left, right] {
-        check_rectified(topic, info)?;
+        check_camera_info(topic, info)?;
     }
     let (lt, l) = left;
     let (rt, r) = right;
@@ -144,18 +147,11 @@ pub fn stereo_camera(
     })
 }
 
-fn check_rectified(topic: &str, info: &CameraInfo) -> Result<(), BagError> {
+fn check_camera_info(topic: &str, info: &CameraInfo) -> Result<(), BagError> {
     let bad = |problem: String| BagError::CameraInfo {
         topic: topic.to_string(),
         problem,
     };
-    if info.d.iter().any(|&d| d != 0.0) {
-        return Err(BagError::Distorted {
-            topic: topic.to_string(),
-            model: info.distortion_model.clone(),
-            d: info.d.clone(),
-        });
-    }
     if info.width == 0 || info.height == 0 {
         return Err(bad(format!("image size is {}x{}", info.width, info.height)));
     }
@@ -221,17 +217,15 @@ mod tests {
     }
 
     #[test]
-    fn distorted_swapped_and_mismatched_are_refused() {
+    fn distorted_streams_give_p_and_swapped_and_mismatched_are_refused() {
         let msg =
             |r: Result<StereoCamera, BagError>| r.err().map(|e| e.to_string()).unwrap_or_default();
-        let m = msg(stereo_camera(
+        // A raw stream's camera is its P (the images are rectified to it on import).
+        let raw = stereo_camera(
             ("l", &info(0.0, vec![0.1, 0.0, 0.0, 0.0, 0.0])),
-            ("r", &info(-21.24, vec![])),
-        ));
-        assert!(
-            m.contains("distorted stream (plumb_bob D=[0.1") && m.contains("not supported yet"),
-            "{m}"
+            ("r", &info(-21.24, vec![-0.1, 0.02, 0.0, 0.0, 0.0])),
         );
+        assert_eq!(raw.ok().map(|c| (c.fx, c.cx)), Some((177.0, 160.0)));
         let m = msg(stereo_camera(
             ("l", &info(-21.24, vec![])),
             ("r", &info(0.0, vec![])),

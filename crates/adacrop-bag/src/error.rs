@@ -165,19 +165,28 @@ pub enum BagError {
         /// Right (width, height).
         right: (u32, u32),
     },
-    /// The camera_info describes an unrectified (distorted) stream.
-    #[error(
-        "{topic}: distorted stream ({model} D={d:?}) — rectification on import is not supported \
-         yet; record the rectified topics, or, if these images are already rectified, give the \
-         camera in --rig-parts"
-    )]
-    Distorted {
+    /// The camera_info describes a raw (distorted) stream that cannot be rectified: an unknown
+    /// distortion model, bad coefficients, or a `K`, `R` or `P` that is no camera.
+    #[error("{topic}: cannot rectify the raw stream ({model} D={d:?}): {source}")]
+    Rectify {
         /// The camera_info topic.
         topic: String,
         /// Its distortion model.
         model: String,
         /// Its coefficients.
         d: Vec<f64>,
+        /// The cause.
+        source: Box<crate::rectify::RectifyError>,
+    },
+    /// A raw image could not be rectified (it is not of its camera_info's size).
+    #[error("{topic}: image at stamp {stamp_ns} ns: {source}")]
+    RectifyImage {
+        /// The image topic.
+        topic: String,
+        /// The header stamp.
+        stamp_ns: i64,
+        /// The cause.
+        source: Box<crate::rectify::RectifyError>,
     },
     /// A camera_info that cannot give a rectified stereo camera.
     #[error("{topic}: {problem}")]

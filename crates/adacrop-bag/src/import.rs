@@ -1,8 +1,9 @@
 //! `import`: a rosbag2 recording of a stereo camera (and IMU) to an `adacrop-dataset/1` folder.
 //!
 //! One pass over the bag: image messages are paired by header stamp ([`crate::pair`]), each
-//! pair gets the IMU roll at its left stamp ([`crate::roll`]), and pairs are decoded, checked
-//! and written as PNGs in parallel in bounded batches. Everything is written to a temporary
+//! pair gets the IMU roll at its left stamp ([`crate::roll`]), and pairs are decoded, checked,
+//! rectified when the camera_info describes raw streams ([`crate::rectify`]), and written as
+//! PNGs in parallel in bounded batches. Everything is written to a temporary
 //! folder beside `--out`, renamed to it at the end; on an error it is removed.
 
 use std::collections::VecDeque;
@@ -10,7 +11,7 @@ use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 
 use adacrop_data::{Dataset, Frame, Progress, Split};
-use adacrop_geometry::Rig;
+use adacrop_geometry::{DistortionModel, Rig};
 use image::RgbImage;
 use rayon::prelude::*;
 
@@ -20,6 +21,7 @@ use crate::error::BagError;
 use crate::messages::{self, CameraInfo, CompressedImage, Header, Image, Imu, Wire};
 use crate::pair::{Pair, Pairer, Stamped};
 use crate::pixels::{compressed_to_rgb, raw_to_rgb};
+use crate::rectify::{StereoRectification, stereo_rectification};
 use crate::roll::{Attitude, ImuMount, MAX_GAP_NS, RollTrack};
 
 /// Contiguous split blocks in time order, as fractions of the written frames.
@@ -173,6 +175,10 @@ pub struct ImportSummary {
     pub rig: Rig,
     /// Where its camera came from.
     pub camera: CameraSource,
+    /// For raw streams (non-zero `D` in camera_info), rectified on import: per camera (left,
+    /// right) the distortion model undone and the share of output pixels that see the raw
+    /// image; `None` for rectified streams.
+    pub rectified: Option<[(DistortionModel, f64); 2]>,
     /// Files that stopped early.
     pub truncated: Vec<Truncation>,
     /// Remarks (e.g. a bag without index that was scanned).
@@ -247,6 +253,13 @@ impl ImportSummary {
             self.rig.field.row_spacing_m,
             self.rig.field.robot_width_m
         ));
+        if let Some([(lm, lc), (rm, rc)]) = &self.rectified {
+            lines.push(format!(
+                "rectified: raw streams undistorted to P's pinhole (left {lm}, {:.1} % of pixels see the raw image; right {rm}, {:.1} %)",
+                100.0 * lc,
+                100.0 * rc
+            ));
+        }
         for t in &self.truncated {
             lines.push(format!("truncated: {t}; imported what was readable"));
         }
@@ -412,13 +425,18 @@ pub fn import(spec: &ImportSpec, progress: &dyn Progress) -> Result<ImportSummar
         spec,
         infos.as_ref().map(|(l, r)| (l.as_str(), r.as_str())),
     )?;
-    let (camera, source) = match &infos {
+    let (camera, source, rectification) = match &infos {
         Some((l, r)) => {
             let (li, ri) = first_camera_infos(&bag, l, r)?;
             let camera = stereo_camera((l, &li), (r, &ri))?;
-            (Some(camera), CameraSource::CameraInfo(l.clone(), r.clone()))
+            let rectification = stereo_rectification((l, &li), (r, &ri))?;
+            (
+                Some(camera),
+                CameraSource::CameraInfo(l.clone(), r.clone()),
+                rectification,
+            )
         }
-        None => (None, CameraSource::RigParts),
+        None => (None, CameraSource::RigParts, None),
     };
     let rig = spec.rig_parts.rig(camera.as_ref())?;
     let camera_name = match &source {
@@ -435,6 +453,7 @@ pub fn import(spec: &ImportSpec, progress: &dyn Progress) -> Result<ImportSummar
             })?;
         }
         let mut run = Run::new(spec, &bag, &rig, kinds, camera_name, &temp);
+        run.rectification = rectification;
         let totals: Option<u64> = run
             .topics
             .iter()
@@ -575,6 +594,8 @@ struct Run<'a> {
     wires: [Wire; 3],
     camera_size: (u32, u32),
     camera_name: String,
+    /// The maps of raw streams, built once per camera.
+    rectification: Option<StereoRectification>,
     dir: &'a Path,
     pairer: Pairer,
     track: Option<RollTrack>,
@@ -615,6 +636,7 @@ impl<'a> Run<'a> {
             wires,
             camera_size: (rig.camera.width, rig.camera.height),
             camera_name,
+            rectification: None,
             dir,
             pairer: Pairer::new((spec.max_skew_ms * 1e6).round() as i64),
             track: spec.imu.as_ref().map(|_| RollTrack::new()),
@@ -827,6 +849,23 @@ impl<'a> Run<'a> {
                 camera: self.camera_name.clone(),
             });
         }
+        let (left, right) = match &self.rectification {
+            None => (left, right),
+            Some(maps) => {
+                let rectify = |side: usize, map: &crate::rectify::RectifyMap, image: &RgbImage| {
+                    map.apply(image).map_err(|source| BagError::RectifyImage {
+                        topic: self.topics[side].clone(),
+                        stamp_ns: r.left.stamp_ns,
+                        source: Box::new(source),
+                    })
+                };
+                let (l, rr) = rayon::join(
+                    || rectify(0, &maps.left, &left),
+                    || rectify(1, &maps.right, &right),
+                );
+                (l?, rr?)
+            }
+        };
         for (side, image) in [("left", &left), ("right", &right)] {
             let path = self.dir.join(image_path(side, index));
             let png = adacrop_data::encode_png(image, false).map_err(|e| BagError::Encode {
@@ -892,6 +931,17 @@ impl<'a> Run<'a> {
             }
         }
         let roll_known = self.written.iter().filter(|w| w.roll_deg.is_some()).count();
+        let mut notes = bag.notes().to_vec();
+        if self.rectification.is_some() {
+            for topic in &self.topics[..2] {
+                let name = topic.rsplit('/').next().unwrap_or(topic);
+                if name.contains("rect") {
+                    notes.push(format!(
+                        "{topic} is named as a rectified topic, but its camera_info has a non-zero D, so it was rectified on import; if its images were rectified already, import again with the rectified `camera` in --rig-parts"
+                    ));
+                }
+            }
+        }
         Ok(ImportSummary {
             out: self.dir.to_path_buf(),
             storage: bag.storage(),
@@ -912,8 +962,14 @@ impl<'a> Run<'a> {
             splits: split_counts,
             rig,
             camera,
+            rectified: self.rectification.as_ref().map(|m| {
+                [
+                    (m.left.model(), m.left.coverage()),
+                    (m.right.model(), m.right.coverage()),
+                ]
+            }),
             truncated,
-            notes: bag.notes().to_vec(),
+            notes,
             max_skew_ms: spec.max_skew_ms,
         })
     }

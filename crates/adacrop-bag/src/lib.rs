@@ -42,6 +42,7 @@ mod mcap;
 pub mod messages;
 pub mod pair;
 pub mod pixels;
+pub mod rectify;
 pub mod roll;
 mod ros1;
 mod sqlite;

@@ -11,12 +11,14 @@
 //! (pitch/heading from the VP, `canonical_from_image`), [`prior`] (the geometric prior),
 //! [`pseudo_label`] (pseudo-label selection and transfer), [`navigation`] (heading and offset for
 //! a controller), [`projection`] (exact keypoints of a pose), [`rig`] (the rig JSON),
-//! [`row_lines`] (keypoints from two drawn crop rows: total-least-squares lines).
+//! [`row_lines`] (keypoints from two drawn crop rows: total-least-squares lines), [`distortion`]
+//! (the lens distortion models of raw cameras, for rectification on import).
 //!
 //! Transforms are named `target_from_source`, so `p_world = world_from_camera * p_camera` reads
 //! right to left.
 
 pub mod canonical;
+pub mod distortion;
 pub mod error;
 pub mod homography;
 pub mod keypoints;
@@ -31,6 +33,7 @@ pub mod row_lines;
 mod test_util;
 
 pub use canonical::{canonical_triangle, canonical_triangle_at};
+pub use distortion::{Distortion, DistortionError, DistortionModel};
 pub use error::GeometryError;
 pub use homography::{
     canonical_from_image, canonical_from_image_triple, image_from_canonical,
