@@ -1,5 +1,6 @@
 //! `adacrop import`: bring a robot recording into the dataset format. `import rosbag` reads a
-//! rosbag2 bag (folder, .mcap or .db3) or a ROS 1 .bag of a rectified stereo camera and an IMU.
+//! rosbag2 bag (folder, .mcap or .db3) or a ROS 1 .bag of a stereo camera (rectified or raw
+//! streams) and an IMU.
 
 use std::path::PathBuf;
 
@@ -18,13 +19,15 @@ pub struct Args {
 /// What to import from.
 #[derive(Debug, clap::Subcommand)]
 pub enum Source {
-    /// A ROS 2 bag (rosbag2 folder, .mcap or .db3) or a ROS 1 .bag of a rectified stereo camera
-    /// and an IMU
+    /// A ROS 2 bag (rosbag2 folder, .mcap or .db3) or a ROS 1 .bag of a stereo camera and an
+    /// IMU
     ///
     /// Pairs left and right images by header stamp, attaches the IMU roll at each left stamp
     /// and writes an unlabelled dataset (PNG pairs, dataset.json with the full rig). The camera
-    /// comes from the camera_info topics beside the image topics (rectified streams: all D
-    /// zero), or from a `camera` part in --rig-parts. See docs/real-data.md.
+    /// comes from the camera_info topics beside the image topics (fx fy cx cy and baseline from
+    /// P), or from a `camera` part in --rig-parts. Raw streams (non-zero D in camera_info) are
+    /// rectified to P with K D R on import: distortion models plumb_bob, rational_polynomial and
+    /// equidistant; any other is refused. See docs/real-data.md.
     Rosbag(RosbagArgs),
 }
 
