@@ -46,6 +46,9 @@ enum Command {
     Predict(cmd::predict::Args),
     /// Adapt a source checkpoint to an unlabelled stereo target (two-stage AdaCropFollow).
     Adapt(cmd::adapt::Args),
+    /// Follow a drive frame by frame while adapting online in the background (swaps only on
+    /// better label-free evidence).
+    Follow(cmd::follow::Args),
     /// The main job end to end: synthesise source and target fields, train, adapt, evaluate, report.
     Demo(cmd::demo::Args),
     /// Import a robot recording (a ROS 2 or ROS 1 bag) as an unlabelled stereo dataset.
@@ -65,6 +68,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Eval(args) => cmd::eval::run(args),
         Command::Predict(args) => cmd::predict::run(args),
         Command::Adapt(args) => cmd::adapt::run(args),
+        Command::Follow(args) => cmd::follow::run(args),
         Command::Demo(args) => cmd::demo::run(args),
         Command::Import(args) => cmd::import::run(args),
         Command::Labels(args) => cmd::labels::run(args),

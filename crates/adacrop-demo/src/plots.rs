@@ -152,3 +152,94 @@ pub fn plot_adapt_report(run: &AdaptRun, report: &AdaptReport) -> Result<(), Plo
     }
     Ok(())
 }
+
+/// Draw `follow.png` of a follow run: mean L1 per keypoint in windows over the drive (where
+/// the drive has labels), the model version predicting each frame (each step is a swap), and
+/// each frame's prediction latency, split by whether a background job was running.
+pub fn plot_follow_report(
+    path: &Path,
+    report: &adacrop_follow::FollowReport,
+    lines: &[adacrop_follow::PredictionLine],
+) -> Result<(), PlotError> {
+    let drive = Path::new(&report.source).file_name().map_or_else(
+        || report.source.clone(),
+        |n| n.to_string_lossy().into_owned(),
+    );
+    let t0 = lines.first().map_or(0, |l| l.stamp_ns);
+    let secs = |l: &adacrop_follow::PredictionLine| (l.stamp_ns - t0) as f64 * 1e-9;
+    let window = adacrop_follow::report::WINDOW_S;
+    let accuracy: Vec<Series> = (0..3)
+        .map(|k| Series {
+            name: adacrop_train::metrics::KEYPOINT_NAMES[k].replace('_', " "),
+            points: report
+                .windows
+                .iter()
+                .filter_map(|w| w.mean_l1_px.map(|l| (0.5 * (w.start_s + w.end_s), l[k])))
+                .collect(),
+        })
+        .collect();
+    let swaps = if report.swaps.is_empty() {
+        "no swap".to_string()
+    } else {
+        let at: Vec<String> = report
+            .swaps
+            .iter()
+            .map(|s| format!("{:.1} s", s.at_s))
+            .collect();
+        format!("swaps at {}", at.join(", "))
+    };
+    let version = Series {
+        name: "model version (0 = source)".into(),
+        points: lines
+            .iter()
+            .map(|l| (secs(l), l.model_version as f64))
+            .collect(),
+    };
+    let latency = |adapting: bool, name: &str| Series {
+        name: name.into(),
+        points: lines
+            .iter()
+            .filter(|l| l.adapting == adapting)
+            .filter_map(|l| l.latency_ms.map(|ms| (secs(l), ms)))
+            .collect(),
+    };
+    let mode = match (report.adapt, report.realtime) {
+        (false, _) => "no adaptation",
+        (true, true) => "adapting, real time",
+        (true, false) => "adapting, as fast as predicted",
+    };
+    line_panels(
+        path,
+        &[
+            Panel {
+                title: format!(
+                    "Follow on {drive} ({mode}): mean L1 per keypoint in {window:.0}-s windows ({swaps})"
+                ),
+                x_label: "time into the drive, window centre (s)".into(),
+                y_label: "mean L1 (px)".into(),
+                series: accuracy,
+                log_y: false,
+            },
+            Panel {
+                title: "Model predicting each frame (a step is a swap)".into(),
+                x_label: "time into the drive (s)".into(),
+                y_label: "model version".into(),
+                series: vec![version],
+                log_y: false,
+            },
+            Panel {
+                title: format!(
+                    "Prediction latency per frame ({} dropped of {})",
+                    report.dropped, report.frames
+                ),
+                x_label: "time into the drive (s)".into(),
+                y_label: "encoder + decoder + geometry (ms)".into(),
+                series: vec![
+                    latency(false, "no job running"),
+                    latency(true, "an adaptation job running"),
+                ],
+                log_y: false,
+            },
+        ],
+    )
+}

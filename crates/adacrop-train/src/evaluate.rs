@@ -321,6 +321,83 @@ fn ms(a: Instant, b: Instant) -> f64 {
     b.duration_since(a).as_secs_f64() * 1e3
 }
 
+/// One image through the inference path at batch 1, each part timed ([`FrameLatency`]).
+#[derive(Debug, Clone)]
+pub struct FramePrediction {
+    /// Predicted keypoints in the image's pixels.
+    pub keypoints: KeypointTriple,
+    /// Per keypoint (VP, left, right): the heatmap peak.
+    pub confidence: [f64; 3],
+    /// Heading (degrees) and lateral offset (metres), as `navigate` gave them.
+    pub navigation: (Option<f64>, Option<f64>),
+    /// The encoder's token grid of the image (`[D, h, w]`, flattened), when asked for.
+    pub features: Option<Vec<f32>>,
+    /// Time of each part.
+    pub latency: FrameLatency,
+}
+
+/// Predict one image with `decoder` (in inference mode: `KeypointDecoder::valid`) on
+/// `encoder`'s features, decode with `codec`, and ask `navigate` for its heading and offset;
+/// each part timed. With `keep_features`, the encoder's output is returned too.
+pub fn predict_frame(
+    decoder: &adacrop_model::decoder::KeypointDecoder,
+    codec: &adacrop_model::codec::HeatmapCodec,
+    encoder: &dyn Encoder,
+    image: &RgbImage,
+    navigate: impl FnOnce(&KeypointTriple) -> Navigation,
+    keep_features: bool,
+    device: &burn::tensor::Device,
+) -> Result<FramePrediction, TrainError> {
+    let (ih, iw) = encoder.input_size();
+    let shape = [1, encoder.dim(), ih / PATCH, iw / PATCH];
+    let per: usize = shape.iter().product();
+    let t0 = Instant::now();
+    let x = preprocess_items(&[(image, false)], (ih, iw), device)?;
+    let features = encoder.encode(x)?.into_data().try_into_vec_as::<f32>()?;
+    if features.len() != per {
+        return Err(TrainError::EncoderOutput {
+            got: features.len(),
+            images: 1,
+            per_image: per,
+        });
+    }
+    let t1 = Instant::now();
+    let kept = keep_features.then(|| features.clone());
+    let features = Tensor::from_data(TensorData::new(features, shape), device);
+    let heatmaps = decoder
+        .forward(features)
+        .into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()?;
+    let t2 = Instant::now();
+    let decoded = codec.decode(&heatmaps)?;
+    let navigation = navigate(&decoded.keypoints);
+    let t3 = Instant::now();
+    Ok(FramePrediction {
+        keypoints: decoded.keypoints,
+        confidence: decoded.confidence.map(f64::from),
+        navigation,
+        features: kept,
+        latency: FrameLatency {
+            encoder_ms: ms(t0, t1),
+            decoder_ms: ms(t1, t2),
+            codec_geometry_ms: ms(t2, t3),
+            total_ms: ms(t0, t3),
+        },
+    })
+}
+
+/// Heading (degrees) and lateral offset (metres) from `keypoints` of a `side` image with the
+/// IMU roll `roll_deg` and `rig`; `None` when the geometry is degenerate.
+pub fn navigation_of(
+    keypoints: &KeypointTriple,
+    roll_deg: f64,
+    rig: &Rig,
+    side: Side,
+) -> (Option<f64>, Option<f64>) {
+    navigation(keypoints, roll_deg, rig, side)
+}
+
 /// Predict `images` one at a time (batch 1), timing each part; `navigate(i, keypoints)` gives
 /// image `i`'s heading and offset. The first image is run once untimed first (warm-up).
 fn predict_timed(
@@ -332,41 +409,21 @@ fn predict_timed(
 ) -> Result<(Vec<Timed>, LatencySummary), TrainError> {
     let device = default_device();
     let decoder = model.decoder.valid();
-    let (ih, iw) = encoder.input_size();
-    let shape = [1, encoder.dim(), ih / PATCH, iw / PATCH];
-    let per: usize = shape.iter().product();
     let one = |i: usize, image: &RgbImage| -> Result<Timed, TrainError> {
-        let t0 = Instant::now();
-        let x = preprocess_items(&[(image, false)], (ih, iw), &device)?;
-        let features = encoder.encode(x)?.into_data().try_into_vec_as::<f32>()?;
-        if features.len() != per {
-            return Err(TrainError::EncoderOutput {
-                got: features.len(),
-                images: 1,
-                per_image: per,
-            });
-        }
-        let t1 = Instant::now();
-        let features = Tensor::from_data(TensorData::new(features, shape), &device);
-        let heatmaps = decoder
-            .forward(features)
-            .into_data()
-            .convert::<f32>()
-            .try_into_vec::<f32>()?;
-        let t2 = Instant::now();
-        let decoded = model.codec.decode(&heatmaps)?;
-        let nav = navigate(i, &decoded.keypoints);
-        let t3 = Instant::now();
+        let p = predict_frame(
+            &decoder,
+            &model.codec,
+            encoder,
+            image,
+            |k| navigate(i, k),
+            false,
+            &device,
+        )?;
         Ok(Timed {
-            keypoints: decoded.keypoints,
-            confidence: decoded.confidence.map(f64::from),
-            navigation: nav,
-            latency: FrameLatency {
-                encoder_ms: ms(t0, t1),
-                decoder_ms: ms(t1, t2),
-                codec_geometry_ms: ms(t2, t3),
-                total_ms: ms(t0, t3),
-            },
+            keypoints: p.keypoints,
+            confidence: p.confidence,
+            navigation: p.navigation,
+            latency: p.latency,
         })
     };
     let warmup = match images.first() {

@@ -4,6 +4,7 @@
 
 use std::collections::HashMap;
 use std::path::Path;
+use std::sync::Arc;
 
 use adacrop_data::{Dataset, Frame, Progress, Side, Split};
 use adacrop_geometry::KeypointTriple;
@@ -75,7 +76,8 @@ pub struct FeatureTable {
 }
 
 enum Store {
-    Memory(HashMap<(usize, bool), Vec<f32>>),
+    /// Shared rows: a table built from features held elsewhere copies none.
+    Memory(HashMap<(usize, bool), Arc<[f32]>>),
     Cache {
         /// Boxed: a cache handle is far larger than the in-memory variant.
         cache: Box<FeatureCache>,
@@ -128,11 +130,36 @@ impl FeatureTable {
                 });
             }
             for (item, row) in chunk.iter().zip(values.chunks(per)) {
-                rows.insert(*item, row.to_vec());
+                rows.insert(*item, Arc::from(row));
             }
             progress.inc(chunk.len() as u64);
         }
         progress.finish();
+        Ok(Self {
+            dim,
+            grid,
+            store: Store::Memory(rows),
+        })
+    }
+
+    /// A table of features already computed: `rows[(i, flipped)]` is image `i`'s token grid
+    /// (`dim * grid.0 * grid.1` values, channel-major as the encoders write them).
+    ///
+    /// # Errors
+    /// [`TrainError::EncoderOutput`] when a row has another length.
+    pub fn from_rows(
+        dim: usize,
+        grid: (usize, usize),
+        rows: HashMap<(usize, bool), Arc<[f32]>>,
+    ) -> Result<Self, TrainError> {
+        let per = dim * grid.0 * grid.1;
+        if let Some(bad) = rows.values().find(|r| r.len() != per) {
+            return Err(TrainError::EncoderOutput {
+                got: bad.len(),
+                images: 1,
+                per_image: per,
+            });
+        }
         Ok(Self {
             dim,
             grid,

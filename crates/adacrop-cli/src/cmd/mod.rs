@@ -6,6 +6,7 @@ pub mod args;
 pub mod cache;
 pub mod demo;
 pub mod eval;
+pub mod follow;
 pub mod import;
 pub mod inspect;
 pub mod labels;

@@ -6,7 +6,9 @@ use std::time::Instant;
 
 use adacrop_data::flip_triple_horizontal;
 use adacrop_geometry::{KeypointTriple, PseudoLabeler};
+use adacrop_model::codec::HeatmapCodec;
 use adacrop_model::decoder::KeypointDecoder;
+use burn::tensor::Device;
 
 use super::Ctx;
 use super::config::{AdaptConfig, KeepRule, Method};
@@ -14,7 +16,7 @@ use super::evidence::{self, Evidence, StepDecision};
 use super::report::{self, AdaptReport, KeptStep, StepEvidence};
 use super::run::{ProgressState, Step};
 use super::stage2::select;
-use super::target::{predict_items, predict_rows};
+use super::target::{PreparedTarget, predict_items, predict_rows};
 use crate::error::TrainError;
 use crate::runlog::write_json;
 
@@ -116,6 +118,36 @@ pub(super) fn finish_keep(
     Ok(())
 }
 
+/// The label-free evidence of `decoder` on `target`'s pairs: plain and mirrored predictions of
+/// every image (mirrored back), measured with the target's prior test `labeler`.
+pub fn model_evidence(
+    labeler: &PseudoLabeler,
+    decoder: &KeypointDecoder,
+    codec: &HeatmapCodec,
+    target: &PreparedTarget,
+    device: &Device,
+) -> Result<Evidence, TrainError> {
+    let rows = target.truth.len();
+    let items: Vec<(usize, bool)> = (0..rows)
+        .map(|i| (i, false))
+        .chain((0..rows).map(|i| (i, true)))
+        .collect();
+    let predicted = predict_items(decoder, codec, &target.table, &items, device)?;
+    let width = codec.config().image_width;
+    let (plain, flipped) = predicted.split_at(rows);
+    let plain: Vec<KeypointTriple> = plain.iter().map(|p| p.keypoints).collect();
+    let mirrored: Vec<KeypointTriple> = flipped
+        .iter()
+        .map(|p| flip_triple_horizontal(&p.keypoints, width))
+        .collect();
+    Ok(evidence::evidence(
+        labeler,
+        &target.pairs,
+        &plain,
+        &mirrored,
+    ))
+}
+
 impl Ctx<'_> {
     /// The label-free evidence of `decoder` on the adapt pairs (plain and mirrored predictions
     /// of every adapt image); recorded in `report.evidence` under `step` (once per step).
@@ -130,26 +162,13 @@ impl Ctx<'_> {
             return Ok(e.evidence);
         }
         let t = Instant::now();
-        let rows = self.rows();
-        let items: Vec<(usize, bool)> = (0..rows)
-            .map(|i| (i, false))
-            .chain((0..rows).map(|i| (i, true)))
-            .collect();
-        let predicted = predict_items(
+        let e = model_evidence(
+            labeler,
             decoder,
             &self.source.codec,
-            &self.target.table,
-            &items,
+            self.target,
             &self.infer,
         )?;
-        let width = self.source.codec.config().image_width;
-        let (plain, flipped) = predicted.split_at(rows);
-        let plain: Vec<KeypointTriple> = plain.iter().map(|p| p.keypoints).collect();
-        let mirrored: Vec<KeypointTriple> = flipped
-            .iter()
-            .map(|p| flip_triple_horizontal(&p.keypoints, width))
-            .collect();
-        let e = evidence::evidence(labeler, &self.target.pairs, &plain, &mirrored);
         report.evidence.push(StepEvidence {
             step: step.to_string(),
             evidence: e,

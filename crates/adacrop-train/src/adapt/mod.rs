@@ -31,6 +31,7 @@ mod adabn;
 pub mod config;
 pub mod evidence;
 mod keep;
+pub use keep::model_evidence;
 pub mod report;
 pub mod run;
 pub mod stage1;
@@ -255,6 +256,22 @@ impl Ctx<'_> {
     }
 }
 
+/// The geometric prior's pseudo-label test of `target` (its rig, at `dir`) as `config` sets it.
+pub fn target_labeler(
+    target: &PreparedTarget,
+    dir: &Path,
+    config: &AdaptConfig,
+) -> Result<PseudoLabeler, TrainError> {
+    Ok(
+        PseudoLabeler::new(&target.dataset.rig, config.stage2.tolerances)
+            .map_err(|source| TrainError::TargetRig {
+                path: dir.to_path_buf(),
+                source,
+            })?
+            .with_rule(config.stage2.selection),
+    )
+}
+
 /// Adapt with an already prepared target (the benchmark's entry point: features cached). Writes
 /// the run folder `opts.out`; `on_step` runs after every completed step.
 pub fn adapt_prepared(
@@ -276,12 +293,7 @@ pub fn adapt_prepared(
         infer: default_device(),
         device: default_autodiff_device(),
     };
-    let labeler = PseudoLabeler::new(&target.dataset.rig, config.stage2.tolerances)
-        .map_err(|source| TrainError::TargetRig {
-            path: opts.target.to_path_buf(),
-            source,
-        })?
-        .with_rule(config.stage2.selection);
+    let labeler = target_labeler(target, opts.target, config)?;
     let mut run = if opts.resume {
         Running::resume(&ctx, labeler)?
     } else {
