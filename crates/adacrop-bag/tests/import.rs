@@ -416,13 +416,14 @@ fn image_sizes_must_match_camera_info_and_each_other() -> TestResult {
 }
 
 #[test]
-fn distorted_streams_and_unknown_encodings_are_refused() -> TestResult {
+fn bad_distortion_coefficients_and_unknown_encodings_are_refused() -> TestResult {
+    // Raw streams are rectified on import (tests/rectify.rs); D beyond the model's is refused.
     let rec = Recording {
-        distortion: vec![-0.2, 0.05, 0.0, 0.0, 0.0],
+        distortion: vec![-0.2, 0.05, 0.0, 0.0, 0.0, 0.1],
         ..Recording::default()
     };
     let msg = error_of(&rec, false, |_| {})?;
-    assert!(msg.starts_with("/stereo/left/camera_info: distorted stream (plumb_bob D=[-0.2, 0.05, 0.0, 0.0, 0.0]) — rectification on import is not supported yet"), "{msg}");
+    assert!(msg.starts_with("/stereo/left/camera_info: cannot rectify the raw stream (plumb_bob D=[-0.2, 0.05, 0.0, 0.0, 0.0, 0.1]): plumb_bob takes 5 coefficients"), "{msg}");
     let rec = Recording {
         encoding: Encoding::Raw("bayer_rggb8", 0),
         ..Recording::default()
