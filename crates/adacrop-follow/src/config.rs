@@ -50,6 +50,17 @@ impl Default for ScheduleConfig {
     }
 }
 
+/// How the operating system schedules the background worker's threads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TrainPolicy {
+    /// `SCHED_IDLE` (Linux; the lowest "nice" elsewhere on Unix): training runs only on CPU
+    /// time the predictor and the reader leave, so it never delays a frame's prediction.
+    Idle,
+    /// The same scheduling as the predictor.
+    Normal,
+}
+
 /// Threads of each side (each side runs in a thread pool of its own, so training never takes
 /// the predictor's cores).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -59,6 +70,8 @@ pub struct ThreadsConfig {
     pub predict: usize,
     /// Threads of the background adaptation.
     pub train: usize,
+    /// Scheduling of the background adaptation's threads.
+    pub train_policy: TrainPolicy,
 }
 
 impl Default for ThreadsConfig {
@@ -66,6 +79,7 @@ impl Default for ThreadsConfig {
         Self {
             predict: 1,
             train: 1,
+            train_policy: TrainPolicy::Idle,
         }
     }
 }

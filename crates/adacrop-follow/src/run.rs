@@ -21,7 +21,7 @@ use image::RgbImage;
 use rayon::ThreadPool;
 
 use crate::buffer::{BufferedPair, ModelSlot, Published, RingBuffer};
-use crate::config::FollowConfig;
+use crate::config::{FollowConfig, TrainPolicy};
 use crate::error::FollowError;
 use crate::report::{
     BufferReport, FOLLOW_REPORT_FORMAT, FollowReport, LatencyPart, LatencyReport, PredictionLine,
@@ -115,12 +115,44 @@ struct Shared {
     frame: AtomicUsize,
 }
 
-fn pool(threads: usize, name: &'static str) -> Result<ThreadPool, FollowError> {
+fn pool(
+    threads: usize,
+    name: &'static str,
+    policy: TrainPolicy,
+) -> Result<ThreadPool, FollowError> {
     rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .thread_name(move |i| format!("adacrop-{name}-{i}"))
+        .start_handler(move |_| {
+            // Best effort: a thread that cannot lower its priority runs at normal priority.
+            let _ = lower_priority(policy);
+        })
         .build()
         .map_err(|e| FollowError::Pool(e.to_string()))
+}
+
+/// Lower the calling thread's scheduling to `policy`; `false` where the OS refused or has no
+/// such policy.
+#[cfg(unix)]
+fn lower_priority(policy: TrainPolicy) -> bool {
+    use thread_priority::unix::{
+        NormalThreadSchedulePolicy, ThreadSchedulePolicy, set_thread_priority_and_policy,
+        thread_native_id,
+    };
+    match policy {
+        TrainPolicy::Normal => true,
+        TrainPolicy::Idle => set_thread_priority_and_policy(
+            thread_native_id(),
+            thread_priority::ThreadPriority::Min,
+            ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Idle),
+        )
+        .is_ok(),
+    }
+}
+
+#[cfg(not(unix))]
+fn lower_priority(policy: TrainPolicy) -> bool {
+    policy == TrainPolicy::Normal
 }
 
 /// Read the drive's frames in order into `tx` (paced by their stamps with `realtime`).
@@ -196,8 +228,12 @@ pub fn follow(opts: FollowOptions<'_>) -> Result<FollowReport, FollowError> {
     first.save(&run.checkpoint())?;
     let encoder_spec = source.meta.encoder_spec.clone();
     let slot = Arc::new(ModelSlot::new(Published::new(0, "source", first)));
-    let predict_pool = pool(config.threads.predict, "predict")?;
-    let train_pool = Arc::new(pool(config.threads.train, "train")?);
+    let predict_pool = pool(config.threads.predict, "predict", TrainPolicy::Normal)?;
+    let train_pool = Arc::new(pool(
+        config.threads.train,
+        "train",
+        config.threads.train_policy,
+    )?);
     let infer = default_device();
     let encoder = predict_pool
         .install(|| build_encoder(&encoder_spec, &infer))
