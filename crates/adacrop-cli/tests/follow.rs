@@ -1,0 +1,196 @@
+//! `adacrop follow` through the binary on a tiny drive: `--jsonl -` streams the same lines it
+//! writes, a kill mid-drive leaves a loadable checkpoint and parseable predictions, bad input
+//! fails in one line.
+
+#[path = "../../../tests/common/mod.rs"]
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use common::{R, Res, adacrop, fails, fails_cleanly, ok, read_json, s, synth, tiny_train_config};
+
+/// A 1-epoch source checkpoint and a 2-s late-brown-corn drive at 10 frames/s, in `root`.
+fn fixture(root: &Path) -> Res<(PathBuf, PathBuf, PathBuf)> {
+    let data = root.join("data");
+    synth("early-corn", 4, "val=2", 3, &data)?;
+    let config = root.join("tiny.json");
+    tiny_train_config(&config, 1)?;
+    let run = root.join("run");
+    ok(&[
+        "train-source",
+        "--data",
+        s(&data),
+        "--config",
+        s(&config),
+        "--out",
+        s(&run),
+    ])?;
+    let drive = root.join("drive");
+    ok(&[
+        "synth",
+        "--sequence",
+        "--domain",
+        "late-brown-corn",
+        "--seconds",
+        "2",
+        "--fps",
+        "10",
+        "--seed",
+        "4",
+        "--out",
+        s(&drive),
+    ])?;
+    Ok((data, run, drive))
+}
+
+/// A follow config for 20 frames: stage 1 after 4 pairs, one stage-2 job 4 pairs later.
+fn tiny_follow_config(path: &Path) -> R {
+    std::fs::write(
+        path,
+        r#"{"buffer": {"pairs": 6, "every_frames": 1},
+  "schedule": {"stage1_at_pairs": 4, "stage2_every_pairs": 4, "stage2_jobs": 1},
+  "adapt": {"stage1": {"steps": 2, "batch_pairs": 4}, "stage2": {"batch_size": 4}}}"#,
+    )?;
+    Ok(())
+}
+
+#[test]
+fn follow_streams_its_predictions_and_survives_a_kill() -> R {
+    let tmp = tempfile::tempdir()?;
+    let root = tmp.path();
+    let (data, run, drive) = fixture(root)?;
+    let config = root.join("follow.json");
+    tiny_follow_config(&config)?;
+
+    // --jsonl - : stdout carries exactly the lines of predictions.jsonl; the summary goes to
+    // stderr.
+    let out = root.join("f");
+    let o = adacrop(&[
+        "follow",
+        "--checkpoint",
+        s(&run),
+        "--source",
+        s(&drive),
+        "--config",
+        s(&config),
+        "--deterministic",
+        "--jsonl",
+        "-",
+        "--out",
+        s(&out),
+    ])?;
+    assert!(o.status.success(), "{o:?}");
+    let written = std::fs::read_to_string(out.join("predictions.jsonl"))?;
+    assert_eq!(String::from_utf8_lossy(&o.stdout), written);
+    assert_eq!(written.lines().count(), 20);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(stderr.contains("followed 20 of 20 frames"), "{stderr}");
+    let report = read_json(&out.join("report.json"))?;
+    assert_eq!(report["jobs"].as_array().map(Vec::len), Some(2));
+    assert!(out.join("follow.png").is_file());
+    ok(&["eval", "--checkpoint", s(&out), "--data", s(&data)])?;
+
+    // A kill (SIGKILL) mid-drive: every complete line parses, the checkpoint loads.
+    let killed = root.join("killed");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_adacrop"))
+        .args([
+            "follow",
+            "--checkpoint",
+            s(&run),
+            "--source",
+            s(&drive),
+            "--config",
+            s(&config),
+            "--slow-predictor-ms",
+            "150",
+            "--out",
+            s(&killed),
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()?;
+    let predictions = killed.join("predictions.jsonl");
+    let t0 = Instant::now();
+    while std::fs::read_to_string(&predictions)
+        .map(|t| t.lines().count())
+        .unwrap_or(0)
+        < 3
+    {
+        if t0.elapsed() > Duration::from_secs(60) {
+            let _ = child.kill();
+            return Err("follow wrote no predictions in 60 s".into());
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill()?;
+    child.wait()?;
+    let text = std::fs::read_to_string(&predictions)?;
+    let complete: Vec<&str> = text.lines().filter(|l| l.ends_with('}')).collect();
+    assert!(
+        complete.len() >= 3 && complete.len() < 20,
+        "{}",
+        complete.len()
+    );
+    for line in complete {
+        serde_json::from_str::<serde_json::Value>(line)?;
+    }
+    ok(&[
+        "eval",
+        "--checkpoint",
+        s(&killed.join("checkpoint")),
+        "--data",
+        s(&data),
+    ])?;
+    Ok(())
+}
+
+#[test]
+fn follow_refuses_bad_input_in_one_line() -> R {
+    let tmp = tempfile::tempdir()?;
+    let root = tmp.path();
+    let missing = root.join("nope");
+    let line = fails_cleanly(&[
+        "follow",
+        "--checkpoint",
+        s(&missing),
+        "--source",
+        s(&missing),
+        "--out",
+        s(&root.join("o")),
+    ])?;
+    assert!(
+        line.contains("--source") && line.contains("not a folder"),
+        "{line}"
+    );
+    let config = root.join("bad.json");
+    std::fs::write(&config, r#"{"buffer": {"pairs": 1}}"#)?;
+    std::fs::create_dir_all(&missing)?;
+    let line = fails_cleanly(&[
+        "follow",
+        "--checkpoint",
+        s(&missing),
+        "--source",
+        s(&missing),
+        "--config",
+        s(&config),
+        "--out",
+        s(&root.join("o")),
+    ])?;
+    assert!(line.contains("buffer.pairs"), "{line}");
+    // --deterministic replays as fast as it predicts: with --realtime it is a usage error.
+    let usage = fails(&[
+        "follow",
+        "--checkpoint",
+        s(&missing),
+        "--source",
+        s(&missing),
+        "--deterministic",
+        "--realtime",
+        "--out",
+        s(&root.join("o")),
+    ])?;
+    assert!(usage.contains("cannot be used with"), "{usage}");
+    Ok(())
+}
