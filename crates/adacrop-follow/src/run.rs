@@ -229,11 +229,13 @@ pub fn follow(opts: FollowOptions<'_>) -> Result<FollowReport, FollowError> {
     let encoder_spec = source.meta.encoder_spec.clone();
     let slot = Arc::new(ModelSlot::new(Published::new(0, "source", first)));
     let predict_pool = pool(config.threads.predict, "predict", TrainPolicy::Normal)?;
-    let train_pool = Arc::new(pool(
-        config.threads.train,
-        "train",
-        config.threads.train_policy,
-    )?);
+    // Inline jobs hold the predictor up: they run at its priority.
+    let train_policy = if opts.deterministic {
+        TrainPolicy::Normal
+    } else {
+        config.threads.train_policy
+    };
+    let train_pool = Arc::new(pool(config.threads.train, "train", train_policy)?);
     let infer = default_device();
     let encoder = predict_pool
         .install(|| build_encoder(&encoder_spec, &infer))
