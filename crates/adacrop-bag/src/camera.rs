@@ -4,7 +4,7 @@
 //!
 //! A rig parts file is a JSON object with `mount` and `field` (as in the rig schema,
 //! `configs/rigs/*.json`) and optionally `camera`; when `camera` is given it is used and the
-//! bag's camera_info is not read.
+//! bag's camera_info is not read. With `--resize` the written rig is [`resized_rig`] of it.
 
 use std::path::{Path, PathBuf};
 
@@ -147,6 +147,23 @@ pub fn stereo_camera(
     })
 }
 
+/// The rig of the bag's images resized to `size` (`(width, height)`, both > 0): the camera is
+/// scaled with the images, `fx' = fx * W'/W`, `fy' = fy * H'/H`, and the principal point in the
+/// pixel-centre convention (pixel `i` is centred at `i` and spans `[i - 0.5, i + 0.5]`, so the
+/// image edges `-0.5` and `W - 0.5` map to `-0.5` and `W' - 0.5`):
+/// `cx' = (cx + 0.5) * W'/W - 0.5`, `cy' = (cy + 0.5) * H'/H - 0.5`. The baseline, mount and
+/// field are unchanged. A point the camera projects to `(u, v)` in the bag's image is at
+/// `((u + 0.5) * W'/W - 0.5, (v + 0.5) * H'/H - 0.5)` in the resized one, which is where
+/// `import` resamples it ([`adacrop_data::Resize`], the same map).
+pub fn resized_rig(rig: &Rig, size: (u32, u32)) -> Result<Rig, BagError> {
+    let from = (rig.camera.width, rig.camera.height);
+    let resize = adacrop_data::Resize::new(from, size).map_err(|e| BagError::Option {
+        option: "--resize",
+        message: e.to_string(),
+    })?;
+    Ok(resize.rig(rig))
+}
+
 fn check_camera_info(topic: &str, info: &CameraInfo) -> Result<(), BagError> {
     let bad = |problem: String| BagError::CameraInfo {
         topic: topic.to_string(),
@@ -235,6 +252,30 @@ mod tests {
         wide.width = 640;
         let m = msg(stereo_camera(("l", &info(0.0, vec![])), ("r", &wide)));
         assert!(m.contains("one size"), "{m}");
+    }
+
+    #[test]
+    fn resized_rig_scales_focal_lengths_and_the_principal_point_about_pixel_centres()
+    -> Result<(), BagError> {
+        let rig = Rig::default_rig();
+        let half = resized_rig(&rig, (160, 112))?;
+        let c = &half.camera;
+        assert_eq!((c.width, c.height), (160, 112));
+        assert!((c.fx - rig.camera.fx * 0.5).abs() < 1e-12);
+        assert!((c.fy - rig.camera.fy * 0.5).abs() < 1e-12);
+        assert!((c.cx - ((rig.camera.cx + 0.5) * 0.5 - 0.5)).abs() < 1e-12);
+        assert!((c.cy - ((rig.camera.cy + 0.5) * 0.5 - 0.5)).abs() < 1e-12);
+        assert_eq!(c.baseline_m, rig.camera.baseline_m);
+        assert_eq!((half.mount, half.field), (rig.mount, rig.field));
+        // Anisotropic: each axis by its own ratio.
+        let wide = resized_rig(&rig, (640, 112))?;
+        assert!((wide.camera.fx - rig.camera.fx * 2.0).abs() < 1e-12);
+        assert!((wide.camera.fy - rig.camera.fy * 0.5).abs() < 1e-12);
+        assert!((wide.camera.cx - ((rig.camera.cx + 0.5) * 2.0 - 0.5)).abs() < 1e-12);
+        // The same size is the same rig; a zero size is refused.
+        assert_eq!(resized_rig(&rig, (320, 224))?, rig);
+        assert!(resized_rig(&rig, (0, 10)).is_err());
+        Ok(())
     }
 
     #[test]

@@ -2,8 +2,9 @@
 //!
 //! One pass over the bag: image messages are paired by header stamp ([`crate::pair`]), each
 //! pair gets the IMU roll at its left stamp ([`crate::roll`]), and pairs are decoded, checked,
-//! rectified when the camera_info describes raw streams ([`crate::rectify`]), and written as
-//! PNGs in parallel in bounded batches. Everything is written to a temporary
+//! rectified when the camera_info describes raw streams ([`crate::rectify`]), resized when
+//! [`ImportSpec::resize`] asks (the rig's camera scaled with them, [`resized_rig`]), and written
+//! as PNGs in parallel in bounded batches. Everything is written to a temporary
 //! folder beside `--out`, renamed to it at the end; on an error it is removed.
 
 use std::collections::VecDeque;
@@ -13,10 +14,11 @@ use std::path::{Path, PathBuf};
 use adacrop_data::{Dataset, Frame, Progress, Split};
 use adacrop_geometry::{DistortionModel, Rig};
 use image::RgbImage;
+use image::imageops::{self, FilterType};
 use rayon::prelude::*;
 
 use crate::bag::{Bag, BagMessage, Storage, Truncation};
-use crate::camera::{RigParts, stereo_camera};
+use crate::camera::{RigParts, resized_rig, stereo_camera};
 use crate::error::BagError;
 use crate::messages::{self, CameraInfo, CompressedImage, Header, Image, Imu, Wire};
 use crate::pair::{Pair, Pairer, Stamped};
@@ -96,6 +98,46 @@ impl SplitPlan {
     }
 }
 
+/// Parse `--resize`'s `WxH` (e.g. `320x224`, `x` or `X`): the output image size
+/// `(width, height)`, both > 0.
+pub fn parse_resize(text: &str) -> Result<(u32, u32), BagError> {
+    let bad = |message: String| BagError::Option {
+        option: "--resize",
+        message,
+    };
+    let (w, h) = text
+        .trim()
+        .split_once(['x', 'X'])
+        .ok_or_else(|| bad(format!("`{text}` is not WIDTHxHEIGHT, e.g. 320x224")))?;
+    let side = |v: &str| {
+        v.trim().parse::<u32>().map_err(|_| {
+            bad(format!(
+                "`{text}` is not WIDTHxHEIGHT in whole pixels, e.g. 320x224"
+            ))
+        })
+    };
+    let size = (side(w)?, side(h)?);
+    check_resize(size)?;
+    Ok(size)
+}
+
+/// Both sides of a `--resize` size are > 0.
+fn check_resize((w, h): (u32, u32)) -> Result<(), BagError> {
+    if w == 0 || h == 0 {
+        return Err(BagError::Option {
+            option: "--resize",
+            message: format!("{w}x{h}: width and height must be > 0"),
+        });
+    }
+    Ok(())
+}
+
+/// The filter of `--resize`: the triangle (bilinear) filter of `image::imageops::resize`,
+/// widened by the scale when shrinking so that it averages (antialiased), sampled at pixel
+/// centres; the resampling of [`adacrop_data::Resize::resize_image`], which the training
+/// pipeline uses. It does not overshoot, so edges do not ring.
+pub const RESIZE_FILTER: FilterType = FilterType::Triangle;
+
 /// What to import and how.
 #[derive(Debug, Clone)]
 pub struct ImportSpec {
@@ -129,6 +171,12 @@ pub struct ImportSpec {
     pub splits: SplitPlan,
     /// The IMU's mount on the robot.
     pub imu_mount: ImuMount,
+    /// Output image size `(width, height)`: every image is resized to it after rectification
+    /// with [`RESIZE_FILTER`], and the written rig's camera (from camera_info or the rig parts,
+    /// both of which describe the bag's images) is scaled with it ([`resized_rig`]: focal
+    /// lengths by the size ratios, principal point about pixel centres, baseline unchanged).
+    /// `None` writes the bag's size.
+    pub resize: Option<(u32, u32)>,
 }
 
 /// Where the written rig's camera came from.
@@ -179,6 +227,9 @@ pub struct ImportSummary {
     /// right) the distortion model undone and the share of output pixels that see the raw
     /// image; `None` for rectified streams.
     pub rectified: Option<[(DistortionModel, f64); 2]>,
+    /// With [`ImportSpec::resize`]: the bag's image size and the size written `(from, to)`;
+    /// [`ImportSummary::rig`] is the camera of the written size.
+    pub resized: Option<((u32, u32), (u32, u32))>,
     /// Files that stopped early.
     pub truncated: Vec<Truncation>,
     /// Remarks (e.g. a bag without index that was scanned).
@@ -258,6 +309,13 @@ impl ImportSummary {
                 "rectified: raw streams undistorted to P's pinhole (left {lm}, {:.1} % of pixels see the raw image; right {rm}, {:.1} %)",
                 100.0 * lc,
                 100.0 * rc
+            ));
+        }
+        if let Some(((w, h), (w2, h2))) = self.resized {
+            lines.push(format!(
+                "resized: images {w}x{h} -> {w2}x{h2} after rectification (bilinear, antialiased); camera scaled with them (fx x{}, fy x{}, cx cy about pixel centres, baseline kept)",
+                f64::from(w2) / f64::from(w),
+                f64::from(h2) / f64::from(h)
             ));
         }
         for t in &self.truncated {
@@ -438,7 +496,16 @@ pub fn import(spec: &ImportSpec, progress: &dyn Progress) -> Result<ImportSummar
         }
         None => (None, CameraSource::RigParts, None),
     };
+    // The rig of the bag's images; the written one is resized with them.
     let rig = spec.rig_parts.rig(camera.as_ref())?;
+    let bag_size = (rig.camera.width, rig.camera.height);
+    let (written_rig, resize) = match spec.resize {
+        Some(size) => (
+            resized_rig(&rig, size)?,
+            Some(size).filter(|s| *s != bag_size),
+        ),
+        None => (rig, None),
+    };
     let camera_name = match &source {
         CameraSource::CameraInfo(l, _) => format!("camera_info {l}"),
         CameraSource::RigParts => "the --rig-parts camera".to_string(),
@@ -454,6 +521,7 @@ pub fn import(spec: &ImportSpec, progress: &dyn Progress) -> Result<ImportSummar
         }
         let mut run = Run::new(spec, &bag, &rig, kinds, camera_name, &temp);
         run.rectification = rectification;
+        run.resize = resize;
         let totals: Option<u64> = run
             .topics
             .iter()
@@ -468,7 +536,16 @@ pub fn import(spec: &ImportSpec, progress: &dyn Progress) -> Result<ImportSummar
         })?;
         run.finish(progress)?;
         progress.finish();
-        run.write_dataset(spec, &bag, rig, source, outcome.messages, outcome.truncated)
+        let mut summary = run.write_dataset(
+            spec,
+            &bag,
+            written_rig,
+            source,
+            outcome.messages,
+            outcome.truncated,
+        )?;
+        summary.resized = spec.resize.map(|to| (bag_size, to));
+        Ok(summary)
     })();
     match result {
         Ok(mut summary) => {
@@ -512,6 +589,9 @@ fn check_options(spec: &ImportSpec) -> Result<(), BagError> {
         && !(e > s)
     {
         return bad("--end", format!("{e} s must be after --start {s} s"));
+    }
+    if let Some(size) = spec.resize {
+        check_resize(size)?;
     }
     if spec.left == spec.right {
         return bad(
@@ -596,6 +676,8 @@ struct Run<'a> {
     camera_name: String,
     /// The maps of raw streams, built once per camera.
     rectification: Option<StereoRectification>,
+    /// The size images are resized to, when it differs from the bag's.
+    resize: Option<(u32, u32)>,
     dir: &'a Path,
     pairer: Pairer,
     track: Option<RollTrack>,
@@ -637,6 +719,7 @@ impl<'a> Run<'a> {
             camera_size: (rig.camera.width, rig.camera.height),
             camera_name,
             rectification: None,
+            resize: None,
             dir,
             pairer: Pairer::new((spec.max_skew_ms * 1e6).round() as i64),
             track: spec.imu.as_ref().map(|_| RollTrack::new()),
@@ -866,6 +949,13 @@ impl<'a> Run<'a> {
                 (l?, rr?)
             }
         };
+        let (left, right) = match self.resize {
+            None => (left, right),
+            Some((w, h)) => rayon::join(
+                || imageops::resize(&left, w, h, RESIZE_FILTER),
+                || imageops::resize(&right, w, h, RESIZE_FILTER),
+            ),
+        };
         for (side, image) in [("left", &left), ("right", &right)] {
             let path = self.dir.join(image_path(side, index));
             let png = adacrop_data::encode_png(image, false).map_err(|e| BagError::Encode {
@@ -968,6 +1058,7 @@ impl<'a> Run<'a> {
                     (m.right.model(), m.right.coverage()),
                 ]
             }),
+            resized: None,
             truncated,
             notes,
             max_skew_ms: spec.max_skew_ms,
@@ -1004,6 +1095,30 @@ mod tests {
         ] {
             assert!(SplitPlan::parse(bad).is_err(), "{bad}");
         }
+        Ok(())
+    }
+
+    #[test]
+    fn resize_sizes_parse_and_bad_ones_are_one_line() -> Result<(), BagError> {
+        assert_eq!(parse_resize("320x224")?, (320, 224));
+        assert_eq!(parse_resize(" 32X24 ")?, (32, 24));
+        for bad in [
+            "0x10", "10x0", "abc", "320", "320x", "x224", "-1x5", "3.5x2", "1x2x3", "",
+        ] {
+            let e = parse_resize(bad)
+                .err()
+                .map(|e| e.to_string())
+                .unwrap_or_default();
+            assert!(
+                e.starts_with("--resize: ") && !e.contains('\n'),
+                "{bad}: {e}"
+            );
+        }
+        let zero = parse_resize("0x10").err().map(|e| e.to_string());
+        assert_eq!(
+            zero.as_deref(),
+            Some("--resize: 0x10: width and height must be > 0")
+        );
         Ok(())
     }
 

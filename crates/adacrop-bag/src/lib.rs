@@ -26,6 +26,7 @@
 //!     max_skew_ms: 5.0,
 //!     splits: SplitPlan::parse("adapt=0.8,val=0.2")?,
 //!     imu_mount: ImuMount::default(),
+//!     resize: None,
 //! };
 //! let summary = import(&spec, &adacrop_data::NoProgress)?;
 //! println!("{}", summary.report());
@@ -49,9 +50,11 @@ mod sqlite;
 pub mod writer;
 
 pub use bag::{Bag, BagMessage, ReadOutcome, Storage, TopicInfo, Truncation};
-pub use camera::{RigParts, stereo_camera};
+pub use camera::{RigParts, resized_rig, stereo_camera};
 pub use error::BagError;
-pub use foxglove::{FramePrediction, write_predictions_mcap};
-pub use import::{CameraSource, ImportSpec, ImportSummary, SplitPlan, import, sibling_camera_info};
+pub use foxglove::{FramePrediction, FrameStamps, frame_stamps, write_predictions_mcap};
+pub use import::{
+    CameraSource, ImportSpec, ImportSummary, SplitPlan, import, parse_resize, sibling_camera_info,
+};
 pub use roll::{Attitude, ImuMount};
 pub use writer::{BagSummary, BagWriter, ImuReading, WriterError, write_sequence_bag};

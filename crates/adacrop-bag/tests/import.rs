@@ -512,3 +512,185 @@ fn not_a_bag_ros1_and_an_existing_output_are_errors() -> TestResult {
     assert_eq!(std::fs::read_to_string(s.out.join("keep.txt"))?, "mine");
     Ok(())
 }
+
+/// The import of `frames` (recorded as rgb8 with camera_info) resized to `size`.
+fn import_resized(
+    frames: &[(RgbImage, RgbImage)],
+    size: (u32, u32),
+) -> Result<(tempfile::TempDir, ImportSummary), Box<dyn std::error::Error>> {
+    let dir = tempfile::tempdir()?;
+    let bag = dir.path().join("rec.mcap");
+    write_mcap(&bag, &Recording::default().messages(frames))?;
+    let mut spec = spec(dir.path(), bag)?;
+    spec.resize = Some(size);
+    let summary = import(&spec, &NoProgress)?;
+    Ok((dir, summary))
+}
+
+/// A ground point that every test pose shows well inside the test camera's image.
+fn ground_point() -> nalgebra::Vector3<f64> {
+    nalgebra::Vector3::new(0.05, 1.5, 0.0)
+}
+
+/// Frames of a dark field with a Gaussian spot (sigma 1.5 px) where each camera of the test
+/// rig sees [`ground_point`] at the poses of [`pose_at`].
+fn spot_frames(n: usize) -> Result<Vec<(RgbImage, RgbImage)>, Box<dyn std::error::Error>> {
+    use adacrop_geometry::{Camera, CameraView};
+    let rig = test_rig();
+    let (w, h) = (rig.camera.width, rig.camera.height);
+    let spot = |camera: Camera, i: usize| -> Result<RgbImage, Box<dyn std::error::Error>> {
+        let pose = pose_at(i as i64 * FRAME_NS);
+        let [u, v] = CameraView::new(&rig, &pose, camera)
+            .project_world(&ground_point())
+            .ok_or("ground point behind the camera")?;
+        let margin = 8.0;
+        assert!(
+            u > margin && u < f64::from(w) - margin && v > margin && v < f64::from(h) - margin,
+            "spot at ({u}, {v}) is near the edge"
+        );
+        Ok(RgbImage::from_fn(w, h, |x, y| {
+            let d2 = (f64::from(x) - u).powi(2) + (f64::from(y) - v).powi(2);
+            let g = (SPOT_BACKGROUND + 240.0 * (-d2 / (2.0 * 1.5 * 1.5)).exp()).round() as u8;
+            image::Rgb([g, g, g])
+        }))
+    };
+    (0..n)
+        .map(|i| Ok((spot(Camera::Left, i)?, spot(Camera::Right, i)?)))
+        .collect()
+}
+
+/// Grey level of the field around the spot of [`spot_frames`].
+const SPOT_BACKGROUND: f64 = 10.0;
+
+/// Where an image of [`spot_frames`] shows its spot: the centroid of the levels above the field.
+fn spot_centroid(image: &RgbImage) -> [f64; 2] {
+    let (mut sum, mut su, mut sv) = (0.0, 0.0, 0.0);
+    for (x, y, p) in image.enumerate_pixels() {
+        let m = (f64::from(p.0[0]) - SPOT_BACKGROUND).max(0.0);
+        sum += m;
+        su += m * f64::from(x);
+        sv += m * f64::from(y);
+    }
+    [su / sum, sv / sum]
+}
+
+#[test]
+fn resize_to_half_scales_images_and_intrinsics_together() -> TestResult {
+    // The rendered field: every image is the triangle-filter resize of the recorded one.
+    let (dir, summary) = import_resized(frames(), (32, 24))?;
+    let out = dir.path().join("out");
+    let dataset = Dataset::load(&out)?;
+    let c = &dataset.rig.camera;
+    // 64x48, fx fy 64, cx 31.5, cy 23.5 -> fx' = 64 * 32/64, cx' = (31.5 + 0.5) * 32/64 - 0.5.
+    assert_eq!((c.width, c.height), (32, 24));
+    assert_relative_eq!(c.fx, 32.0, epsilon = 1e-12);
+    assert_relative_eq!(c.fy, 32.0, epsilon = 1e-12);
+    assert_relative_eq!(c.cx, 15.5, epsilon = 1e-12);
+    assert_relative_eq!(c.cy, 11.5, epsilon = 1e-12);
+    assert_eq!(c.baseline_m, test_rig().camera.baseline_m);
+    assert_eq!(
+        (dataset.rig.mount, dataset.rig.field),
+        (test_rig().mount, test_rig().field)
+    );
+    assert_eq!(summary.rig, dataset.rig);
+    assert_eq!(summary.resized, Some(((64, 48), (32, 24))));
+    let report = summary.report();
+    for line in [
+        "rig: camera 32x24, fx 32 fy 32, cx 15.5 cy 11.5, baseline 0.1200 m",
+        "resized: images 64x48 -> 32x24 after rectification (bilinear, antialiased); camera scaled with them (fx x0.5, fy x0.5,",
+    ] {
+        assert!(report.contains(line), "{line}: {report}");
+    }
+    let loaded = dataset.load_all_frames(&out, &NoProgress)?;
+    assert_eq!(loaded.len(), frames().len());
+    for lf in &loaded {
+        let i = ((lf.frame.stamp_ns.ok_or("no stamp")? - T0_NS) / FRAME_NS) as usize;
+        let (l, r) = &frames()[i];
+        let resized = |img: &RgbImage| {
+            image::imageops::resize(img, 32, 24, adacrop_bag::import::RESIZE_FILTER)
+        };
+        let right = lf.right.as_ref().ok_or("no right image")?;
+        assert_eq!(lf.left.dimensions(), (32, 24));
+        assert!(
+            lf.left == resized(l) && *right == resized(r),
+            "frame {i} is not the resized recording"
+        );
+    }
+
+    // A spot on the ground: where the written rig projects it is where the resized image shows
+    // it, to 0.1 px (a principal point scaled as cx * W'/W would miss by 0.25 px).
+    let spots = spot_frames(3)?;
+    let (dir, _) = import_resized(&spots, (32, 24))?;
+    let out = dir.path().join("out");
+    let dataset = Dataset::load(&out)?;
+    for lf in dataset.load_all_frames(&out, &NoProgress)? {
+        let t = lf.frame.stamp_ns.ok_or("no stamp")? - T0_NS;
+        let pose = pose_at(t);
+        let right = lf.right.as_ref().ok_or("no right image")?;
+        for (camera, image) in [
+            (adacrop_geometry::Camera::Left, &lf.left),
+            (adacrop_geometry::Camera::Right, right),
+        ] {
+            let want = adacrop_geometry::CameraView::new(&dataset.rig, &pose, camera)
+                .project_world(&ground_point())
+                .ok_or("behind the camera")?;
+            let seen = spot_centroid(image);
+            let err = ((seen[0] - want[0]).powi(2) + (seen[1] - want[1]).powi(2)).sqrt();
+            assert!(
+                err < 0.1,
+                "{camera:?} at t {t}: spot seen at {seen:?}, projected at {want:?} ({err} px)"
+            );
+        }
+    }
+    Ok(())
+}
+
+#[test]
+fn resize_scales_the_rig_parts_camera_each_axis_by_its_own_ratio() -> TestResult {
+    let rec = Recording {
+        camera_info: false,
+        ..Recording::default()
+    };
+    let dir = tempfile::tempdir()?;
+    let bag = write_bag(dir.path(), &rec, false)?;
+    let mut spec = spec(dir.path(), bag)?;
+    let parts = dir.path().join("full.json");
+    std::fs::write(&parts, rig_parts_json(true))?;
+    spec.rig_parts = RigParts::from_file(&parts)?;
+    spec.resize = Some((48, 24));
+    let summary = import(&spec, &NoProgress)?;
+    assert!(summary.report().contains("(from --rig-parts)"));
+    let dataset = Dataset::load(&spec.out)?;
+    let c = &dataset.rig.camera;
+    assert_eq!((c.width, c.height), (48, 24));
+    assert_relative_eq!(c.fx, 64.0 * 0.75, epsilon = 1e-12);
+    assert_relative_eq!(c.fy, 64.0 * 0.5, epsilon = 1e-12);
+    assert_relative_eq!(c.cx, (31.5 + 0.5) * 0.75 - 0.5, epsilon = 1e-12);
+    assert_relative_eq!(c.cy, (23.5 + 0.5) * 0.5 - 0.5, epsilon = 1e-12);
+    assert_eq!(c.baseline_m, Some(0.12));
+    let first = adacrop_data::read_rgb(&spec.out.join(&dataset.frames[0].left))?;
+    assert_eq!(first.dimensions(), (48, 24));
+    Ok(())
+}
+
+#[test]
+fn bad_resize_sizes_are_one_line_errors() -> TestResult {
+    for (size, want) in [
+        ((0, 10), "--resize: 0x10: width and height must be > 0"),
+        ((5, 0), "--resize: 5x0"),
+    ] {
+        let msg = error_of(&Recording::default(), false, |s| s.resize = Some(size))?;
+        assert!(msg.starts_with(want), "{msg}");
+    }
+    for text in ["0x10", "abc", "32x", "32*24"] {
+        let msg = adacrop_bag::parse_resize(text)
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(
+            msg.starts_with("--resize: ") && !msg.contains('\n'),
+            "{text}: {msg}"
+        );
+    }
+    Ok(())
+}

@@ -250,6 +250,7 @@ fn synthetic_drive_round_trips_through_the_importer() -> TestResult {
         max_skew_ms: 1.0,
         splits: SplitPlan::default(),
         imu_mount: ImuMount::default(),
+        resize: None,
     };
     import(&spec, &NoProgress)?;
     let imported = Dataset::load(&out)?;

@@ -155,3 +155,52 @@ fn bad_input_is_one_line_naming_the_bag() -> TestResult {
     assert!(!Path::new(&out).exists());
     Ok(())
 }
+
+#[test]
+fn resize_writes_the_smaller_images_and_a_bad_size_is_one_line() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let (bag, parts) = fixture(dir.path())?;
+    let out = dir.path().join("half");
+    let out_s = out.display().to_string();
+    let args = |resize: &str, out: &str| {
+        [
+            "import",
+            "rosbag",
+            bag.as_str(),
+            "--left",
+            LEFT,
+            "--right",
+            RIGHT,
+            "--rig-parts",
+            parts.as_str(),
+            "--out",
+            out,
+            "--resize",
+            resize,
+        ]
+        .map(str::to_string)
+    };
+    for bad in ["0x10", "abc"] {
+        let a = args(bad, &out_s);
+        let refs: Vec<&str> = a[2..].iter().map(String::as_str).collect();
+        let msg = import_error(&refs)?;
+        assert!(msg.starts_with("error: --resize: "), "{bad}: {msg}");
+        assert!(!out.exists());
+    }
+    let a = args("32x24", &out_s);
+    let refs: Vec<&str> = a.iter().map(String::as_str).collect();
+    let result = adacrop(&refs)?;
+    let stderr = String::from_utf8_lossy(&result.stderr);
+    assert!(result.status.success(), "{stderr}");
+    for line in [
+        "rig: camera 32x24, fx 32 fy 32, cx 15.5 cy 11.5, baseline 0.1200 m (from camera_info",
+        "resized: images 64x48 -> 32x24 after rectification",
+    ] {
+        assert!(stderr.contains(line), "missing {line:?} in {stderr}");
+    }
+    let dataset = Dataset::load(&out)?;
+    assert_eq!(dataset.rig.camera.width, 32);
+    let left = adacrop_data::read_rgb(&out.join(&dataset.frames[0].left))?;
+    assert_eq!(left.dimensions(), (32, 24));
+    Ok(())
+}

@@ -449,5 +449,6 @@ pub fn spec(dir: &Path, bag: PathBuf) -> Result<ImportSpec, BagError> {
         max_skew_ms: 5.0,
         splits: SplitPlan::default(),
         imu_mount: ImuMount::default(),
+        resize: None,
     })
 }

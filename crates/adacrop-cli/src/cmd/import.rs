@@ -79,6 +79,12 @@ pub struct RosbagArgs {
     /// robot frame (a URDF joint's rpy), e.g. `180,0,90`.
     #[arg(long, value_name = "ROLL,PITCH,YAW", allow_hyphen_values = true)]
     pub imu_to_robot: Option<String>,
+    /// Resize every image to WIDTHxHEIGHT (e.g. 320x224) after rectification, bilinear and
+    /// antialiased, and scale the rig's camera with it (from camera_info or --rig-parts): fx by
+    /// the width ratio, fy by the height ratio, the principal point about pixel centres
+    /// (cx' = (cx + 0.5) * W'/W - 0.5), the baseline unchanged.
+    #[arg(long, value_name = "WxH")]
+    pub resize: Option<String>,
     /// Dataset name (default: the bag's file name).
     #[arg(long)]
     pub name: Option<String>,
@@ -108,6 +114,11 @@ fn rosbag(args: RosbagArgs) -> anyhow::Result<()> {
         Some(text) => parse_rpy(text)?,
         None => ImuMount::default(),
     };
+    let resize = args
+        .resize
+        .as_deref()
+        .map(adacrop_bag::parse_resize)
+        .transpose()?;
     let spec = ImportSpec {
         splits: SplitPlan::parse(&args.splits)?,
         rig_parts: RigParts::from_file(&args.rig_parts)?,
@@ -124,6 +135,7 @@ fn rosbag(args: RosbagArgs) -> anyhow::Result<()> {
         end_s: args.end,
         max_skew_ms: args.max_skew_ms,
         imu_mount,
+        resize,
     };
     let summary =
         adacrop_bag::import(&spec, &Bar::new()).with_context(|| format!("importing {bag}"))?;
