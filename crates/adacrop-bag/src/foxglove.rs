@@ -5,6 +5,9 @@
 //! JSON schema, logged and published at the frame's stamp, so the file opens beside the source
 //! bag and the annotations draw over the camera stream in an Image panel.
 //!
+//! Each frame's time is its recorded `stamp_ns` when every predicted frame has one, otherwise
+//! the synthetic `index x 100 ms` for all ([`frame_stamps`]).
+//!
 //! The file is written whole to `.<name>.tmp-<pid>-<n>` in the output's folder and then renamed
 //! ([`adacrop_data::write_atomic`]).
 
@@ -24,6 +27,71 @@ pub const ROWS_TOPIC: &str = "/adacrop/rows";
 pub const ANNOTATIONS_SCHEMA: &str = "foxglove.ImageAnnotations";
 /// Schema name of the row estimates.
 pub const ROWS_SCHEMA: &str = "adacrop.RowEstimate";
+
+/// Period of the synthetic time line of frames without stamps: 100 ms.
+pub const SYNTHETIC_FRAME_PERIOD_NS: i64 = 100_000_000;
+
+/// The MCAP times of predicted frames, in the frames' order ([`frame_stamps`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FrameStamps {
+    /// One time per frame, nanoseconds.
+    pub stamps_ns: Vec<i64>,
+    /// Frames that had no stamp; when any had none, every time is synthetic.
+    pub missing: usize,
+}
+
+impl FrameStamps {
+    /// Whether the times are the synthetic `index x 100 ms` ([`SYNTHETIC_FRAME_PERIOD_NS`]).
+    pub fn synthetic(&self) -> bool {
+        self.missing > 0
+    }
+
+    /// For synthetic times, the remark to show the user (one line), e.g. `2 of 5 predicted
+    /// frames have no stamp_ns; the MCAP uses the synthetic time index x 100 ms for every frame`.
+    pub fn note(&self) -> Option<String> {
+        self.synthetic().then(|| {
+            format!(
+                "{} of {} predicted frames have no stamp_ns; the MCAP uses the synthetic time \
+                 index x 100 ms for every frame",
+                self.missing,
+                self.stamps_ns.len()
+            )
+        })
+    }
+}
+
+/// The MCAP time of each frame from its recorded stamp (`None`: the frame has none), in order:
+/// the recorded stamps when every frame has one; otherwise every frame, stamped or not, gets
+/// the synthetic time `index x 100 ms` ([`SYNTHETIC_FRAME_PERIOD_NS`], `index` in the given
+/// order), so that the times stay ordered and of one kind, never a mix of recorded and
+/// synthetic. No frames give no times (and are not synthetic).
+pub fn frame_stamps(stamps: &[Option<i64>]) -> FrameStamps {
+    let missing = stamps.iter().filter(|s| s.is_none()).count();
+    let stamps_ns = stamps
+        .iter()
+        .enumerate()
+        .map(|(i, stamp)| match (missing, stamp) {
+            (0, Some(s)) => *s,
+            _ => i as i64 * SYNTHETIC_FRAME_PERIOD_NS,
+        })
+        .collect();
+    FrameStamps { stamps_ns, missing }
+}
+
+/// [`frame_stamps`] of the frames of `dataset` named by `frame_ids` (in that order), each with
+/// its frame's `stamp_ns`; an id the dataset does not have counts as a frame without a stamp.
+pub fn dataset_frame_stamps(dataset: &adacrop_data::Dataset, frame_ids: &[&str]) -> FrameStamps {
+    let by_id: std::collections::HashMap<&str, Option<i64>> = dataset
+        .frames
+        .iter()
+        .map(|f| (f.id.as_str(), f.stamp_ns))
+        .collect();
+    let stamps: Vec<Option<i64>> = frame_ids
+        .iter()
+        .map(|id| by_id.get(id).copied().flatten())
+        .collect();
+    frame_stamps(&stamps)
+}
 
 /// `PointsAnnotationType.POINTS` in Foxglove's schema.
 const POINTS: u8 = 1;
@@ -322,4 +390,60 @@ pub fn write_predictions_mcap(
         path: path.to_path_buf(),
         source,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn recorded_stamps_are_kept_only_when_every_frame_has_one() {
+        let all = frame_stamps(&[Some(5), Some(3), Some(9)]);
+        assert_eq!(all.stamps_ns, [5, 3, 9]);
+        assert!(!all.synthetic() && all.note().is_none());
+
+        // One frame without a stamp: every frame gets index x 100 ms, the stamped ones too.
+        let one = frame_stamps(&[Some(5), None, Some(9)]);
+        assert_eq!(one.stamps_ns, [0, 100_000_000, 200_000_000]);
+        assert_eq!(one.missing, 1);
+        assert_eq!(
+            one.note().as_deref(),
+            Some(
+                "1 of 3 predicted frames have no stamp_ns; the MCAP uses the synthetic time \
+                 index x 100 ms for every frame"
+            )
+        );
+
+        let none = frame_stamps(&[None, None]);
+        assert_eq!(none.stamps_ns, [0, SYNTHETIC_FRAME_PERIOD_NS]);
+        assert!(none.synthetic());
+
+        let empty = frame_stamps(&[]);
+        assert!(empty.stamps_ns.is_empty() && !empty.synthetic());
+    }
+
+    #[test]
+    fn dataset_frames_are_found_by_id_and_unknown_ids_have_no_stamp() {
+        let mut dataset = adacrop_data::Dataset::new("d", adacrop_geometry::Rig::default_rig());
+        dataset.frames = ["a", "b"]
+            .iter()
+            .enumerate()
+            .map(|(i, id)| adacrop_data::Frame {
+                id: (*id).into(),
+                left: format!("left/{id}.png"),
+                right: None,
+                imu_roll_deg: None,
+                split: adacrop_data::Split::Val,
+                keypoints: None,
+                pose: None,
+                stamp_ns: Some(1_000 + i as i64),
+            })
+            .collect();
+        let found = dataset_frame_stamps(&dataset, &["b", "a"]);
+        assert_eq!(found.stamps_ns, [1_001, 1_000]);
+        assert!(!found.synthetic());
+        let unknown = dataset_frame_stamps(&dataset, &["a", "zz"]);
+        assert_eq!(unknown.stamps_ns, [0, SYNTHETIC_FRAME_PERIOD_NS]);
+        assert_eq!(unknown.missing, 1);
+    }
 }

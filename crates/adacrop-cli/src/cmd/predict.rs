@@ -174,43 +174,26 @@ fn check_output_folder(path: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The left images' predictions with their frames' stamps, in dataset order. Frames without a
-/// `stamp_ns`: every frame gets the synthetic time `index x 100 ms` instead (said once on
-/// stderr), so the times stay ordered and of one kind.
+/// The left images' predictions in dataset order, at the times
+/// [`adacrop_bag::foxglove::dataset_frame_stamps`] gives them (their frames' `stamp_ns`, or the
+/// synthetic `index x 100 ms` for all when one has none, said on stderr).
 fn mcap_frames(
     data: &Path,
     predictions: &[ImagePrediction],
 ) -> anyhow::Result<Vec<adacrop_bag::FramePrediction>> {
     let dataset = adacrop_data::Dataset::read(data)?;
-    let stamps: std::collections::HashMap<&str, Option<i64>> = dataset
-        .frames
-        .iter()
-        .map(|f| (f.id.as_str(), f.stamp_ns))
-        .collect();
     let left: Vec<&ImagePrediction> = predictions.iter().filter(|p| p.side == "left").collect();
-    let found: Vec<Option<i64>> = left
-        .iter()
-        .map(|p| stamps.get(p.frame_id.as_str()).copied().flatten())
-        .collect();
-    let real = found.iter().all(Option::is_some);
-    if !real {
-        let missing = found.iter().filter(|s| s.is_none()).count();
-        eprintln!(
-            "note: {missing} of {} predicted frames have no stamp_ns; the MCAP uses the synthetic \
-             time index x 100 ms for every frame",
-            left.len()
-        );
+    let ids: Vec<&str> = left.iter().map(|p| p.frame_id.as_str()).collect();
+    let stamps = adacrop_bag::foxglove::dataset_frame_stamps(&dataset, &ids);
+    if let Some(note) = stamps.note() {
+        eprintln!("note: {note}");
     }
     Ok(left
         .iter()
-        .zip(found)
-        .enumerate()
-        .map(|(i, (p, stamp))| adacrop_bag::FramePrediction {
+        .zip(stamps.stamps_ns)
+        .map(|(p, stamp_ns)| adacrop_bag::FramePrediction {
             frame_id: p.frame_id.clone(),
-            stamp_ns: match (real, stamp) {
-                (true, Some(s)) => s,
-                _ => i as i64 * 100_000_000,
-            },
+            stamp_ns,
             keypoints: p.keypoints.to_array(),
             confidence: p.confidence,
             heading_deg: p.heading_deg,
