@@ -52,7 +52,9 @@ pub mod writer;
 pub use bag::{Bag, BagMessage, ReadOutcome, Storage, TopicInfo, Truncation};
 pub use camera::{RigParts, resized_rig, stereo_camera};
 pub use error::BagError;
-pub use foxglove::{FramePrediction, FrameStamps, frame_stamps, write_predictions_mcap};
+pub use foxglove::{
+    FramePrediction, FrameStamps, dataset_frame_stamps, frame_stamps, write_predictions_mcap,
+};
 pub use import::{
     CameraSource, ImportSpec, ImportSummary, SplitPlan, import, parse_resize, sibling_camera_info,
 };
