@@ -694,3 +694,33 @@ fn bad_resize_sizes_are_one_line_errors() -> TestResult {
     }
     Ok(())
 }
+
+#[test]
+fn raw_streams_are_resized_after_rectification() -> TestResult {
+    let rec = Recording {
+        distortion: vec![-0.1, 0.02, 0.0, 0.0, 0.0],
+        ..Recording::default()
+    };
+    let (full_dir, full) = run(&rec, false, |_| {})?;
+    let (half_dir, half) = run(&rec, false, |s| s.resize = Some((32, 24)))?;
+    let (full, half) = (full?, half?);
+    assert!(full.rectified.is_some() && half.rectified.is_some());
+    assert!(half.report().contains("resized: images 64x48 -> 32x24"));
+    let (a, b) = (full_dir.path().join("out"), half_dir.path().join("out"));
+    let (da, db) = (Dataset::load(&a)?, Dataset::load(&b)?);
+    for (fa, fb) in da.frames.iter().zip(&db.frames) {
+        for (pa, pb) in [
+            (&fa.left, &fb.left),
+            (
+                fa.right.as_ref().ok_or("right")?,
+                fb.right.as_ref().ok_or("right")?,
+            ),
+        ] {
+            let rectified = adacrop_data::read_rgb(&a.join(pa))?;
+            let want =
+                image::imageops::resize(&rectified, 32, 24, adacrop_bag::import::RESIZE_FILTER);
+            assert!(adacrop_data::read_rgb(&b.join(pb))? == want, "{pb}");
+        }
+    }
+    Ok(())
+}
