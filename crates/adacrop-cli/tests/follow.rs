@@ -147,6 +147,66 @@ fn follow_streams_its_predictions_and_survives_a_kill() -> R {
 }
 
 #[test]
+fn follow_imports_a_bag_then_follows_it() -> R {
+    let tmp = tempfile::tempdir()?;
+    let root = tmp.path();
+    let (_, run, _) = fixture(root)?;
+    let bag = root.join("drive.mcap");
+    ok(&[
+        "synth",
+        "--sequence",
+        "--domain",
+        "late-brown-corn",
+        "--seconds",
+        "1",
+        "--fps",
+        "8",
+        "--seed",
+        "6",
+        "--bag",
+        s(&bag),
+        "--out",
+        s(&root.join("bagdrive")),
+    ])?;
+    let rig = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/rigs/default.json");
+    let out = root.join("f");
+    // A bag without its topics is refused in one line.
+    let line = fails_cleanly(&[
+        "follow",
+        "--checkpoint",
+        s(&run),
+        "--source",
+        s(&bag),
+        "--out",
+        s(&out),
+    ])?;
+    assert!(line.contains("--left, --right and --rig-parts"), "{line}");
+    ok(&[
+        "follow",
+        "--checkpoint",
+        s(&run),
+        "--source",
+        s(&bag),
+        "--left",
+        "/stereo/left/image_raw",
+        "--right",
+        "/stereo/right/image_raw",
+        "--imu",
+        "/imu/data",
+        "--rig-parts",
+        s(&rig),
+        "--no-adapt",
+        "--out",
+        s(&out),
+    ])?;
+    let report = read_json(&out.join("report.json"))?;
+    assert_eq!(report["frames"], 8);
+    assert_eq!(report["predicted"], 8);
+    assert!(out.join("drive").join("dataset.json").is_file());
+    Ok(())
+}
+
+#[test]
 fn follow_refuses_bad_input_in_one_line() -> R {
     let tmp = tempfile::tempdir()?;
     let root = tmp.path();
@@ -161,7 +221,7 @@ fn follow_refuses_bad_input_in_one_line() -> R {
         s(&root.join("o")),
     ])?;
     assert!(
-        line.contains("--source") && line.contains("not a folder"),
+        line.contains("--source") && line.contains("neither a dataset folder nor a bag"),
         "{line}"
     );
     let config = root.join("bad.json");

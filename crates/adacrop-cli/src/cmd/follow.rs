@@ -22,9 +22,38 @@ pub struct Args {
     #[arg(long, value_name = "DIR")]
     pub checkpoint: PathBuf,
     /// The drive: a dataset folder whose frames carry `stamp_ns` (`adacrop synth --sequence`,
-    /// `adacrop import rosbag`), replayed in stamp order whatever their split.
-    #[arg(long, value_name = "DIR")]
+    /// `adacrop import rosbag`), replayed in stamp order whatever their split; or a bag (a
+    /// rosbag2 folder, a .mcap or .db3 file, a ROS 1 .bag), imported first into OUT/drive/
+    /// with --left, --right, --rig-parts (and --imu, ...) as `adacrop import rosbag` takes them.
+    #[arg(long, value_name = "DIR|BAG")]
     pub source: PathBuf,
+    /// Bag source: left image topic.
+    #[arg(long, value_name = "TOPIC")]
+    pub left: Option<String>,
+    /// Bag source: right image topic.
+    #[arg(long, value_name = "TOPIC")]
+    pub right: Option<String>,
+    /// Bag source: IMU topic (without it every frame's roll is null).
+    #[arg(long, value_name = "TOPIC")]
+    pub imu: Option<String>,
+    /// Bag source: the rig parts file (`mount`, `field`, optionally `camera`).
+    #[arg(long, value_name = "FILE")]
+    pub rig_parts: Option<PathBuf>,
+    /// Bag source: left camera_info topic (default: beside the left image topic).
+    #[arg(long, value_name = "TOPIC")]
+    pub left_info: Option<String>,
+    /// Bag source: right camera_info topic (default: beside the right image topic).
+    #[arg(long, value_name = "TOPIC")]
+    pub right_info: Option<String>,
+    /// Bag source: largest left/right stamp difference of a pair, ms.
+    #[arg(long, default_value_t = 5.0, value_name = "MS")]
+    pub max_skew_ms: f64,
+    /// Bag source: the IMU's mount on the robot, REP-103 degrees (as `import rosbag`).
+    #[arg(long, value_name = "ROLL,PITCH,YAW", allow_hyphen_values = true)]
+    pub imu_to_robot: Option<String>,
+    /// Bag source: resize the images (and the camera) to WxH on import.
+    #[arg(long, value_name = "WxH")]
+    pub resize: Option<String>,
     /// Follow config (JSON, e.g. configs/follow.json); built-in defaults otherwise.
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
@@ -63,11 +92,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(seed) = args.seed {
         config.adapt.seed = seed;
     }
-    anyhow::ensure!(
-        args.source.is_dir(),
-        "--source {}: not a folder (a dataset folder with stamped frames)",
-        args.source.display()
-    );
+    let source = drive_folder(&args)?;
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();
@@ -99,7 +124,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let bar = Bar::new();
     let report = follow(FollowOptions {
         checkpoint: &args.checkpoint,
-        source: &args.source,
+        source: &source,
         out: &args.out,
         config,
         realtime: args.realtime,
@@ -128,6 +153,57 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         print!("{summary}");
     }
     Ok(())
+}
+
+/// Whether `path` is a bag rather than a dataset folder.
+fn is_bag(path: &std::path::Path) -> bool {
+    if path.is_dir() {
+        return path.join("metadata.yaml").is_file() && !path.join("dataset.json").is_file();
+    }
+    matches!(
+        path.extension().and_then(|e| e.to_str()),
+        Some("mcap" | "db3" | "bag")
+    )
+}
+
+/// The dataset folder to follow: `--source` itself, or the bag imported into OUT/drive/.
+fn drive_folder(args: &Args) -> anyhow::Result<PathBuf> {
+    if !is_bag(&args.source) {
+        anyhow::ensure!(
+            args.source.is_dir(),
+            "--source {}: neither a dataset folder nor a bag (.mcap, .db3, .bag or a rosbag2 \
+             folder)",
+            args.source.display()
+        );
+        return Ok(args.source.clone());
+    }
+    let (Some(left), Some(right), Some(rig_parts)) = (
+        args.left.clone(),
+        args.right.clone(),
+        args.rig_parts.clone(),
+    ) else {
+        anyhow::bail!(
+            "--source {} is a bag: --left, --right and --rig-parts are needed to import it",
+            args.source.display()
+        );
+    };
+    let out = FollowRun::new(&args.out).root.join("drive");
+    let input = crate::cmd::import::BagInput {
+        left,
+        right,
+        imu: args.imu.clone(),
+        rig_parts,
+        left_info: args.left_info.clone(),
+        right_info: args.right_info.clone(),
+        max_skew_ms: args.max_skew_ms,
+        imu_to_robot: args.imu_to_robot.clone(),
+        resize: args.resize.clone(),
+    };
+    let spec = crate::cmd::import::bag_spec(args.source.clone(), out.clone(), input, "adapt=1")?;
+    let summary = adacrop_bag::import(&spec, &Bar::new())
+        .with_context(|| format!("importing {}", args.source.display()))?;
+    eprintln!("{}", summary.report());
+    Ok(out)
 }
 
 /// The complete lines of `predictions.jsonl` (a line cut short by a kill is skipped).

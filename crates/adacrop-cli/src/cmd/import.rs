@@ -108,35 +108,83 @@ fn parse_rpy(text: &str) -> anyhow::Result<ImuMount> {
     Ok(ImuMount::from_rpy_deg(values[0], values[1], values[2]))
 }
 
-fn rosbag(args: RosbagArgs) -> anyhow::Result<()> {
-    let bag = args.bag.display().to_string();
-    let imu_mount = match &args.imu_to_robot {
+/// What `import rosbag` needs besides the bag, the output folder and the frame selection; also
+/// what `adacrop follow` takes to import a bag before following it.
+pub struct BagInput {
+    /// Left image topic.
+    pub left: String,
+    /// Right image topic.
+    pub right: String,
+    /// IMU topic.
+    pub imu: Option<String>,
+    /// The rig parts file.
+    pub rig_parts: PathBuf,
+    /// Left camera_info topic.
+    pub left_info: Option<String>,
+    /// Right camera_info topic.
+    pub right_info: Option<String>,
+    /// Largest left/right stamp difference of a pair, ms.
+    pub max_skew_ms: f64,
+    /// `--imu-to-robot ROLL,PITCH,YAW`.
+    pub imu_to_robot: Option<String>,
+    /// `--resize WxH`.
+    pub resize: Option<String>,
+}
+
+/// The import spec of `bag` into `out`, every pair, all in the `adapt` split unless `splits`.
+pub fn bag_spec(
+    bag: PathBuf,
+    out: PathBuf,
+    input: BagInput,
+    splits: &str,
+) -> anyhow::Result<ImportSpec> {
+    let imu_mount = match &input.imu_to_robot {
         Some(text) => parse_rpy(text)?,
         None => ImuMount::default(),
     };
-    let resize = args
+    let resize = input
         .resize
         .as_deref()
         .map(adacrop_bag::parse_resize)
         .transpose()?;
-    let spec = ImportSpec {
-        splits: SplitPlan::parse(&args.splits)?,
-        rig_parts: RigParts::from_file(&args.rig_parts)?,
-        bag: args.bag,
+    Ok(ImportSpec {
+        splits: SplitPlan::parse(splits)?,
+        rig_parts: RigParts::from_file(&input.rig_parts)?,
+        bag,
+        left: input.left,
+        right: input.right,
+        imu: input.imu,
+        left_info: input.left_info,
+        right_info: input.right_info,
+        out,
+        name: None,
+        every: 1,
+        start_s: None,
+        end_s: None,
+        max_skew_ms: input.max_skew_ms,
+        imu_mount,
+        resize,
+    })
+}
+
+fn rosbag(args: RosbagArgs) -> anyhow::Result<()> {
+    let bag = args.bag.display().to_string();
+    let input = BagInput {
         left: args.left,
         right: args.right,
         imu: args.imu,
+        rig_parts: args.rig_parts,
         left_info: args.left_info,
         right_info: args.right_info,
-        out: args.out,
-        name: args.name,
-        every: args.every,
-        start_s: args.start,
-        end_s: args.end,
         max_skew_ms: args.max_skew_ms,
-        imu_mount,
-        resize,
+        imu_to_robot: args.imu_to_robot,
+        resize: args.resize,
     };
+    let mut spec = bag_spec(args.bag, args.out, input, &args.splits)?;
+    spec.name = args.name;
+    spec.every = args.every;
+    spec.start_s = args.start;
+    spec.end_s = args.end;
     let summary =
         adacrop_bag::import(&spec, &Bar::new()).with_context(|| format!("importing {bag}"))?;
     eprintln!("{}", summary.report());
