@@ -239,6 +239,35 @@ fn a_deterministic_run_gives_the_same_bytes_twice() -> R {
     Ok(())
 }
 
+#[test]
+fn a_published_model_predicts_every_frame_after_its_swap() -> R {
+    let f = Fixture::get();
+    let drive = f.drive();
+    let out = f.root.join("lax");
+    let mut o = options(f, &drive, &out);
+    // Every step kept inside a job, and a swap rule that takes any fall of any score: the
+    // publishing path runs whatever the tiny model's evidence says.
+    o.config.adapt.stage2.keep = adacrop_train::adapt::KeepRule::Last;
+    o.config.swap.max_worse = 1e9;
+    o.config.swap.min_better = 0.0;
+    o.config.swap.slack_px = 0.0;
+    let r = follow(o)?;
+    let first = r.swaps.first().ok_or("no swap")?;
+    let l = lines(&FollowRun::new(&out))?;
+    for (seq, line) in l.iter().enumerate() {
+        let expected = r.swaps.iter().filter(|s| s.frame < seq).count();
+        assert_eq!(line.model_version, expected, "frame {seq}");
+    }
+    assert!(l[first.frame].model_version < first.version);
+    assert_eq!(r.final_version, r.swaps.len());
+    let job = &r.jobs[first.job - 1];
+    assert!(job.swapped && job.swap_verdict.is_some());
+    let saved = TrainedModel::load(&FollowRun::new(&out).checkpoint(), &default_device())?;
+    assert_eq!(saved.meta.provenance["trained_by"], "follow");
+    assert_eq!(saved.meta.provenance["version"], r.final_version);
+    Ok(())
+}
+
 /// Multiplies every float parameter by a constant.
 struct Scale(f32);
 
