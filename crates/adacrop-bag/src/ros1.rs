@@ -492,7 +492,23 @@ pub(crate) fn read(
     topics: &[&str],
     visit: &mut Visitor<'_>,
 ) -> Result<ReadOutcome, BagError> {
-    let (mut records, _) = Records::open(path)?;
+    let (mut records, header) = Records::open(path)?;
+    // What the index section promises for the chosen topics, when it is whole (a bag damaged
+    // in the middle still has it; a cut one has lost it with its end).
+    let first = records.pos;
+    let expected = index_section(&mut records, header).and_then(|index| {
+        let counts: Vec<u64> = index
+            .topics
+            .iter()
+            .filter(|t| topics.contains(&t.name.as_str()))
+            .filter_map(|t| t.count)
+            .collect();
+        (!counts.is_empty()).then(|| counts.iter().sum())
+    });
+    records.seek(first).map_err(|message| BagError::Ros1 {
+        file: file_name(path),
+        message,
+    })?;
     let mut reading = Reading {
         topics,
         visit,
@@ -550,7 +566,7 @@ pub(crate) fn read(
             file: file_name(path),
             detail: format!("unreadable from here on ({detail})"),
             messages_read: outcome.messages,
-            messages_expected: None,
+            messages_expected: expected,
             bytes: Some((records.pos.min(records.size), records.size)),
         });
     }

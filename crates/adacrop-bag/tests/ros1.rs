@@ -294,6 +294,59 @@ fn a_cut_ros1_bag_imports_what_is_readable_and_reports_truncation() -> TestResul
     Ok(())
 }
 
+/// Set the first inner record's header length of the `n`-th chunk (0-based) of a ROS 1 bag to
+/// an impossible value: the chunk is damaged, the index section at the end stays whole.
+fn damage_chunk(bytes: &mut [u8], n: usize) -> TestResult {
+    let u32_at = |b: &[u8], at: usize| -> Result<usize, Box<dyn std::error::Error>> {
+        let four: [u8; 4] = b.get(at..at + 4).ok_or("short")?.try_into()?;
+        Ok(u32::from_le_bytes(four) as usize)
+    };
+    let mut pos = b"#ROSBAG V2.0\n".len();
+    let mut seen = 0;
+    while pos < bytes.len() {
+        let header_len = u32_at(bytes, pos)?;
+        let header = bytes.get(pos + 4..pos + 4 + header_len).ok_or("short")?;
+        let is_chunk = header.windows(4).any(|w| w == b"op=\x05");
+        let data_at = pos + 4 + header_len;
+        let data_len = u32_at(bytes, data_at)?;
+        if is_chunk {
+            if seen == n {
+                bytes[data_at + 4..data_at + 8].copy_from_slice(&u32::MAX.to_le_bytes());
+                return Ok(());
+            }
+            seen += 1;
+        }
+        pos = data_at + 4 + data_len;
+    }
+    Err(format!("no chunk {n}").into())
+}
+
+#[test]
+fn a_ros1_bag_damaged_in_the_middle_says_how_many_messages_its_index_promised() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let bag = dir.path().join("rec.bag");
+    let recording = Recording::default().messages(frames());
+    write_ros1(&bag, &recording, 20_000, "none")?;
+    let mut bytes = std::fs::read(&bag)?;
+    damage_chunk(&mut bytes, 1)?;
+    std::fs::write(&bag, &bytes)?;
+    let spec = spec(dir.path(), bag)?;
+    let s = import(&spec, &NoProgress)?;
+    assert_eq!(s.truncated.len(), 1, "{}", s.report());
+    let t = &s.truncated[0];
+    // The index promises every message of the chosen topics, more than the damaged read got,
+    // and no more than the recording holds.
+    let chosen = t.messages_expected.ok_or("no expected count")?;
+    assert!(t.messages_read < chosen, "{t}");
+    assert!(chosen <= recording.len() as u64, "{t}");
+    assert!(
+        s.report().contains(&format!(" of {chosen}")),
+        "{}",
+        s.report()
+    );
+    Ok(())
+}
+
 #[test]
 fn compressed_chunks_are_a_clear_error() -> TestResult {
     for compression in ["bz2", "lz4"] {

@@ -178,18 +178,17 @@ pub fn plot_follow_report(
                 .collect(),
         })
         .collect();
-    let swaps = if report.swaps.is_empty() {
-        "no swap".to_string()
-    } else {
-        let at: Vec<String> = report
-            .swaps
-            .iter()
-            .map(|s| format!("{:.1} s", s.at_s))
-            .collect();
-        format!("swaps at {}", at.join(", "))
+    let swaps = match report.swaps.as_slice() {
+        [] => "no swap".to_string(),
+        [one] => format!("1 swap, at {:.1} s", one.at_s),
+        many => format!(
+            "{} swaps, the first at {:.1} s",
+            many.len(),
+            many[0].at_s
+        ),
     };
     let version = Series {
-        name: "model version (0 = source)".into(),
+        name: "version (0 = source)".into(),
         points: lines
             .iter()
             .map(|l| (secs(l), l.model_version as f64))
@@ -199,6 +198,8 @@ pub fn plot_follow_report(
         name: name.into(),
         points: lines
             .iter()
+            // The first frame warms up (one-time set-up); the report leaves it out too.
+            .skip(1)
             .filter(|l| l.adapting == adapting)
             .filter_map(|l| l.latency_ms.map(|ms| (secs(l), ms)))
             .collect(),
@@ -212,24 +213,22 @@ pub fn plot_follow_report(
         path,
         &[
             Panel {
-                title: format!(
-                    "Follow on {drive} ({mode}): mean L1 per keypoint in {window:.0}-s windows ({swaps})"
-                ),
+                title: format!("Mean L1 per keypoint in {window:.0}-s windows ({swaps})"),
                 x_label: "time into the drive, window centre (s)".into(),
                 y_label: "mean L1 (px)".into(),
                 series: accuracy,
                 log_y: false,
             },
             Panel {
-                title: "Model predicting each frame (a step is a swap)".into(),
+                title: format!("Model predicting each frame of {drive} ({mode})"),
                 x_label: "time into the drive (s)".into(),
-                y_label: "model version".into(),
+                y_label: "model version (a step = a swap)".into(),
                 series: vec![version],
                 log_y: false,
             },
             Panel {
                 title: format!(
-                    "Prediction latency per frame ({} dropped of {})",
+                    "Prediction latency per frame ({} of {} frames dropped)",
                     report.dropped, report.frames
                 ),
                 x_label: "time into the drive (s)".into(),
