@@ -45,6 +45,22 @@ fn fixture(root: &Path) -> Res<(PathBuf, PathBuf, PathBuf)> {
     Ok((data, run, drive))
 }
 
+/// Wait (at most 60 s) until `path` holds `n` lines.
+fn wait_for_lines(path: &Path, n: usize) -> R {
+    let t0 = Instant::now();
+    while std::fs::read_to_string(path)
+        .map(|t| t.lines().count())
+        .unwrap_or(0)
+        < n
+    {
+        if t0.elapsed() > Duration::from_secs(60) {
+            return Err(format!("{} has not {n} lines after 60 s", path.display()).into());
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    Ok(())
+}
+
 /// A follow config for 20 frames: stage 1 after 4 pairs, one stage-2 job 4 pairs later.
 fn tiny_follow_config(path: &Path) -> R {
     std::fs::write(
@@ -92,6 +108,44 @@ fn follow_streams_its_predictions_and_survives_a_kill() -> R {
     assert!(out.join("follow.png").is_file());
     ok(&["eval", "--checkpoint", s(&out), "--data", s(&data)])?;
 
+    // Ctrl-C (SIGINT) mid-drive: the run stops after the frame in progress, exits 0 and
+    // writes its report, marked interrupted.
+    let interrupted = root.join("interrupted");
+    let child = Command::new(env!("CARGO_BIN_EXE_adacrop"))
+        .args([
+            "follow",
+            "--checkpoint",
+            s(&run),
+            "--source",
+            s(&drive),
+            "--config",
+            s(&config),
+            "--slow-predictor-ms",
+            "150",
+            "--out",
+            s(&interrupted),
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()?;
+    wait_for_lines(&interrupted.join("predictions.jsonl"), 3)?;
+    let status = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()?;
+    assert!(status.success());
+    let o = child.wait_with_output()?;
+    assert!(o.status.success(), "{o:?}");
+    let report = read_json(&interrupted.join("report.json"))?;
+    assert_eq!(report["interrupted"], true);
+    let predicted = report["predicted"].as_u64().ok_or("predicted")?;
+    assert!((3..20).contains(&predicted), "{predicted}");
+    assert_eq!(
+        std::fs::read_to_string(interrupted.join("predictions.jsonl"))?
+            .lines()
+            .count() as u64,
+        predicted
+    );
+
     // A kill (SIGKILL) mid-drive: every complete line parses, the checkpoint loads.
     let killed = root.join("killed");
     let mut child = Command::new(env!("CARGO_BIN_EXE_adacrop"))
@@ -112,17 +166,9 @@ fn follow_streams_its_predictions_and_survives_a_kill() -> R {
         .stderr(Stdio::null())
         .spawn()?;
     let predictions = killed.join("predictions.jsonl");
-    let t0 = Instant::now();
-    while std::fs::read_to_string(&predictions)
-        .map(|t| t.lines().count())
-        .unwrap_or(0)
-        < 3
-    {
-        if t0.elapsed() > Duration::from_secs(60) {
-            let _ = child.kill();
-            return Err("follow wrote no predictions in 60 s".into());
-        }
-        std::thread::sleep(Duration::from_millis(20));
+    if let Err(e) = wait_for_lines(&predictions, 3) {
+        let _ = child.kill();
+        return Err(e);
     }
     child.kill()?;
     child.wait()?;
