@@ -199,12 +199,12 @@ fn read_frames(
     }
 }
 
-/// Predict the drive with the current model, adapting in the background; writes the run
-/// folder ([`FollowRun`]) and returns the report.
-pub fn follow(opts: FollowOptions<'_>) -> Result<FollowReport, FollowError> {
-    let t0 = Instant::now();
-    let config = opts.config;
-    config.validate()?;
+/// Check the inputs, create the run folder (its config, and the source model as the first
+/// checkpoint) and return it with the drive, the source model and its published copy.
+fn start_run(
+    opts: &FollowOptions<'_>,
+) -> Result<(FollowRun, Arc<Drive>, TrainedModel, TrainedModel), FollowError> {
+    opts.config.validate()?;
     let run = FollowRun::new(opts.out);
     if run.predictions().exists() || run.report().exists() {
         return Err(FollowError::OutputExists(run.root.clone()));
@@ -216,7 +216,7 @@ pub fn follow(opts: FollowOptions<'_>) -> Result<FollowReport, FollowError> {
         &format!("drive {}", drive.dir.display()),
     )?;
     std::fs::create_dir_all(&run.root).map_err(|e| FollowError::io(&run.root, e))?;
-    write_json(&run.config(), &config)?;
+    write_json(&run.config(), &opts.config)?;
     let mut first = source.clone();
     first.meta.provenance = serde_json::json!({
         "trained_by": "follow",
@@ -226,6 +226,76 @@ pub fn follow(opts: FollowOptions<'_>) -> Result<FollowReport, FollowError> {
         "source_provenance": source.meta.provenance,
     });
     first.save(&run.checkpoint())?;
+    Ok((run, drive, source, first))
+}
+
+/// What the predictor counts over the drive.
+#[derive(Default)]
+struct Tally {
+    /// Per predicted frame after the first: latency (ms) and whether a job ran meanwhile.
+    latencies: Vec<(f64, bool)>,
+    /// Per predicted frame: seconds into the drive, L1 per keypoint (labelled frames), model
+    /// version.
+    accuracy: Vec<(f64, Option<[f64; 3]>, usize)>,
+    /// Buffered pairs without IMU roll.
+    without_roll: usize,
+    /// Buffered pairs without a right image.
+    monocular: usize,
+}
+
+impl Tally {
+    /// Latency percentiles of all frames, and of those with and without a job running.
+    fn latency(&self) -> LatencyReport {
+        let part = |filter: &dyn Fn(bool) -> bool| -> Option<LatencyPart> {
+            let values: Vec<f64> = self
+                .latencies
+                .iter()
+                .filter(|(_, t)| filter(*t))
+                .map(|(v, _)| *v)
+                .collect();
+            percentiles(&values).map(|total_ms| LatencyPart {
+                frames: values.len(),
+                total_ms,
+            })
+        };
+        LatencyReport {
+            all: part(&|_| true),
+            idle: part(&|t| !t),
+            training: part(&|t| t),
+        }
+    }
+}
+
+/// Start the reader thread: the drive's frames into a channel of [`READ_AHEAD`]; dropped
+/// frames (`realtime`) counted in `dropped`; it stops when `stop` is set.
+#[allow(clippy::type_complexity)]
+fn spawn_reader(
+    drive: &Arc<Drive>,
+    realtime: bool,
+    dropped: &Arc<AtomicUsize>,
+    stop: &Arc<AtomicBool>,
+) -> Result<
+    (
+        Receiver<Result<Arrived, FollowError>>,
+        std::thread::JoinHandle<()>,
+    ),
+    FollowError,
+> {
+    let (tx, rx) = sync_channel(READ_AHEAD);
+    let (drive, dropped, stop) = (drive.clone(), dropped.clone(), stop.clone());
+    let handle = std::thread::Builder::new()
+        .name("adacrop-follow-reader".into())
+        .spawn(move || read_frames(&drive, tx, realtime, &dropped, &stop))
+        .map_err(|e| FollowError::io("reader thread", e))?;
+    Ok((rx, handle))
+}
+
+/// Predict the drive with the current model, adapting in the background; writes the run
+/// folder ([`FollowRun`]) and returns the report.
+pub fn follow(opts: FollowOptions<'_>) -> Result<FollowReport, FollowError> {
+    let t0 = Instant::now();
+    let config = opts.config;
+    let (run, drive, source, first) = start_run(&opts)?;
     let encoder_spec = source.meta.encoder_spec.clone();
     let slot = Arc::new(ModelSlot::new(Published::new(0, "source", first)));
     let predict_pool = pool(config.threads.predict, "predict", TrainPolicy::Normal)?;
@@ -301,24 +371,14 @@ pub fn follow(opts: FollowOptions<'_>) -> Result<FollowReport, FollowError> {
     let never = AtomicBool::new(false);
     let stop = opts.stop.unwrap_or(&never);
     let dropped = Arc::new(AtomicUsize::new(0));
-    let (tx, rx): (_, Receiver<Result<Arrived, FollowError>>) = sync_channel(READ_AHEAD);
     let reader_stop = Arc::new(AtomicBool::new(false));
-    let reader = {
-        let (drive, dropped, reader_stop) = (drive.clone(), dropped.clone(), reader_stop.clone());
-        let realtime = opts.realtime;
-        std::thread::Builder::new()
-            .name("adacrop-follow-reader".into())
-            .spawn(move || read_frames(&drive, tx, realtime, &dropped, &reader_stop))
-            .map_err(|e| FollowError::io("reader thread", e))?
-    };
+    let (rx, reader) = spawn_reader(&drive, opts.realtime, &dropped, &reader_stop)?;
 
     let file = std::fs::File::create(run.predictions())
         .map_err(|e| FollowError::io(run.predictions(), e))?;
     let mut out = std::io::BufWriter::new(file);
     let mut on_line = opts.on_line;
-    let mut latencies: Vec<(f64, bool)> = Vec::new();
-    let mut accuracy: Vec<(f64, Option<[f64; 3]>, usize)> = Vec::new();
-    let (mut without_roll, mut monocular) = (0usize, 0usize);
+    let mut tally = Tally::default();
     let mut interrupted = false;
     let mut failure: Option<FollowError> = None;
     opts.progress.start(drive.len() as u64, "following");
@@ -365,13 +425,13 @@ pub fn follow(opts: FollowOptions<'_>) -> Result<FollowReport, FollowError> {
         }
         let latency = p.latency.total_ms + opts.extra_latency.as_secs_f64() * 1e3;
         if seq > 0 {
-            latencies.push((latency, training));
+            tally.latencies.push((latency, training));
         }
         let l1 = frame.keypoints.map(|k| {
             let (a, b) = (p.keypoints.to_array(), k.left.to_array());
             [l1_px(a[0], b[0]), l1_px(a[1], b[1]), l1_px(a[2], b[2])]
         });
-        accuracy.push((drive.seconds(seq), l1, model.version));
+        tally.accuracy.push((drive.seconds(seq), l1, model.version));
         let line = PredictionLine {
             id: frame.id.clone(),
             stamp_ns: drive.stamp_ns(seq),
@@ -394,8 +454,8 @@ pub fn follow(opts: FollowOptions<'_>) -> Result<FollowReport, FollowError> {
         }
         drop(model);
         if admit && let Some(features) = p.features {
-            without_roll += usize::from(roll.is_none());
-            monocular += usize::from(arrived.right.is_none());
+            tally.without_roll += usize::from(roll.is_none());
+            tally.monocular += usize::from(arrived.right.is_none());
             let pair = Arc::new(BufferedPair::new(
                 seq,
                 drive.order[seq],
@@ -456,31 +516,17 @@ pub fn follow(opts: FollowOptions<'_>) -> Result<FollowReport, FollowError> {
             "{pending} job(s) of the schedule did not run: the drive ended first"
         ));
     }
-    if without_roll > 0 {
+    if tally.without_roll > 0 {
         notes.push(format!(
-            "{without_roll} buffered pair(s) had no IMU roll: roll 0 was assumed for their \
-             pitch and heading recovery, as adapt does"
+            "{} buffered pair(s) had no IMU roll: roll 0 was assumed for their pitch and \
+             heading recovery, as adapt does",
+            tally.without_roll
         ));
     }
-    let part = |filter: &dyn Fn(bool) -> bool| -> Option<LatencyPart> {
-        let values: Vec<f64> = latencies
-            .iter()
-            .filter(|(_, t)| filter(*t))
-            .map(|(v, _)| *v)
-            .collect();
-        percentiles(&values).map(|total_ms| LatencyPart {
-            frames: values.len(),
-            total_ms,
-        })
-    };
     let latency = if opts.deterministic {
         LatencyReport::default()
     } else {
-        LatencyReport {
-            all: part(&|_| true),
-            idle: part(&|t| !t),
-            training: part(&|t| t),
-        }
+        tally.latency()
     };
     let current = slot.current();
     let admitted = shared
@@ -498,18 +544,18 @@ pub fn follow(opts: FollowOptions<'_>) -> Result<FollowReport, FollowError> {
         deterministic: opts.deterministic,
         interrupted,
         frames: drive.len(),
-        predicted: accuracy.len(),
+        predicted: tally.accuracy.len(),
         dropped: dropped.load(Ordering::Relaxed),
         latency,
         buffer: BufferReport {
             capacity: config.buffer.pairs,
             admitted,
-            without_roll,
-            monocular,
+            without_roll: tally.without_roll,
+            monocular: tally.monocular,
         },
         jobs: log.jobs,
         swaps: log.swaps,
-        windows: windows(&accuracy),
+        windows: windows(&tally.accuracy),
         final_version: current.version,
         final_step: current.step.clone(),
         peak_rss_mb: if opts.deterministic {
