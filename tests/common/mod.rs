@@ -122,6 +122,26 @@ pub fn synth(domain: &str, frames: usize, splits: &str, seed: u64, out: &Path) -
     Ok(())
 }
 
+/// A tiny source model in `root`: 4 early-corn frames of `seed` (2 in val) in `root/data`,
+/// trained for one epoch with [`tiny_train_config`] into `root/run`. Returns both folders.
+pub fn tiny_source(root: &Path, seed: u64) -> Res<(PathBuf, PathBuf)> {
+    let data = root.join("data");
+    synth("early-corn", 4, "val=2", seed, &data)?;
+    let config = root.join("tiny.json");
+    tiny_train_config(&config, 1)?;
+    let run = root.join("run");
+    ok(&[
+        "train-source",
+        "--data",
+        s(&data),
+        "--config",
+        s(&config),
+        "--out",
+        s(&run),
+    ])?;
+    Ok((data, run))
+}
+
 /// A tiny source-training config: built-in encoder at 56x84, `epochs` epochs of batch 4.
 pub fn tiny_train_config(path: &Path, epochs: usize) -> R {
     std::fs::write(

@@ -15,7 +15,6 @@ use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
 
 use adacrop_data::{Dataset, Progress};
 use adacrop_geometry::StereoCamera;
@@ -53,9 +52,6 @@ const OFFERED_QOS: &str = "- history: 3\n  depth: 0\n  reliability: 1\n  durabil
 deadline:\n    sec: 9223372036\n    nsec: 854775807\n  lifespan:\n    sec: 9223372036\n    \
 nsec: 854775807\n  liveliness: 1\n  liveliness_lease_duration:\n    sec: 9223372036\n    \
 nsec: 854775807\n  avoid_ros_namespace_conventions: false\n";
-
-/// Counts this process's temporary files, so that concurrent writers never share one.
-static NEXT_TEMPORARY: AtomicU64 = AtomicU64::new(0);
 
 /// Why a bag could not be written.
 #[derive(Debug, Error)]
@@ -195,20 +191,10 @@ impl BagWriter {
     /// Errors: [`WriterError::Io`] when the temporary file cannot be created (e.g. the folder
     /// does not exist), [`WriterError::Mcap`] when the MCAP header cannot be written.
     pub fn create(path: &Path) -> Result<Self, WriterError> {
-        let dir = match path.parent() {
-            Some(p) if !p.as_os_str().is_empty() => p,
-            _ => Path::new("."),
-        };
-        let name = path.file_name().ok_or_else(|| WriterError::Io {
+        let tmp = adacrop_data::temporary_path(path).map_err(|source| WriterError::Io {
             path: path.to_path_buf(),
-            source: std::io::Error::new(std::io::ErrorKind::InvalidInput, "path has no file name"),
+            source,
         })?;
-        let tmp = dir.join(format!(
-            ".{}.tmp-{}-{}",
-            name.to_string_lossy(),
-            std::process::id(),
-            NEXT_TEMPORARY.fetch_add(1, Ordering::Relaxed)
-        ));
         let file = File::create(&tmp).map_err(|source| WriterError::Io {
             path: tmp.clone(),
             source,

@@ -6,27 +6,14 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{R, Res, adacrop, fails, fails_cleanly, ok, read_json, s, synth, tiny_train_config};
+use common::{R, Res, adacrop, fails, fails_cleanly, ok, read_json, s, tiny_source};
 
 /// A 1-epoch source checkpoint and a 2-s late-brown-corn drive at 10 frames/s, in `root`.
 fn fixture(root: &Path) -> Res<(PathBuf, PathBuf, PathBuf)> {
-    let data = root.join("data");
-    synth("early-corn", 4, "val=2", 3, &data)?;
-    let config = root.join("tiny.json");
-    tiny_train_config(&config, 1)?;
-    let run = root.join("run");
-    ok(&[
-        "train-source",
-        "--data",
-        s(&data),
-        "--config",
-        s(&config),
-        "--out",
-        s(&run),
-    ])?;
+    let (data, run) = tiny_source(root, 3)?;
     let drive = root.join("drive");
     ok(&[
         "synth",
@@ -43,6 +30,27 @@ fn fixture(root: &Path) -> Res<(PathBuf, PathBuf, PathBuf)> {
         s(&drive),
     ])?;
     Ok((data, run, drive))
+}
+
+/// Start `adacrop follow` on `drive` with `config` into `out`, 150 ms added to every frame.
+fn spawn_slow_follow(run: &Path, drive: &Path, config: &Path, out: &Path) -> Res<Child> {
+    Ok(Command::new(env!("CARGO_BIN_EXE_adacrop"))
+        .args([
+            "follow",
+            "--checkpoint",
+            s(run),
+            "--source",
+            s(drive),
+            "--config",
+            s(config),
+            "--slow-predictor-ms",
+            "150",
+            "--out",
+            s(out),
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()?)
 }
 
 /// Wait (at most 60 s) until `path` holds `n` lines.
@@ -111,23 +119,7 @@ fn follow_streams_its_predictions_and_survives_a_kill() -> R {
     // Ctrl-C (SIGINT) mid-drive: the run stops after the frame in progress, exits 0 and
     // writes its report, marked interrupted.
     let interrupted = root.join("interrupted");
-    let child = Command::new(env!("CARGO_BIN_EXE_adacrop"))
-        .args([
-            "follow",
-            "--checkpoint",
-            s(&run),
-            "--source",
-            s(&drive),
-            "--config",
-            s(&config),
-            "--slow-predictor-ms",
-            "150",
-            "--out",
-            s(&interrupted),
-        ])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()?;
+    let child = spawn_slow_follow(&run, &drive, &config, &interrupted)?;
     wait_for_lines(&interrupted.join("predictions.jsonl"), 3)?;
     let status = Command::new("kill")
         .args(["-INT", &child.id().to_string()])
@@ -148,23 +140,7 @@ fn follow_streams_its_predictions_and_survives_a_kill() -> R {
 
     // A kill (SIGKILL) mid-drive: every complete line parses, the checkpoint loads.
     let killed = root.join("killed");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_adacrop"))
-        .args([
-            "follow",
-            "--checkpoint",
-            s(&run),
-            "--source",
-            s(&drive),
-            "--config",
-            s(&config),
-            "--slow-predictor-ms",
-            "150",
-            "--out",
-            s(&killed),
-        ])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()?;
+    let mut child = spawn_slow_follow(&run, &drive, &config, &killed)?;
     let predictions = killed.join("predictions.jsonl");
     if let Err(e) = wait_for_lines(&predictions, 3) {
         let _ = child.kill();

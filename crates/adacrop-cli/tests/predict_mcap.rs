@@ -7,7 +7,7 @@ mod common;
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use common::{R, Res, adacrop, fails_cleanly, ok, read_json, s, synth, tiny_train_config};
+use common::{R, Res, adacrop, fails_cleanly, read_json, s, tiny_source};
 
 /// Per topic: (log time, message JSON), in file order.
 fn read_mcap(path: &Path) -> Res<BTreeMap<String, Vec<(u64, serde_json::Value)>>> {
@@ -28,20 +28,7 @@ fn read_mcap(path: &Path) -> Res<BTreeMap<String, Vec<(u64, serde_json::Value)>>
 fn predict_writes_an_mcap_of_the_left_predictions() -> R {
     let tmp = tempfile::tempdir()?;
     let root = tmp.path();
-    let data = root.join("data");
-    synth("early-corn", 4, "val=2", 3, &data)?;
-    let config = root.join("tiny.json");
-    tiny_train_config(&config, 1)?;
-    let run = root.join("run");
-    ok(&[
-        "train-source",
-        "--data",
-        s(&data),
-        "--config",
-        s(&config),
-        "--out",
-        s(&run),
-    ])?;
+    let (data, run) = tiny_source(root, 3)?;
 
     // A missing --mcap folder fails before predicting, in one line.
     let pred = root.join("pred");

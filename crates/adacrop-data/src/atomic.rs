@@ -1,18 +1,19 @@
 //! Atomic file writes: write a sibling temporary file, fsync, then rename over the target.
 
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
 /// Numbers the temporary files of this process, so that two threads writing the same file at
 /// once never share a temporary.
 static NEXT_TEMPORARY: AtomicU64 = AtomicU64::new(0);
 
-/// Write `bytes` to `path` atomically: a crash leaves either the old file or the new one, never
-/// a torn file. The temporary file lives in the same folder (so the rename stays on one
-/// filesystem) and is named `.<file>.tmp-<pid>-<n>`, `n` counting this process's writes (so
-/// that concurrent writes of one file, from threads or processes, each rename their own).
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+/// The temporary sibling that an atomic write of `path` writes first and renames over it:
+/// `.<file>.tmp-<pid>-<n>` in the same folder, `n` counting this process's temporaries.
+///
+/// # Errors
+/// `InvalidInput` when `path` has no file name.
+pub fn temporary_path(path: &Path) -> std::io::Result<PathBuf> {
     let dir = match path.parent() {
         Some(p) if !p.as_os_str().is_empty() => p,
         _ => Path::new("."),
@@ -20,12 +21,20 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let name = path.file_name().ok_or_else(|| {
         std::io::Error::new(std::io::ErrorKind::InvalidInput, "path has no file name")
     })?;
-    let tmp = dir.join(format!(
+    Ok(dir.join(format!(
         ".{}.tmp-{}-{}",
         name.to_string_lossy(),
         std::process::id(),
         NEXT_TEMPORARY.fetch_add(1, Ordering::Relaxed)
-    ));
+    )))
+}
+
+/// Write `bytes` to `path` atomically: a crash leaves either the old file or the new one, never
+/// a torn file. The temporary file lives in the same folder (so the rename stays on one
+/// filesystem) and is named `.<file>.tmp-<pid>-<n>`, `n` counting this process's writes (so
+/// that concurrent writes of one file, from threads or processes, each rename their own).
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let tmp = temporary_path(path)?;
     let result = (|| {
         let mut f = std::fs::File::create(&tmp)?;
         f.write_all(bytes)?;

@@ -27,7 +27,7 @@ pub mod progress;
 pub mod transform;
 pub mod validate;
 
-pub use atomic::write_atomic;
+pub use atomic::{temporary_path, write_atomic};
 pub use error::{DataError, FrameProblem, FrameRef, Side};
 pub use format::{Dataset, FORMAT_VERSION, Frame, FrameKeypoints, PoseRecord, Split};
 pub use images::{encode_png, read_rgb, write_png_atomic};
