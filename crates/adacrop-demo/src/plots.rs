@@ -181,11 +181,7 @@ pub fn plot_follow_report(
     let swaps = match report.swaps.as_slice() {
         [] => "no swap".to_string(),
         [one] => format!("1 swap, at {:.1} s", one.at_s),
-        many => format!(
-            "{} swaps, the first at {:.1} s",
-            many.len(),
-            many[0].at_s
-        ),
+        many => format!("{} swaps, the first at {:.1} s", many.len(), many[0].at_s),
     };
     let version = Series {
         name: "version (0 = source)".into(),
