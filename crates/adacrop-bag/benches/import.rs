@@ -4,7 +4,9 @@
 //! files, alternating in rounds.
 //!
 //! `cargo bench -p adacrop-bag --bench import`; `ADACROP_BENCH_PAIRS` (default 100),
-//! `ADACROP_BENCH_ROUNDS` (default 2), `ADACROP_BENCH_PYTHON` (default `python3`).
+//! `ADACROP_BENCH_ROUNDS` (default 2), `ADACROP_BENCH_PYTHON` (default `python3`),
+//! `ADACROP_BENCH_PNG_LEVEL` (Pillow's zlib level of the PNGs; its default, 6, when unset).
+//! `RAYON_NUM_THREADS=1` runs our side on one thread, as the Python script runs.
 
 #[path = "../tests/common/mod.rs"]
 mod common;
@@ -126,6 +128,13 @@ fn time_python(python: &str, script: &Path, dir: &Path, bag: &Path, pairs: usize
         .arg(work.path().join("out"))
         .args(["--left", LEFT, "--right", RIGHT, "--max-skew-ms", "5"])
         .args(["--expect", &pairs.to_string()])
+        .args(
+            std::env::var("ADACROP_BENCH_PNG_LEVEL")
+                .ok()
+                .map(|level| ["--compress-level".to_string(), level])
+                .into_iter()
+                .flatten(),
+        )
         .output()?;
     let stdout = String::from_utf8_lossy(&out.stdout);
     if !out.status.success() {

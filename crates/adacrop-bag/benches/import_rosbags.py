@@ -45,6 +45,8 @@ def main():
     ap.add_argument("--right", required=True)
     ap.add_argument("--max-skew-ms", type=float, default=5.0)
     ap.add_argument("--expect", type=int, default=None)
+    ap.add_argument("--compress-level", type=int, default=None,
+                    help="zlib level of the PNGs (Pillow's default, 6, when not given)")
     args = ap.parse_args()
 
     typestore = get_typestore(Stores.ROS2_HUMBLE)  # setup, like the imports: not timed
@@ -79,7 +81,10 @@ def main():
         names = {}
         for side, msg in (("left", lmsg), ("right", rmsg)):
             name = f"{side}/{n:06}.png"
-            decode(msg).save(args.out / name)
+            if args.compress_level is None:
+                decode(msg).save(args.out / name)
+            else:
+                decode(msg).save(args.out / name, compress_level=args.compress_level)
             names[side] = name
         frames.append({"left": names["left"], "right": names["right"],
                        "stamp_ns": ts, "right_stamp_ns": tr, "roll_deg": None})
