@@ -185,6 +185,7 @@ fn a_deterministic_run_gives_the_same_bytes_twice() -> R {
     let f = Fixture::get();
     let drive = f.drive();
     let (a, b) = (f.root.join("det-a"), f.root.join("det-b"));
+    let source_before = files(&f.source().join("checkpoint"))?;
     let ra = follow(options(f, &drive, &a))?;
     let rb = follow(options(f, &drive, &b))?;
     let (run_a, run_b) = (FollowRun::new(&a), FollowRun::new(&b));
@@ -198,6 +199,8 @@ fn a_deterministic_run_gives_the_same_bytes_twice() -> R {
         std::fs::read(run_b.report())?
     );
     assert_eq!(ra, rb);
+    // The source checkpoint is only read.
+    assert_eq!(files(&f.source().join("checkpoint"))?, source_before);
     // Every frame predicted once, in stamp order, by non-decreasing model versions that are
     // the published ones.
     let l = lines(&run_a)?;
