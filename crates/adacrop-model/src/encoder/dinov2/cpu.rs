@@ -5,9 +5,9 @@
 //!   `1 / sqrt(head_dim)` into the query rows of the fused qkv projection (exact for the
 //!   power-of-two scale of every 64-wide head), LayerScale `gamma` into the rows of the output
 //!   projection and of the MLP's second layer (`gamma * (x W^T + b) = x (diag(gamma) W)^T +
-//!   gamma * b`). Every weight is then stored transposed, `[in, out]` row-major: the `gemm`
-//!   crate packs a row-major right-hand side faster than a column-major one (1.2-1.6x on the
-//!   two-thread products of ViT-S, AMD EPYC Zen 4).
+//!   gamma * b`). Every weight is then packed once, as the right-hand side `W^T` (`[in, out]`)
+//!   of [`linalg::PackedRhs`]: column panels for the micro-kernel of the CPU found at load
+//!   time (AVX-512 or AVX2+FMA), so no product repacks it.
 //! - **Biases** are written into the output buffer first and the GEMM accumulates onto them;
 //!   the residual adds are GEMMs accumulating onto the residual stream itself.
 //! - **Attention** runs per (image, head) in parallel: for blocks of [`QUERY_BLOCK`] queries,
@@ -27,50 +27,40 @@ use rayon::prelude::*;
 use super::Dinov2Error;
 use super::arch::{Dinov2Arch, MlpKind};
 use super::weights::{RawTensor, block_key, take_param};
-use crate::linalg::{self, Mat, Threads};
+use crate::linalg::{self, Mat, PackedRhs, Threads};
 
 /// Queries per block of the attention's score buffer.
 const QUERY_BLOCK: usize = 128;
 /// Rows per task of the row-parallel elementwise passes.
 const ROW_CHUNK: usize = 16;
 
-/// `y = x W^T + b`; `W` is `[out, in]` row-major as in the checkpoint until [`Dense::freeze`]
-/// stores `W^T` (`[in, out]` row-major) in its place.
+/// `y = x W^T + b` at load time: `W` is `[out, in]` row-major as in the checkpoint, until
+/// [`Dense::freeze`] packs it into a [`Linear`].
 #[derive(Debug, Clone)]
 struct Dense {
     weight: Vec<f32>,
     bias: Vec<f32>,
     inp: usize,
     out: usize,
-    transposed: bool,
 }
 
 impl Dense {
-    /// Store the weights transposed, `[in, out]` row-major (after every fold).
-    fn freeze(mut self) -> Self {
-        if !self.transposed {
-            let mut t = vec![0.0f32; self.weight.len()];
-            for (o, row) in self.weight.chunks_exact(self.inp).enumerate() {
-                for (i, &w) in row.iter().enumerate() {
-                    t[i * self.out + o] = w;
-                }
-            }
-            self.weight = t;
-            self.transposed = true;
+    /// Pack `W^T` (`[in, out]`, read in place from the `[out, in]` weights) for the GEMM,
+    /// after every fold.
+    fn freeze(self) -> Linear {
+        let w_t = Mat {
+            data: &self.weight,
+            row_stride: 1,
+            col_stride: self.inp,
+        };
+        Linear {
+            weight: PackedRhs::new(self.inp, self.out, w_t),
+            bias: self.bias,
         }
-        self
     }
 
-    /// `W^T` as the right-hand side of a product.
-    fn rhs(&self) -> Mat<'_> {
-        debug_assert!(self.transposed, "Dense used before freeze");
-        Mat::rows(&self.weight, self.out)
-    }
-
-    /// Scale output row `start + i` (its weights and bias) by `factor[i]` (before
-    /// [`Dense::freeze`]).
+    /// Scale output row `start + i` (its weights and bias) by `factor[i]`.
     fn scale_rows(&mut self, start: usize, factor: &[f32]) {
-        debug_assert!(!self.transposed, "scale_rows after freeze");
         for (i, &f) in factor.iter().enumerate() {
             let row = start + i;
             for w in &mut self.weight[row * self.inp..(row + 1) * self.inp] {
@@ -79,29 +69,50 @@ impl Dense {
             self.bias[row] *= f;
         }
     }
+}
 
-    /// `dst[r, :out] (+)= x[r, :] W^T + b` for `m` rows of `x` (`inp` wide, contiguous), into
-    /// rows of `dst` `stride` apart. With `accumulate` the product and bias are added to
-    /// `dst`, otherwise they replace it.
-    fn apply(&self, m: usize, x: &[f32], dst: &mut [f32], stride: usize, accumulate: bool) {
+/// A frozen `y = x W^T + b`, `W^T` packed once for the GEMM.
+#[derive(Debug, Clone)]
+struct Linear {
+    weight: PackedRhs,
+    bias: Vec<f32>,
+}
+
+impl Linear {
+    fn inp(&self) -> usize {
+        self.weight.k()
+    }
+
+    fn out(&self) -> usize {
+        self.weight.n()
+    }
+
+    /// `dst[r, :out] (+)= x[r, :] W^T + b` for `m` rows of `x` (`inp` wide, `x_stride`
+    /// apart), into rows of `dst` `stride` apart. With `accumulate` the product and bias are
+    /// added to `dst`, otherwise they replace it.
+    fn apply(
+        &self,
+        m: usize,
+        (x, x_stride): (&[f32], usize),
+        dst: &mut [f32],
+        stride: usize,
+        accumulate: bool,
+    ) {
+        let out = self.out();
         for row in dst.chunks_mut(stride).take(m) {
             if accumulate {
-                linalg::add_assign(&mut row[..self.out], &self.bias);
+                linalg::add_assign(&mut row[..out], &self.bias);
             } else {
-                row[..self.out].copy_from_slice(&self.bias);
+                row[..out].copy_from_slice(&self.bias);
             }
         }
-        linalg::matmul_into(
-            m,
-            self.out,
-            self.inp,
-            Mat::rows(x, self.inp),
-            self.rhs(),
-            dst,
-            stride,
-            true,
-            Threads::Auto,
-        );
+        let x = Mat {
+            data: x,
+            row_stride: x_stride,
+            col_stride: 1,
+        };
+        self.weight
+            .matmul_into(m, x, dst, stride, true, Threads::Auto);
     }
 }
 
@@ -113,17 +124,17 @@ struct Norm {
 
 #[derive(Debug, Clone)]
 enum Mlp {
-    Gelu { fc1: Dense, fc2: Dense },
-    SwiGlu { w12: Dense, w3: Dense },
+    Gelu { fc1: Linear, fc2: Linear },
+    SwiGlu { w12: Linear, w3: Linear },
 }
 
 #[derive(Debug, Clone)]
 struct Block {
     norm1: Norm,
     /// Query rows pre-scaled by `1 / sqrt(head_dim)`.
-    qkv: Dense,
+    qkv: Linear,
     /// LayerScale 1 folded in.
-    proj: Dense,
+    proj: Linear,
     norm2: Norm,
     /// LayerScale 2 folded into the last layer.
     mlp: Mlp,
@@ -138,7 +149,7 @@ pub(crate) struct CpuVit {
     /// Register tokens, `[R, D]`.
     registers: Vec<f32>,
     /// Patch projection over flattened `[C, p, p]` patches.
-    patch: Dense,
+    patch: Linear,
     blocks: Vec<Block>,
     norm: Norm,
 }
@@ -170,7 +181,6 @@ impl Params<'_> {
             bias,
             inp,
             out,
-            transposed: false,
         })
     }
 
@@ -209,32 +219,22 @@ impl CpuVit {
             qkv.scale_rows(0, &vec![scale; d]);
             let mut proj = p.dense(&k("attn.proj"), true)?;
             let norm2 = p.norm(&k("norm2"))?;
-            let mut mlp = match arch.mlp {
-                MlpKind::Gelu => Mlp::Gelu {
-                    fc1: p.dense(&k("mlp.fc1"), true)?,
-                    fc2: p.dense(&k("mlp.fc2"), true)?,
-                },
-                MlpKind::SwiGlu => Mlp::SwiGlu {
-                    w12: p.dense(&k("mlp.w12"), true)?,
-                    w3: p.dense(&k("mlp.w3"), true)?,
-                },
+            let (mlp_in, mut mlp_out) = match arch.mlp {
+                MlpKind::Gelu => (p.dense(&k("mlp.fc1"), true)?, p.dense(&k("mlp.fc2"), true)?),
+                MlpKind::SwiGlu => (p.dense(&k("mlp.w12"), true)?, p.dense(&k("mlp.w3"), true)?),
             };
             if arch.layer_scale {
                 proj.scale_rows(0, &p.vector(&k("ls1.gamma"))?);
-                let gamma = p.vector(&k("ls2.gamma"))?;
-                match &mut mlp {
-                    Mlp::Gelu { fc2, .. } => fc2.scale_rows(0, &gamma),
-                    Mlp::SwiGlu { w3, .. } => w3.scale_rows(0, &gamma),
-                }
+                mlp_out.scale_rows(0, &p.vector(&k("ls2.gamma"))?);
             }
-            let mlp = match mlp {
-                Mlp::Gelu { fc1, fc2 } => Mlp::Gelu {
-                    fc1: fc1.freeze(),
-                    fc2: fc2.freeze(),
+            let mlp = match arch.mlp {
+                MlpKind::Gelu => Mlp::Gelu {
+                    fc1: mlp_in.freeze(),
+                    fc2: mlp_out.freeze(),
                 },
-                Mlp::SwiGlu { w12, w3 } => Mlp::SwiGlu {
-                    w12: w12.freeze(),
-                    w3: w3.freeze(),
+                MlpKind::SwiGlu => Mlp::SwiGlu {
+                    w12: mlp_in.freeze(),
+                    w3: mlp_out.freeze(),
                 },
             };
             blocks.push(Block {
@@ -272,7 +272,9 @@ impl CpuVit {
         let t = first + tokens;
         let rows = n * t;
         assert!(
-            images.len() == n * c * h * w && pos.len() == tokens * d && self.patch.inp == c * p * p,
+            images.len() == n * c * h * w
+                && pos.len() == tokens * d
+                && self.patch.inp() == c * p * p,
             "DINOv2 CPU forward: inconsistent shapes"
         );
 
@@ -305,7 +307,7 @@ impl CpuVit {
             body.copy_from_slice(pos);
             self.patch.apply(
                 tokens,
-                &patches[img * tokens * cpp..(img + 1) * tokens * cpp],
+                (&patches[img * tokens * cpp..(img + 1) * tokens * cpp], cpp),
                 body,
                 d,
                 true,
@@ -323,45 +325,28 @@ impl CpuVit {
         let mut h_buf = vec![0.0f32; rows * hidden];
         for block in &self.blocks {
             layer_norm_rows(&x, &mut y, d, &block.norm1, self.arch.layer_norm_eps);
-            block.qkv.apply(rows, &y, &mut qkv, 3 * d, false);
+            block.qkv.apply(rows, (&y, d), &mut qkv, 3 * d, false);
             self.attention(&qkv, &mut attn, n, t);
-            block.proj.apply(rows, &attn, &mut x, d, true);
+            block.proj.apply(rows, (&attn, d), &mut x, d, true);
             layer_norm_rows(&x, &mut y, d, &block.norm2, self.arch.layer_norm_eps);
             match &block.mlp {
                 Mlp::Gelu { fc1, fc2 } => {
-                    fc1.apply(rows, &y, &mut h_buf, hidden, false);
+                    fc1.apply(rows, (&y, d), &mut h_buf, hidden, false);
                     h_buf
                         .par_chunks_mut(ROW_CHUNK * hidden)
                         .for_each(linalg::gelu_in_place);
-                    fc2.apply(rows, &h_buf, &mut x, d, true);
+                    fc2.apply(rows, (&h_buf, hidden), &mut x, d, true);
                 }
                 Mlp::SwiGlu { w12, w3 } => {
                     let half = hidden / 2;
-                    w12.apply(rows, &y, &mut h_buf, hidden, false);
+                    w12.apply(rows, (&y, d), &mut h_buf, hidden, false);
                     // Gate in place into the first half of each row, then the product reads
                     // those halves with the row stride of the buffer.
                     h_buf.par_chunks_mut(hidden).for_each(|row| {
                         let (gate, up) = row.split_at_mut(half);
                         linalg::silu_gate(gate, up);
                     });
-                    for row in x.chunks_mut(d).take(rows) {
-                        linalg::add_assign(row, &w3.bias);
-                    }
-                    linalg::matmul_into(
-                        rows,
-                        d,
-                        half,
-                        Mat {
-                            data: &h_buf,
-                            row_stride: hidden,
-                            col_stride: 1,
-                        },
-                        w3.rhs(),
-                        &mut x,
-                        d,
-                        true,
-                        Threads::Auto,
-                    );
+                    w3.apply(rows, (&h_buf, hidden), &mut x, d, true);
                 }
             }
         }
