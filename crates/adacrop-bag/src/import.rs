@@ -161,6 +161,9 @@ pub struct ImportSpec {
     pub name: Option<String>,
     /// Keep every n-th pair (1 = all).
     pub every: u64,
+    /// Keep at most this many pairs per second of header time: a pair is kept when its left
+    /// stamp is at least `1 / rate_hz` after the last kept pair's (after `every`; `None`: all).
+    pub rate_hz: Option<f64>,
     /// Seconds from the bag's start (receive time) of the first pair to keep.
     pub start_s: Option<f64>,
     /// Seconds from the bag's start of the last pair to keep.
@@ -211,6 +214,8 @@ pub struct ImportSummary {
     pub outside_range: u64,
     /// Pairs skipped by `--every`.
     pub skipped_every: u64,
+    /// Pairs skipped by `--rate`.
+    pub skipped_rate: u64,
     /// The IMU topic, its messages, and how many had neither orientation nor gravity.
     pub imu: Option<(String, u64, u64)>,
     /// Frames with an IMU roll.
@@ -256,8 +261,12 @@ impl ImportSummary {
             self.written, self.paired, self.max_skew_ms
         ));
         lines.push(format!(
-            "dropped: {} left and {} right images without a partner, {} pairs outside --start/--end, {} pairs skipped by --every",
-            self.unpaired.0, self.unpaired.1, self.outside_range, self.skipped_every
+            "dropped: {} left and {} right images without a partner, {} pairs outside --start/--end, {} pairs skipped by --every, {} by --rate",
+            self.unpaired.0,
+            self.unpaired.1,
+            self.outside_range,
+            self.skipped_every,
+            self.skipped_rate
         ));
         let share = |n: usize| {
             if self.written > 0 {
@@ -572,6 +581,14 @@ fn check_options(spec: &ImportSpec) -> Result<(), BagError> {
     if spec.every == 0 {
         return bad("--every", "must be at least 1".into());
     }
+    if let Some(rate) = spec.rate_hz
+        && !(rate > 0.0 && rate.is_finite())
+    {
+        return bad(
+            "--rate",
+            format!("must be a positive rate in Hz, got {rate}"),
+        );
+    }
     if !(spec.max_skew_ms >= 0.0 && spec.max_skew_ms.is_finite()) {
         return bad(
             "--max-skew-ms",
@@ -693,6 +710,10 @@ struct Run<'a> {
     outside_range: u64,
     skipped_every: u64,
     every: u64,
+    skipped_rate: u64,
+    /// `--rate`: the smallest stamp gap between kept pairs, ns, and the last kept stamp.
+    min_gap_ns: Option<i64>,
+    last_kept_ns: Option<i64>,
     origin_ns: Option<u64>,
     window_s: (Option<f64>, Option<f64>),
     latest_image_ns: Option<i64>,
@@ -735,6 +756,9 @@ impl<'a> Run<'a> {
             outside_range: 0,
             skipped_every: 0,
             every: spec.every,
+            skipped_rate: 0,
+            min_gap_ns: spec.rate_hz.map(|r| (1e9 / r).round() as i64),
+            last_kept_ns: None,
             origin_ns: bag.start_ns(),
             window_s: (spec.start_s, spec.end_s),
             latest_image_ns: None,
@@ -810,6 +834,14 @@ impl<'a> Run<'a> {
             self.skipped_every += 1;
             return;
         }
+        let stamp = pair.0.stamp_ns;
+        if let (Some(gap), Some(last)) = (self.min_gap_ns, self.last_kept_ns)
+            && stamp - last < gap
+        {
+            self.skipped_rate += 1;
+            return;
+        }
+        self.last_kept_ns = Some(stamp);
         self.waiting.push_back(pair);
     }
 
@@ -1043,6 +1075,7 @@ impl<'a> Run<'a> {
             unpaired: self.pairer.unpaired(),
             outside_range: self.outside_range,
             skipped_every: self.skipped_every,
+            skipped_rate: self.skipped_rate,
             imu: spec
                 .imu
                 .as_ref()

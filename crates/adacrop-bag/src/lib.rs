@@ -21,6 +21,7 @@
 //!     out: PathBuf::from("my-field"),
 //!     name: None,
 //!     every: 1,
+//!     rate_hz: None,
 //!     start_s: None,
 //!     end_s: None,
 //!     max_skew_ms: 5.0,

@@ -289,6 +289,23 @@ fn every_start_and_end_select_pairs_by_time() -> TestResult {
         .map(|t| (t - T0_NS) / FRAME_NS)
         .collect();
     assert_eq!(idx, [0, 2, 4]);
+    // --rate 4 Hz on 10 Hz pairs: a pair at least 250 ms after the last kept one.
+    let (dir, result) = run(&Recording::default(), false, |s| s.rate_hz = Some(4.0))?;
+    let s = result?;
+    assert_eq!((s.written, s.skipped_rate), (2, 4));
+    assert!(s.report().contains("4 by --rate"), "{}", s.report());
+    let ds = Dataset::load(&dir.path().join("out"))?;
+    let idx: Vec<i64> = ds
+        .frames
+        .iter()
+        .filter_map(|f| f.stamp_ns)
+        .map(|t| (t - T0_NS) / FRAME_NS)
+        .collect();
+    assert_eq!(idx, [0, 3]);
+    for bad in [0.0, -1.0, f64::NAN] {
+        let msg = error_of(&Recording::default(), false, |s| s.rate_hz = Some(bad))?;
+        assert!(msg.contains("--rate"), "{msg}");
+    }
     Ok(())
 }
 

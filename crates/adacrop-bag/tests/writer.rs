@@ -245,6 +245,7 @@ fn synthetic_drive_round_trips_through_the_importer() -> TestResult {
         out: out.clone(),
         name: None,
         every: 1,
+        rate_hz: None,
         start_s: None,
         end_s: None,
         max_skew_ms: 1.0,

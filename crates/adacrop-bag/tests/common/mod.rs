@@ -444,6 +444,7 @@ pub fn spec(dir: &Path, bag: PathBuf) -> Result<ImportSpec, BagError> {
         out: dir.join("out"),
         name: None,
         every: 1,
+        rate_hz: None,
         start_s: None,
         end_s: None,
         max_skew_ms: 5.0,

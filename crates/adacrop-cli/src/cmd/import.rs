@@ -63,6 +63,10 @@ pub struct RosbagArgs {
     #[arg(long, default_value_t = 1, value_name = "N",
           value_parser = clap::builder::RangedU64ValueParser::<u64>::new().range(1..))]
     pub every: u64,
+    /// Keep at most HZ pairs per second of header time (a pair at least 1/HZ after the last
+    /// kept one), after --every.
+    #[arg(long, value_name = "HZ")]
+    pub rate: Option<f64>,
     /// Keep pairs received at least SEC seconds after the bag's start.
     #[arg(long, value_name = "SEC")]
     pub start: Option<f64>,
@@ -159,6 +163,7 @@ pub fn bag_spec(
         out,
         name: None,
         every: 1,
+        rate_hz: None,
         start_s: None,
         end_s: None,
         max_skew_ms: input.max_skew_ms,
@@ -183,6 +188,7 @@ fn rosbag(args: RosbagArgs) -> anyhow::Result<()> {
     let mut spec = bag_spec(args.bag, args.out, input, &args.splits)?;
     spec.name = args.name;
     spec.every = args.every;
+    spec.rate_hz = args.rate;
     spec.start_s = args.start;
     spec.end_s = args.end;
     let summary =
