@@ -13,7 +13,7 @@ use adacrop_data::{Progress, Side, read_rgb};
 use adacrop_model::backend::{default_autodiff_device, default_device};
 use adacrop_model::encoder::build_encoder;
 use adacrop_train::TrainError;
-use adacrop_train::evaluate::{navigation_of, predict_frame};
+use adacrop_train::evaluate::{navigation, predict_frame};
 use adacrop_train::metrics::{l1_px, percentiles};
 use adacrop_train::model::TrainedModel;
 use adacrop_train::runlog::write_json;
@@ -408,7 +408,7 @@ pub fn follow(opts: FollowOptions<'_>) -> Result<FollowReport, FollowError> {
                 &model.model.codec,
                 encoder.as_ref(),
                 &arrived.left,
-                |k| navigation_of(k, roll.unwrap_or(0.0), &rig, Side::Left),
+                |k| navigation(k, roll.unwrap_or(0.0), &rig, Side::Left),
                 admit,
                 &infer,
             )

@@ -160,7 +160,9 @@ fn predict_table(
     Ok(out)
 }
 
-fn navigation(
+/// Heading (degrees) and lateral offset (metres) from `keypoints` of a `side` image with the
+/// IMU roll `roll_deg` and `rig`; `None` when the geometry is degenerate.
+pub fn navigation(
     keypoints: &KeypointTriple,
     roll_deg: f64,
     rig: &Rig,
@@ -385,17 +387,6 @@ pub fn predict_frame(
             total_ms: ms(t0, t3),
         },
     })
-}
-
-/// Heading (degrees) and lateral offset (metres) from `keypoints` of a `side` image with the
-/// IMU roll `roll_deg` and `rig`; `None` when the geometry is degenerate.
-pub fn navigation_of(
-    keypoints: &KeypointTriple,
-    roll_deg: f64,
-    rig: &Rig,
-    side: Side,
-) -> (Option<f64>, Option<f64>) {
-    navigation(keypoints, roll_deg, rig, side)
 }
 
 /// Predict `images` one at a time (batch 1), timing each part; `navigate(i, keypoints)` gives
