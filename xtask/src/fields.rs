@@ -127,6 +127,8 @@ pub struct FieldsOptions {
     pub out: PathBuf,
     /// An existing source run to adapt instead of training one.
     pub source: Option<PathBuf>,
+    /// The methods run, in [`METHODS`] order (`--methods`; all by default).
+    pub methods: Vec<MethodSpec>,
     /// Capture the output of `adacrop` (shown only when a command fails) instead of passing it
     /// through; the tests set it.
     pub quiet: bool,
@@ -141,16 +143,17 @@ impl FieldsOptions {
     }
 }
 
-const USAGE: &str = "--seeds A..B, --count C, --quick, --out DIR, --source RUN";
+const USAGE: &str = "--seeds A..B, --count C, --quick, --out DIR, --source RUN, --methods paper,geometric,entropy,oracle";
 
-/// Parse `--seeds A..B [--count C] [--quick] [--out DIR] [--source RUN]` (and the hidden
-/// `--tiny`).
+/// Parse `--seeds A..B [--count C] [--quick] [--out DIR] [--source RUN] [--methods M,..]` (and
+/// the hidden `--tiny`).
 pub fn parse_args(args: &[String]) -> anyhow::Result<FieldsOptions> {
     let mut range = None;
     let mut count = None;
     let mut preset = Preset::Default;
     let mut out = None;
     let mut source = None;
+    let mut methods: Vec<MethodSpec> = METHODS.to_vec();
     let mut it = args.iter();
     while let Some(a) = it.next() {
         match a.as_str() {
@@ -178,6 +181,12 @@ pub fn parse_args(args: &[String]) -> anyhow::Result<FieldsOptions> {
                     it.next()
                         .context("--source needs a train-source run folder")?,
                 ));
+            }
+            "--methods" => {
+                let v = it
+                    .next()
+                    .context("--methods needs a list, e.g. --methods geometric,entropy")?;
+                methods = parse_methods(v)?;
             }
             other => bail!("fields: unknown argument `{other}` ({USAGE})"),
         }
@@ -211,9 +220,34 @@ pub fn parse_args(args: &[String]) -> anyhow::Result<FieldsOptions> {
         preset,
         out,
         source,
+        methods,
         quiet: false,
         command,
     })
+}
+
+/// Parse `--methods a,b,..`: names of [`METHODS`], each at most once; returned in
+/// [`METHODS`] order, so summaries of one sweep list them alike.
+fn parse_methods(v: &str) -> anyhow::Result<Vec<MethodSpec>> {
+    let names: Vec<&str> = v.split(',').map(str::trim).collect();
+    for name in &names {
+        ensure!(
+            METHODS.iter().any(|m| m.name == *name),
+            "--methods: unknown method `{name}` (one of {})",
+            METHODS.map(|m| m.name).join(", ")
+        );
+    }
+    for (i, name) in names.iter().enumerate() {
+        ensure!(
+            !names[..i].contains(name),
+            "--methods: `{name}` is named twice"
+        );
+    }
+    Ok(METHODS
+        .iter()
+        .filter(|m| names.contains(&m.name))
+        .copied()
+        .collect())
 }
 
 /// Parse `A..B` (inclusive, `A <= B`).
@@ -1041,7 +1075,7 @@ pub fn sweep(root: &Path, binary: &Path, opts: &FieldsOptions) -> anyhow::Result
         let domain: DomainHead = read_json(&domain_file)?;
         let mut before: Option<[f64; 3]> = None;
         let mut methods = Vec::new();
-        for spec in METHODS {
+        for spec in &opts.methods {
             let run = dir.join(spec.name);
             let report = match finished_report(&run) {
                 Ok(report) => {
@@ -1123,7 +1157,7 @@ pub fn sweep(root: &Path, binary: &Path, opts: &FieldsOptions) -> anyhow::Result
         });
     }
 
-    let names: Vec<&str> = METHODS.iter().map(|m| m.name).collect();
+    let names: Vec<&str> = opts.methods.iter().map(|m| m.name).collect();
     let summary = Summary {
         format: SUMMARY_FORMAT.to_string(),
         command: opts.command.clone(),
@@ -1232,6 +1266,21 @@ mod tests {
         assert!(e.contains("at least 1"), "{e}");
         let e = err(&["--seeds"]);
         assert!(e.contains("needs a range"), "{e}");
+
+        // --methods: a subset, in the summary's order whatever the order given.
+        let all: Vec<&str> = parse_args(&args(&["--seeds", "1..2"]))?
+            .methods
+            .iter()
+            .map(|m| m.name)
+            .collect();
+        assert_eq!(all, vec!["paper", "geometric", "entropy", "oracle"]);
+        let o = parse_args(&args(&["--seeds", "1..2", "--methods", "oracle,geometric"]))?;
+        let names: Vec<&str> = o.methods.iter().map(|m| m.name).collect();
+        assert_eq!(names, vec!["geometric", "oracle"]);
+        let e = err(&["--seeds", "1..2", "--methods", "geometric,bogus"]);
+        assert!(e.contains("unknown method `bogus`"), "{e}");
+        let e = err(&["--seeds", "1..2", "--methods", "oracle,oracle"]);
+        assert!(e.contains("named twice"), "{e}");
         Ok(())
     }
 

@@ -28,10 +28,17 @@
 //! a keypoint's signals — for an intercept the image base width, the canonical base width and
 //! that intercept's own disparity — vetoes the step when it rises. A sum alone lets one width fall
 //! while the other rises, and a width shared by both intercepts lets a step that helps one
-//! intercept hurt the other; the veto per signal and per side closes both. Flip consistency did
-//! not rank the true error on random fields (`cargo xtask fields`, docs/results.md) and is
-//! recorded, not used. A monocular target judges its VP by flip consistency and its intercepts
-//! by the image-frame base width.
+//! intercept hurt the other; the veto per signal and per side closes both.
+//!
+//! Flip consistency is a veto signal of every keypoint too ([`EvidenceRule::flip_veto`], on by
+//! default), not a score: it ranks the true error weakly (docs/results.md), but it bounds it from
+//! below. For an image `x`, its mirror `Mx` and a model `f`, `|f(x) - M f(Mx)|` is at most the
+//! error on `x` plus the error on `Mx` (triangle inequality), so a median flip inconsistency of
+//! `F` px means a median error of at least `F / 2` px on the target's images or their mirrors,
+//! which are equally plausible fields. A step that raises it has made the model worse on one of
+//! the two, whatever the stereo signals say (stage 1 fits the VP disparity of the unmirrored
+//! pairs only, and can do so by an asymmetric solution). A monocular target judges its VP by
+//! flip consistency and its intercepts by the image-frame base width (and their flip).
 
 use adacrop_geometry::{KeypointTriple, PseudoLabeler, StereoKeypoints};
 use serde::{Deserialize, Serialize};
@@ -178,6 +185,9 @@ pub struct EvidenceRule {
     /// Score changes smaller than this (px) count as no change (medians of a few dozen pairs
     /// move by a pixel between equivalent models).
     pub slack_px: f64,
+    /// Each keypoint's flip consistency is one of its veto signals (see the module docs). `false`
+    /// gives the rule without it (the VP of a monocular target is still judged by flip).
+    pub flip_veto: bool,
 }
 
 impl Default for EvidenceRule {
@@ -186,6 +196,7 @@ impl Default for EvidenceRule {
             max_worse: 0.0,
             min_better: 0.15,
             slack_px: 0.5,
+            flip_veto: true,
         }
     }
 }
@@ -206,11 +217,26 @@ impl EvidenceRule {
     /// keypoint got better by the evidence.
     pub fn worst_ratio(&self, before: &Evidence, after: &Evidence) -> f64 {
         (0..3)
-            .flat_map(|k| before.signals(k).into_iter().zip(after.signals(k)))
+            .flat_map(|k| {
+                self.veto_signals(before, k)
+                    .into_iter()
+                    .zip(self.veto_signals(after, k))
+            })
             .map(|((_, b), (_, a))| a.max(0.0) / b.max(self.slack_px))
             .fold(f64::NEG_INFINITY, |m, r| {
                 if r.is_nan() { f64::INFINITY } else { m.max(r) }
             })
+    }
+
+    /// The signals that can veto a step for keypoint `k` under this rule: the evidence's own
+    /// ([`Evidence::signals`]) and, with `flip_veto`, the keypoint's flip consistency (once: a
+    /// monocular VP is already judged by it).
+    pub fn veto_signals(&self, evidence: &Evidence, k: usize) -> Vec<(&'static str, f64)> {
+        let mut out = evidence.signals(k);
+        if self.flip_veto && !out.iter().any(|(name, _)| *name == "flip consistency") {
+            out.push(("flip consistency", evidence.flip_px[k]));
+        }
+        out
     }
 
     /// Whether a value that went from `before` to `after` rose beyond the rule's tolerance.
@@ -231,7 +257,8 @@ impl EvidenceRule {
                 worse.push(format!("{} not finite", KEYPOINTS[k]));
                 continue;
             }
-            for ((name, vb), (_, va)) in before.signals(k).into_iter().zip(after.signals(k)) {
+            let signals = self.veto_signals(before, k);
+            for ((name, vb), (_, va)) in signals.into_iter().zip(self.veto_signals(after, k)) {
                 if !va.is_finite() {
                     worse.push(format!("{} {name} not finite", KEYPOINTS[k]));
                 } else if self.rose(vb, va) {
@@ -521,5 +548,65 @@ mod tests {
         // The worst ratio is over the signals: the right disparity's 20 / 18.
         let r = rule.worst_ratio(&before, &intercepts(120.0, 300.0, [12.0, 20.0]));
         assert!((r - 20.0 / 18.0).abs() < 1e-12, "{r}");
+    }
+    #[test]
+    fn a_rising_flip_inconsistency_vetoes_a_step_the_stereo_signals_call_better() {
+        let rule = EvidenceRule::default();
+        let flips = |vp: f64, flip: [f64; 3]| Evidence {
+            flip_px: flip,
+            ..with_scores(vp, 20.0)
+        };
+        let before = flips(40.0, [50.0, 30.0, 30.0]);
+        // The VP's disparity falls 4x and no stereo signal rises, but the VP's flip
+        // inconsistency quadruples: undone, naming it.
+        let after = flips(10.0, [200.0, 25.0, 25.0]);
+        let v = rule.judge(&before, &after);
+        assert!(!v.kept, "{}", v.why);
+        assert!(
+            v.why.contains("VP flip consistency 50.0 -> 200.0"),
+            "{}",
+            v.why
+        );
+        assert!((rule.worst_ratio(&before, &after) - 4.0).abs() < 1e-12);
+        // An intercept's flip alone vetoes too, and only that side is named.
+        let v = rule.judge(&before, &flips(10.0, [40.0, 25.0, 36.0]));
+        assert!(!v.kept, "{}", v.why);
+        assert!(v.why.contains("right flip consistency"), "{}", v.why);
+        assert!(!v.why.contains("left"), "{}", v.why);
+        // Flips that fall (or rise within the slack) let the better VP through.
+        let v = rule.judge(&before, &flips(10.0, [40.0, 25.0, 30.4]));
+        assert!(v.kept, "{}", v.why);
+        // Without the flip veto the first step is kept, as the stereo signals say.
+        let off = EvidenceRule {
+            flip_veto: false,
+            ..rule
+        };
+        let v = off.judge(&before, &after);
+        assert!(v.kept, "{}", v.why);
+        // A monocular VP is judged by its flip once, not twice.
+        let mono = Evidence {
+            vp_disparity_px: None,
+            ..before
+        };
+        let names: Vec<_> = rule
+            .veto_signals(&mono, 0)
+            .into_iter()
+            .map(|(n, _)| n)
+            .collect();
+        assert_eq!(names, vec!["flip consistency"]);
+        let names: Vec<_> = rule
+            .veto_signals(&before, 2)
+            .into_iter()
+            .map(|(n, _)| n)
+            .collect();
+        assert_eq!(
+            names,
+            vec![
+                "base width",
+                "canonical base width",
+                "intercept disparity",
+                "flip consistency"
+            ]
+        );
     }
 }
