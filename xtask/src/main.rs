@@ -43,8 +43,8 @@ fn main() -> anyhow::Result<()> {
                  bench [synth|encoders|decoder|dinov2|adapt|all]  run the benchmarks (release)\n  \
                  fixtures   regenerate the DINOv2 reference fixtures (needs python3 with torch, transformers)\n  \
                  seeds [--seeds 1,2,3] [--quick] [--out DIR]  run `adacrop demo` per seed (resumable) and summarise the spread of Table I\n  \
-                 fields --seeds A..B [--count C] [--quick] [--out DIR] [--source RUN]  adapt one source model to random fields\n             \
-                 (`adacrop synth --domain random`) with paper, geometric, entropy and oracle (resumable); summarise per method and keypoint",
+                 fields --seeds A..B [--count C] [--quick] [--out DIR] [--source RUN] [--methods M,..]  adapt one source model to random fields\n             \
+                 (`adacrop synth --domain random`) with paper, geometric, entropy and oracle, or the --methods named (resumable); summarise per method and keypoint",
                 TEST_COMMAND.join(" ")
             );
             if task == "help" {

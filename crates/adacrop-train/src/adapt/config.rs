@@ -186,11 +186,6 @@ pub struct Stage1Config {
     /// better. Not in the paper; see `docs/adaptation.md` ("Choosing the border reference by
     /// the prior fit").
     pub border_reference: BorderReference,
-    /// Train on every pair both as it is and seen in a mirror (the mirrored right image as the
-    /// left one and the mirrored left image as the right one; every other pair of a batch,
-    /// alternating between steps), so that stage 1 cannot lower the VP disparity by a solution
-    /// that only holds for the target's unmirrored images. Not in the paper.
-    pub mirror_pairs: bool,
 }
 
 /// The reference of stage 1's border and intercept tethers (`stage1.border_reference`).
@@ -243,7 +238,6 @@ impl Default for Stage1Config {
             max_pitch_deg: 5.0,
             batch_statistics: false,
             border_reference: BorderReference::BestFit,
-            mirror_pairs: false,
         }
     }
 }
@@ -570,7 +564,6 @@ mod tests {
             assert_eq!(w, 0.0, "stage 1 {name} term active");
         }
         assert_eq!(s1.border_reference, BorderReference::Adapted);
-        assert!(!s1.mirror_pairs, "stage 1 trains on mirrored pairs");
         assert!(!s1.batch_statistics && !c.stage2.batch_statistics);
         assert_eq!(c.stage2.keep, KeepRule::Last);
         assert_eq!(c.stage2.selection, SelectionRule::Image);

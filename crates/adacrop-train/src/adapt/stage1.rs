@@ -308,18 +308,17 @@ pub fn stage1_terms(
     }
 }
 
-/// The source model's soft predictions (points and entropies) of every row `0..rows`, or of
-/// their mirror images with `flipped` (inference mode): the references of the stage-1 guards.
+/// The source model's soft predictions (points and entropies) of every row `0..rows`
+/// (inference mode): the references of the stage-1 guards.
 pub(super) fn soft_references(
     decoder: &KeypointDecoder,
     codec: &HeatmapCodec,
     table: &FeatureTable,
     rows: usize,
-    flipped: bool,
     device: &Device,
 ) -> Result<Vec<SoftReference>, TrainError> {
     let model = decoder.valid();
-    let items: Vec<(usize, bool)> = (0..rows).map(|i| (i, flipped)).collect();
+    let items: Vec<(usize, bool)> = (0..rows).map(|i| (i, false)).collect();
     let mut out = Vec::with_capacity(rows);
     let to_vec = |t: burn::tensor::TensorData| t.convert::<f32>().try_into_vec::<f32>();
     for chunk in items.chunks(INFERENCE_BATCH) {
@@ -446,15 +445,7 @@ pub(super) fn run_stage1(
             .iter()
             .map(|p| predicted[p.left].keypoints.vanishing_point[0]),
     );
-    let mirror = config.stage1.mirror_pairs;
-    let adapted = References {
-        plain: soft_references(decoder, codec, &target.table, ctx.rows(), false, &ctx.infer)?,
-        mirrored: if mirror {
-            soft_references(decoder, codec, &target.table, ctx.rows(), true, &ctx.infer)?
-        } else {
-            Vec::new()
-        },
-    };
+    let adapted = soft_references(decoder, codec, &target.table, ctx.rows(), &ctx.infer)?;
     let candidates: &[BorderReference] = match config.stage1.border_reference {
         BorderReference::BestFit => &[BorderReference::Adapted, BorderReference::Source],
         BorderReference::Adapted => &[BorderReference::Adapted],
@@ -467,15 +458,9 @@ pub(super) fn run_stage1(
      -> Result<Stage1Run, TrainError> {
         let mut references = adapted.clone();
         if reference == BorderReference::Source {
-            let rows = ctx.rows();
             let before_adabn =
-                soft_references(pre_adabn, codec, &target.table, rows, false, &ctx.infer)?;
-            take_border_points(&mut references.plain, &before_adabn);
-            if mirror {
-                let before_adabn =
-                    soft_references(pre_adabn, codec, &target.table, rows, true, &ctx.infer)?;
-                take_border_points(&mut references.mirrored, &before_adabn);
-            }
+                soft_references(pre_adabn, codec, &target.table, ctx.rows(), &ctx.infer)?;
+            take_border_points(&mut references, &before_adabn);
         }
         let (model, steps) =
             train_stage1(ctx, decoder, &references, horizon_band, reference, protect)?;
@@ -609,41 +594,12 @@ pub(super) struct Stage1Run {
 /// How much stronger the border and intercept tethers are in stage 1's protected run.
 pub(super) const STAGE1_PROTECT: f64 = 10.0;
 
-/// The references of the stage-1 guards, one per feature row: of the plain images and (with
-/// `stage1.mirror_pairs`, else empty) of their mirror images.
-#[derive(Debug, Clone)]
-pub(super) struct References {
-    /// Row `i`: image `i`.
-    pub plain: Vec<SoftReference>,
-    /// Row `i`: image `i` mirrored.
-    pub mirrored: Vec<SoftReference>,
-}
-
-/// The images of one stage-1 training pair: `(left row, flipped)`, `(right row, flipped)`.
-/// A mirrored pair (`stage1.mirror_pairs`) is the rectified pair seen in a mirror: the mirrored
-/// right image on the left and the mirrored left image on the right, so that its disparities
-/// keep their sign (a point at `u_L`, `u_R = u_L - d` goes to `W-1-u_R` on the new left and
-/// `W-1-u_L` on the new right, `d` apart) and its VP again projects to one point in both.
-pub fn stage1_pair(left: usize, right: usize, mirrored: bool) -> ((usize, bool), (usize, bool)) {
-    if mirrored {
-        ((right, true), (left, true))
-    } else {
-        ((left, false), (right, false))
-    }
-}
-
-/// Whether the pair at `position` of step `step`'s batch is trained mirrored: every other pair,
-/// alternating between steps, so that each pair is seen both ways and each batch holds both.
-pub fn mirrored_in_batch(mirror: bool, step: usize, position: usize) -> bool {
-    mirror && (step + position) % 2 == 1
-}
-
-/// Stage 1's optimiser steps from `start` with the tethers' `source` references; returns the
-/// trained model and the per-step log.
+/// Stage 1's optimiser steps from `start` with the tethers' `references` (one per feature
+/// row); returns the trained model and the per-step log.
 pub(super) fn train_stage1(
     ctx: &Ctx<'_>,
     start: &KeypointDecoder,
-    source: &References,
+    source: &[SoftReference],
     horizon_band: [f64; 2],
     reference: BorderReference,
     protect: f64,
@@ -677,30 +633,14 @@ pub(super) fn train_stage1(
             .nth(step % per_epoch)
             .map(|c| c.iter().map(|x| x.0).collect())
             .unwrap_or_default();
-        let (li, ri): (Vec<(usize, bool)>, Vec<(usize, bool)>) = chunk
-            .iter()
-            .enumerate()
-            .filter_map(|(j, &i)| {
-                let pair = stereo[i];
-                let mirrored = mirrored_in_batch(s1.mirror_pairs, step, j);
-                pair.right.map(|r| stage1_pair(pair.left, r, mirrored))
-            })
-            .unzip();
+        let left_rows: Vec<usize> = chunk.iter().map(|&i| stereo[i].left).collect();
+        let right_rows: Vec<usize> = chunk.iter().filter_map(|&i| stereo[i].right).collect();
+        let li: Vec<(usize, bool)> = left_rows.iter().map(|&r| (r, false)).collect();
+        let ri: Vec<(usize, bool)> = right_rows.iter().map(|&r| (r, false)).collect();
         let fl = target.table.batch(&li, &ctx.device)?;
         let fr = target.table.batch(&ri, &ctx.device)?;
-        let reference = |&(row, flipped): &(usize, bool)| -> Result<SoftReference, TrainError> {
-            let table = if flipped {
-                &source.mirrored
-            } else {
-                &source.plain
-            };
-            table.get(row).copied().ok_or(TrainError::MissingFeatures {
-                image: row,
-                flipped,
-            })
-        };
-        let sl: Vec<SoftReference> = li.iter().map(reference).collect::<Result<_, _>>()?;
-        let sr: Vec<SoftReference> = ri.iter().map(reference).collect::<Result<_, _>>()?;
+        let sl: Vec<SoftReference> = left_rows.iter().map(|&r| source[r]).collect();
+        let sr: Vec<SoftReference> = right_rows.iter().map(|&r| source[r]).collect();
         let weights = Stage1Weights {
             tether: s1.tether_weight,
             sharpness: s1.sharpness_weight,
@@ -958,25 +898,6 @@ mod tests {
             }
         }
         Ok(())
-    }
-
-    #[test]
-    fn a_mirrored_pair_keeps_its_disparities_and_batches_hold_both_views() {
-        // Rows: the mirrored pair puts the mirrored right image on the left.
-        assert_eq!(stage1_pair(3, 7, false), ((3, false), (7, false)));
-        assert_eq!(stage1_pair(3, 7, true), ((7, true), (3, true)));
-        // A point at u_L = 200, u_R = 190 (disparity 10) in a 320-wide rectified pair: mirrored,
-        // the new left image (the mirrored right one) sees it at 319 - 190 = 129 and the new
-        // right one at 319 - 200 = 119, disparity 10 again; a VP (disparity 0) stays at 0.
-        let mirror = |u: f64| 319.0 - u;
-        assert_eq!(mirror(190.0) - mirror(200.0), 10.0);
-        assert_eq!(mirror(150.0) - mirror(150.0), 0.0);
-        // Off: never mirrored. On: every other pair of a batch, the other half the next step.
-        assert!((0..4).all(|j| !mirrored_in_batch(false, 0, j)));
-        let step0: Vec<bool> = (0..4).map(|j| mirrored_in_batch(true, 0, j)).collect();
-        let step1: Vec<bool> = (0..4).map(|j| mirrored_in_batch(true, 1, j)).collect();
-        assert_eq!(step0, [false, true, false, true]);
-        assert_eq!(step1, [true, false, true, false]);
     }
 
     #[test]

@@ -239,20 +239,6 @@ fn adapt_end_to_end_on_a_tiny_target() -> R {
     let w = |run: &str| std::fs::read(fx.root.join(run).join("checkpoint/decoder.safetensors"));
     assert_eq!(w("s1")?, w("s1-alone")?);
 
-    // `stage1.mirror_pairs`: half of every batch is trained as the mirrored pair (mirrored
-    // right image on the left, with the references of the mirrored images); other weights,
-    // and the VP disparity of the plain pairs still falls.
-    c.stage1.mirror_pairs = true;
-    let mirrored = fx.run(&c, "s1-mirror", false, None)?;
-    let s1m = mirrored.stage1.ok_or("stage 1")?;
-    assert_eq!(s1m.status, Stage1Status::Ran);
-    assert_eq!(s1m.steps.len(), 8);
-    // The objective, the soft VP disparity of batches that hold both views, falls (this barely
-    // trained model's decoded VPs on the plain pairs need not: 24 -> 33 px here).
-    let d: Vec<f64> = s1m.steps.iter().map(|s| s.disparity_px).collect();
-    assert!(d[7] < 0.5 * d[0], "batch VP disparity {d:?}");
-    assert_ne!(w("s1-mirror")?, w("s1-alone")?);
-
     // The gate closed (threshold above every disparity): stage 1 is skipped and says why.
     let mut c = tiny_config(Method::Geometric);
     c.gate.vp_disparity_px = 1e6;
