@@ -36,9 +36,10 @@
 //! error on `x` plus the error on `Mx` (triangle inequality), so a median flip inconsistency of
 //! `F` px means a median error of at least `F / 2` px on the target's images or their mirrors,
 //! which are equally plausible fields. A step that raises it has made the model worse on one of
-//! the two, whatever the stereo signals say (stage 1 fits the VP disparity of the unmirrored
-//! pairs only, and can do so by an asymmetric solution). A monocular target judges its VP by
-//! flip consistency and its intercepts by the image-frame base width (and their flip).
+//! the two, whatever the stereo signals say: stage 1 can lower the VP disparity by moving the
+//! VPs of both views together to one spot away from the centre column, which no stereo signal
+//! sees and the flip inconsistency does. A monocular target judges its VP by flip consistency
+//! and its intercepts by the image-frame base width (and their flip).
 
 use adacrop_geometry::{KeypointTriple, PseudoLabeler, StereoKeypoints};
 use serde::{Deserialize, Serialize};
@@ -549,6 +550,7 @@ mod tests {
         let r = rule.worst_ratio(&before, &intercepts(120.0, 300.0, [12.0, 20.0]));
         assert!((r - 20.0 / 18.0).abs() < 1e-12, "{r}");
     }
+
     #[test]
     fn a_rising_flip_inconsistency_vetoes_a_step_the_stereo_signals_call_better() {
         let rule = EvidenceRule::default();
