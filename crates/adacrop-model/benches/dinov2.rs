@@ -9,14 +9,24 @@
 //! passes per reading, after one warm-up), `ADACROP_BENCH_MODELS` (default `small`; `small,base`
 //! adds dinov2-base at batch 16, PyTorch needed), `ADACROP_BENCH_ENGINE=cpu|burn` times one engine only (for profiling). The table's `best` is the fastest round (the host is shared: the least
 //! disturbed reading), ratios are best against best.
+//!
+//! After the dinov2-small table it measures the per-frame latency of prediction at batch 1 with
+//! the CPU engine and with the built-in encoder (112x154), alternating in rounds:
+//! `ADACROP_BENCH_LATENCY_FRAMES` frames a round (default 40, after one warm-up; 0 skips it).
 
 use std::path::Path;
 use std::process::Command;
 use std::time::Instant;
 
 use adacrop_model::backend::default_device;
+use adacrop_model::codec::{HeatmapCodec, HeatmapCodecConfig};
+use adacrop_model::decoder::KeypointDecoderConfig;
+use adacrop_model::encoder::builtin::BuiltinEncoder;
 use adacrop_model::encoder::dinov2::{Dinov2Encoder, Dinov2Engine};
+use adacrop_model::encoder::{Encoder, PATCH};
+use adacrop_model::preprocess::preprocess_items;
 use burn::tensor::{Device, Distribution, Tensor, TensorData};
+use image::{Rgb, RgbImage};
 use safetensors::tensor::TensorView;
 
 const SIZE: (usize, usize) = (224, 308);
@@ -277,7 +287,93 @@ fn bench(size: &str, batches: &[usize], rounds: usize, reps: usize) -> BenchResu
             );
         }
     }
+    let frames = env_usize("ADACROP_BENCH_LATENCY_FRAMES", 40);
+    if size == "small" && frames > 0 {
+        let builtin = BuiltinEncoder::new((112, 154), &device);
+        let encoders: [(&str, &dyn Encoder); 2] =
+            [("builtin", &builtin), ("dinov2-small (cpu)", &engines[0].1)];
+        println!(
+            "\nper-frame latency at batch 1 ({frames} frames a round after one warm-up; ms, p50 / p99)"
+        );
+        println!("| encoder | input | round | encoder | decoder | codec | total |");
+        println!("| --- | --- | --- | --- | --- | --- | --- |");
+        for round in 0..rounds {
+            let order: [usize; 2] = if round % 2 == 0 { [0, 1] } else { [1, 0] };
+            for e in order {
+                let (label, encoder) = encoders[e];
+                let parts = frame_latency(encoder, frames, &device)?;
+                let (h, w) = encoder.input_size();
+                let cells: Vec<String> = parts
+                    .iter()
+                    .map(|p| format!("{:.2} / {:.2}", percentile(p, 0.5), percentile(p, 0.99)))
+                    .collect();
+                println!(
+                    "| {label} | {h}x{w} | {} | {} |",
+                    round + 1,
+                    cells.join(" | ")
+                );
+            }
+        }
+    }
     Ok(())
+}
+
+/// The times (ms) of `frames` predictions at batch 1 after one warm-up, per part: the
+/// preprocessing of a 320x224 RGB image with the encoder, a decoder of fresh weights (its time
+/// does not depend on them), the codec's decode, and their total. The same steps, in the same
+/// order, as `adacrop predict --latency` (`adacrop_train::evaluate::predict_frame`), without
+/// the navigation geometry that adds about 0.03 ms.
+fn frame_latency(
+    encoder: &dyn Encoder,
+    frames: usize,
+    device: &Device,
+) -> BenchResult<[Vec<f64>; 4]> {
+    let (ih, iw) = encoder.input_size();
+    let (gh, gw) = (ih / PATCH, iw / PATCH);
+    let decoder = KeypointDecoderConfig::new()
+        .with_in_channels(encoder.dim())
+        .init(device);
+    let codec = HeatmapCodec::new(HeatmapCodecConfig::new((320, 224), (4 * gh, 4 * gw)))?;
+    let image = RgbImage::from_fn(320, 224, |x, y| {
+        Rgb([(x % 251) as u8, (y % 241) as u8, ((x * y) % 239) as u8])
+    });
+    let shape = [1, encoder.dim(), gh, gw];
+    let mut parts: [Vec<f64>; 4] = Default::default();
+    for frame in 0..=frames {
+        let t0 = Instant::now();
+        let x = preprocess_items(&[(&image, false)], (ih, iw), device)?;
+        let features = encoder.encode(x)?.into_data().try_into_vec::<f32>()?;
+        let t1 = Instant::now();
+        let features = Tensor::<4>::from_data(TensorData::new(features, shape), device);
+        let heatmaps = decoder
+            .forward(features)
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()?;
+        let t2 = Instant::now();
+        let _ = codec.decode(&heatmaps)?;
+        let t3 = Instant::now();
+        if frame > 0 {
+            let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+            for (part, v) in parts
+                .iter_mut()
+                .zip([ms(t0, t1), ms(t1, t2), ms(t2, t3), ms(t0, t3)])
+            {
+                part.push(v);
+            }
+        }
+    }
+    Ok(parts)
+}
+
+/// The `q` quantile of `values` (nearest rank; `NaN` when empty).
+fn percentile(values: &[f64], q: f64) -> f64 {
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    match v.len() {
+        0 => f64::NAN,
+        n => v[((q * n as f64).ceil() as usize).clamp(1, n) - 1],
+    }
 }
 
 /// `batch` images of standard-normal pixels.
