@@ -321,8 +321,9 @@ fn bench(size: &str, batches: &[usize], rounds: usize, reps: usize) -> BenchResu
 /// The times (ms) of `frames` predictions at batch 1 after one warm-up, per part: the
 /// preprocessing of a 320x224 RGB image with the encoder, a decoder of fresh weights (its time
 /// does not depend on them), the codec's decode, and their total. The same steps, in the same
-/// order, as `adacrop predict --latency` (`adacrop_train::evaluate::predict_frame`), without
-/// the navigation geometry that adds about 0.03 ms.
+/// order, as `adacrop predict --latency` (`adacrop_train::evaluate::predict_frame`, which this
+/// crate cannot call: `adacrop-train` depends on it), without the navigation geometry that adds
+/// about 0.03 ms.
 fn frame_latency(
     encoder: &dyn Encoder,
     frames: usize,
