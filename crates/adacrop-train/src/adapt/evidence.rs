@@ -234,7 +234,8 @@ impl EvidenceRule {
     /// monocular VP is already judged by it).
     pub fn veto_signals(&self, evidence: &Evidence, k: usize) -> Vec<(&'static str, f64)> {
         let mut out = evidence.signals(k);
-        if self.flip_veto && !out.iter().any(|(name, _)| *name == "flip consistency") {
+        let judged_by_flip = k == 0 && evidence.vp_disparity_px.is_none();
+        if self.flip_veto && !judged_by_flip {
             out.push(("flip consistency", evidence.flip_px[k]));
         }
         out
