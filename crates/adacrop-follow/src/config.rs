@@ -111,6 +111,8 @@ impl Default for FollowConfig {
         adapt.stage1.steps = 8;
         adapt.stage1.batch_pairs = 32;
         adapt.stage2.epochs_per_iteration = 1;
+        // The jobs never compose a model (see `stage1_job`); the shipped file says so.
+        adapt.stage2.evidence.vp_transfer = false;
         Self {
             buffer: BufferConfig::default(),
             schedule: ScheduleConfig::default(),
@@ -193,15 +195,20 @@ impl FollowConfig {
     }
 
     /// The adapt config of the stage-1 job: AdaBN, the gate and stage 1, no stage-2 iteration.
+    /// No job composes a model (`stage2.evidence.vp_transfer` off): each adapts the current
+    /// model again, and a composed one is not trained further.
     pub fn stage1_job(&self) -> AdaptConfig {
         let mut c = self.adapt;
         c.stage2.iterations = 0;
+        c.stage2.evidence.vp_transfer = false;
         c
     }
 
-    /// The adapt config of a stage-2 job: one iteration, no AdaBN, no stage 1.
+    /// The adapt config of a stage-2 job: one iteration, no AdaBN, no stage 1 (and no VP
+    /// transfer, as [`Self::stage1_job`]).
     pub fn stage2_job(&self) -> AdaptConfig {
         let mut c = self.adapt;
+        c.stage2.evidence.vp_transfer = false;
         c.adabn = adacrop_train::adapt::AdabnScope::Off;
         c.stage1.steps = 0;
         c.stage2.iterations = 1;
@@ -252,6 +259,10 @@ mod tests {
     fn jobs_run_only_their_stage() {
         let c = FollowConfig::default();
         assert_eq!(c.stage1_job().stage2.iterations, 0);
+        let mut composing = c;
+        composing.adapt.stage2.evidence.vp_transfer = true;
+        assert!(!composing.stage1_job().stage2.evidence.vp_transfer);
+        assert!(!composing.stage2_job().stage2.evidence.vp_transfer);
         let s2 = c.stage2_job();
         assert_eq!((s2.stage1.steps, s2.stage2.iterations), (0, 1));
         assert_eq!(s2.adabn, adacrop_train::adapt::AdabnScope::Off);

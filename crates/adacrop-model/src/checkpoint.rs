@@ -274,6 +274,8 @@ pub fn save_checkpoint(
 ) -> Result<(), CheckpointError> {
     let mut meta = meta.clone();
     meta.format = CHECKPOINT_FORMAT.to_string();
+    // The meta describes the decoder saved: a composed one carries its VP trunk.
+    meta.decoder.vp_trunk = decoder.vp.is_some();
     meta.validate()?;
     if decoder.in_channels() != meta.decoder.in_channels {
         return Err(CheckpointError::Inconsistent(format!(
@@ -509,6 +511,52 @@ mod tests {
             .try_to_vec::<f32>()
             .unwrap_or_default();
         assert_ne!(c, d);
+        Ok(())
+    }
+
+    /// A decoder with a VP trunk (another decoder's weights) saves with `vp_trunk` in its meta,
+    /// loads back bit for bit, and its weights refuse a meta without the trunk.
+    #[test]
+    fn a_composed_decoder_round_trips_and_needs_its_meta() -> TestResult {
+        let dir = tempfile::tempdir()?;
+        let meta = meta(6);
+        let main = trained(&meta);
+        let donor = meta.decoder.init(&default_device());
+        let composed = main
+            .with_vp_of(&donor)
+            .ok_or("the same architecture composes")?;
+        // The caller's meta says nothing of the trunk: the saved one does.
+        assert!(!meta.decoder.vp_trunk);
+        save_checkpoint(dir.path(), &composed, &meta)?;
+        let device = default_device();
+        let (loaded, loaded_meta) = load_checkpoint(dir.path(), &device)?;
+        assert!(loaded_meta.decoder.vp_trunk);
+        assert!(loaded.vp.is_some());
+        let x = Tensor::<4>::random([2, 6, 2, 3], Distribution::Normal(0.0, 1.0), &device);
+        let bits = |t: Tensor<4>| -> Vec<u32> {
+            t.into_data()
+                .try_to_vec::<f32>()
+                .unwrap_or_default()
+                .iter()
+                .map(|v| v.to_bits())
+                .collect()
+        };
+        let a = bits(composed.forward(x.clone()));
+        assert_eq!(a.len(), 2 * 4 * 8 * 12);
+        assert_eq!(a, bits(loaded.forward(x)));
+        // The same weights read with a plain decoder's meta: its `vp.` tensors are unexpected.
+        let plain = CheckpointMeta {
+            decoder: KeypointDecoderConfig {
+                vp_trunk: false,
+                ..loaded_meta.decoder.clone()
+            },
+            ..loaded_meta
+        };
+        let bytes = std::fs::read(dir.path().join(WEIGHTS_FILE))?;
+        assert!(matches!(
+            load_weights(&plain.decoder, bytes, &device),
+            Err(CheckpointError::UnexpectedTensors(t)) if t.iter().all(|n| n.starts_with("vp."))
+        ));
         Ok(())
     }
 

@@ -397,11 +397,14 @@ impl HeatmapCodec {
     /// Decode one image's heatmaps (`[3, Hh, Wh]` row-major): per channel the argmax refined to
     /// sub-cell precision by a quadratic fit of the log-heatmap on three cells per axis (exact for
     /// a Gaussian; falls back to a quadratic on raw values where they are not positive), then the
-    /// intercepts by extending VP -> border point to the bottom row.
+    /// intercepts by extending VP -> border point to the bottom row. A composed decoder's
+    /// `[4, Hh, Wh]` (see [`crate::decoder`]) gives the VP from channel 0 and extends the row
+    /// lines through the VP of channel 3, its intercept trunk's own.
     pub fn decode(&self, heatmaps: &[f32]) -> Result<DecodedKeypoints, CodecError> {
         let shape = self.heatmap_shape();
         let [_, hh, wh] = shape;
-        if heatmaps.len() != shape.iter().product::<usize>() {
+        let per = hh * wh;
+        if heatmaps.len() != NUM_KEYPOINTS * per && heatmaps.len() != (NUM_KEYPOINTS + 1) * per {
             return Err(CodecError::HeatmapShape {
                 expected: shape.to_vec(),
                 got: vec![heatmaps.len()],
@@ -412,10 +415,8 @@ impl HeatmapCodec {
                 what: "heatmap value",
             });
         }
-        let mut points = [[0.0; 2]; NUM_KEYPOINTS];
-        let mut confidence = [0.0f32; NUM_KEYPOINTS];
-        for k in 0..NUM_KEYPOINTS {
-            let channel = &heatmaps[k * hh * wh..(k + 1) * hh * wh];
+        let peak = |k: usize| {
+            let channel = &heatmaps[k * per..(k + 1) * per];
             let (mut best, mut best_value) = (0usize, f32::NEG_INFINITY);
             for (i, &v) in channel.iter().enumerate() {
                 if v > best_value {
@@ -426,10 +427,21 @@ impl HeatmapCodec {
             let (iy, ix) = (best / wh, best % wh);
             let x = refine(|x| channel[iy * wh + x], ix, wh);
             let y = refine(|y| channel[y * wh + ix], iy, hh);
-            points[k] = self.image_from_heatmap([x, y]);
-            confidence[k] = best_value;
+            (self.image_from_heatmap([x, y]), best_value)
+        };
+        let mut points = [[0.0; 2]; NUM_KEYPOINTS];
+        let mut confidence = [0.0f32; NUM_KEYPOINTS];
+        for k in 0..NUM_KEYPOINTS {
+            (points[k], confidence[k]) = peak(k);
         }
-        let vp = points[0];
+        // The row lines run through the VP of the intercepts' own trunk: channel 3 of a
+        // composed decoder's heatmaps, else the VP itself.
+        let line_vp = if heatmaps.len() > NUM_KEYPOINTS * per {
+            peak(NUM_KEYPOINTS).0
+        } else {
+            points[0]
+        };
+        let vp = line_vp;
         let bottom_row = self.bottom_row();
         let mut degenerate_lines = [false; 2];
         let mut capped_lines = [false; 2];
@@ -456,7 +468,7 @@ impl HeatmapCodec {
         }
         Ok(DecodedKeypoints {
             keypoints: KeypointTriple {
-                vanishing_point: vp,
+                vanishing_point: points[0],
                 left_intercept: intercepts[0],
                 right_intercept: intercepts[1],
             },
@@ -467,11 +479,12 @@ impl HeatmapCodec {
         })
     }
 
-    /// Decode a batch of heatmaps `[N, 3, Hh, Wh]`.
+    /// Decode a batch of heatmaps `[N, 3, Hh, Wh]` (`[N, 4, Hh, Wh]` from a composed decoder).
     pub fn decode_batch(&self, heatmaps: Tensor<4>) -> Result<Vec<DecodedKeypoints>, CodecError> {
         let dims = heatmaps.dims();
         let shape = self.heatmap_shape();
-        if dims[1..] != shape {
+        let channels_ok = dims[1] == shape[0] || dims[1] == shape[0] + 1;
+        if !channels_ok || dims[2..] != shape[1..] {
             return Err(CodecError::HeatmapShape {
                 expected: vec![dims[0], shape[0], shape[1], shape[2]],
                 got: dims.to_vec(),
@@ -484,7 +497,7 @@ impl HeatmapCodec {
             .map_err(|_| CodecError::NonFinite {
                 what: "heatmap tensor (unreadable)",
             })?;
-        let per = shape.iter().product::<usize>();
+        let per = dims[1] * shape[1] * shape[2];
         values.chunks(per).map(|chunk| self.decode(chunk)).collect()
     }
 
@@ -659,6 +672,62 @@ mod tests {
                 assert!(err < 0.5, "{kp:?} -> {:?}: {err}", decoded.keypoints);
             }
         }
+        Ok(())
+    }
+
+    /// A composed decoder's four channels: the VP comes from channel 0, the intercepts are
+    /// extended through the VP of channel 3, as the intercept trunk alone would decode them.
+    #[test]
+    fn a_fourth_channel_is_the_vp_of_the_row_lines() -> Result<(), CodecError> {
+        let c = codec()?;
+        let [_, hh, wh] = c.heatmap_shape();
+        let per = hh * wh;
+        // Off-image intercepts, so that their decoding depends on the VP.
+        let own = triple([150.0, 60.0], -120.0, 430.0);
+        let donor = triple([190.0, 85.0], -40.0, 380.0);
+        let own_maps = c.encode(&own)?.heatmaps;
+        let alone = c.decode(&own_maps)?;
+        let mut four = c.encode(&donor)?.heatmaps[..per].to_vec();
+        four.extend_from_slice(&own_maps[per..]);
+        four.extend_from_slice(&own_maps[..per]);
+        let composed = c.decode(&four)?;
+        let alone_vp = alone.keypoints.vanishing_point;
+        assert!(
+            max_err(
+                &triple(composed.keypoints.vanishing_point, 0.0, 0.0),
+                &triple(donor.vanishing_point, 0.0, 0.0)
+            ) < 0.5
+        );
+        assert_eq!(
+            composed.keypoints.left_intercept,
+            alone.keypoints.left_intercept
+        );
+        assert_eq!(
+            composed.keypoints.right_intercept,
+            alone.keypoints.right_intercept
+        );
+        // Without the fourth channel the same border points are extended through the donor's
+        // VP, to other intercepts.
+        let three = c.decode(&four[..3 * per])?;
+        assert_eq!(
+            three.keypoints.vanishing_point,
+            composed.keypoints.vanishing_point
+        );
+        assert!(
+            (three.keypoints.left_intercept[0] - alone.keypoints.left_intercept[0]).abs() > 5.0
+        );
+        assert!((alone_vp[0] - 150.0).abs() < 0.5);
+        // The batch decoder takes 3 or 4 channels, nothing else.
+        let device = default_device();
+        let batch = Tensor::<4>::from_data(TensorData::new(four.clone(), [1, 4, hh, wh]), &device);
+        assert_eq!(c.decode_batch(batch)?[0].keypoints, composed.keypoints);
+        let mut five = four;
+        five.extend_from_slice(&own_maps[..per]);
+        let batch = Tensor::<4>::from_data(TensorData::new(five, [1, 5, hh, wh]), &device);
+        assert!(matches!(
+            c.decode_batch(batch),
+            Err(CodecError::HeatmapShape { .. })
+        ));
         Ok(())
     }
 

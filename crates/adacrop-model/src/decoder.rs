@@ -12,6 +12,16 @@
 //! Output channel order: vanishing point, left intercept, right intercept (see [`crate::codec`]
 //! for what each channel's peak means). Batch-norm running statistics are buffers, not
 //! parameters, and are not counted.
+//!
+//! A decoder may carry a second trunk of the same architecture, `vp` ([`VpTrunk`]), that
+//! gives the VP while the main trunk gives the two intercepts: the composition `adacrop adapt`
+//! builds when a step's VP is better by the label-free evidence than the kept model's but its
+//! intercepts are not ([`KeypointDecoder::with_vp_of`]). Its heatmaps then have a fourth
+//! channel, the main trunk's own VP, through which the codec extends the intercepts' row lines
+//! (see [`crate::codec`]), so that the decoded intercepts are the main trunk's exactly. A
+//! composed decoder is for inference: it is not trained further (`adacrop adapt` refuses it as
+//! a source). Its parameters sit under `vp.` in the checkpoint, and the decoder config's
+//! `vp_trunk` says they are there.
 
 use crate::conv::{conv3x3, up_conv3x3};
 use crate::norm::batch_norm_relu;
@@ -52,6 +62,10 @@ pub struct KeypointDecoderConfig {
     /// Batch-norm running-statistics momentum (PyTorch default 0.1).
     #[config(default = 0.1)]
     pub bn_momentum: f64,
+    /// A second trunk computes the VP heatmap ([`VpTrunk`]); `false` for every decoder that
+    /// training creates.
+    #[config(default = false)]
+    pub vp_trunk: bool,
 }
 
 /// One up-sampling block: bilinear x2, then twice (conv3x3 without bias, batch norm, ReLU).
@@ -223,6 +237,54 @@ pub struct KeypointDecoder {
     pub block2: UpBlock,
     /// 1x1 head (`64 -> 3`, with bias).
     pub head: Conv2d,
+    /// The trunk that computes the VP heatmap, when not the main one.
+    pub vp: Option<VpTrunk>,
+}
+
+/// A whole decoder trunk (blocks and head) whose VP channel replaces the main trunk's: another
+/// model's weights, carried beside the main trunk (see the module docs).
+#[derive(Module, Debug)]
+pub struct VpTrunk {
+    /// Up-sampling block 1.
+    pub block1: UpBlock,
+    /// Up-sampling block 2.
+    pub block2: UpBlock,
+    /// 1x1 head (all three channels kept; only the VP channel is used).
+    pub head: Conv2d,
+}
+
+/// Blocks and head of a trunk, applied in order.
+fn trunk_forward(block1: &UpBlock, block2: &UpBlock, head: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    head.forward(block2.forward(block1.forward(x)))
+}
+
+/// [`trunk_forward`] through burn's `Conv2d::forward`.
+fn trunk_forward_burn(
+    block1: &UpBlock,
+    block2: &UpBlock,
+    head: &Conv2d,
+    mut x: Tensor<4>,
+) -> Tensor<4> {
+    for block in [block1, block2] {
+        x = relu(block.bn1.forward(block.conv1.forward(upsample2(x))));
+        x = relu(block.bn2.forward(block.conv2.forward(x)));
+    }
+    head.forward(x)
+}
+
+/// A composed decoder's heatmaps from its main trunk's (`main`) and its VP trunk's (`vp`),
+/// `[N, 3, H, W]` both: `[N, 4, H, W]`, channels VP (the VP trunk's), left and right intercept
+/// (the main trunk's), and the main trunk's own VP (for the row lines of its intercepts).
+fn composed_channels(main: Tensor<4>, vp: Tensor<4>) -> Tensor<4> {
+    let channels = main.dims()[1];
+    Tensor::cat(
+        vec![
+            vp.narrow(1, 0, 1),
+            main.clone().narrow(1, 1, channels - 1),
+            main.narrow(1, 0, 1),
+        ],
+        1,
+    )
 }
 
 impl KeypointDecoderConfig {
@@ -235,6 +297,18 @@ impl KeypointDecoderConfig {
             head: Conv2dConfig::new([self.block2_channels, self.num_keypoints], [1, 1])
                 .with_bias(true)
                 .init(device),
+            vp: self.vp_trunk.then(|| {
+                let main = Self {
+                    vp_trunk: false,
+                    ..self.clone()
+                }
+                .init(device);
+                VpTrunk {
+                    block1: main.block1,
+                    block2: main.block2,
+                    head: main.head,
+                }
+            }),
         }
     }
 
@@ -249,23 +323,53 @@ impl KeypointDecoder {
     ///
     /// # Shapes
     /// - `tokens`: `[N, D, h, w]` (the encoder's token grid)
-    /// - returns: `[N, 3, 4h, 4w]`, channels VP, left intercept, right intercept
+    /// - returns: `[N, 3, 4h, 4w]`, channels VP, left intercept, right intercept; a composed
+    ///   decoder (VP trunk) gives `[N, 4, 4h, 4w]`, the fourth channel the main trunk's VP
+    ///   (see the module docs)
     pub fn forward(&self, tokens: Tensor<4>) -> Tensor<4> {
-        let x = self.block1.forward(tokens);
-        let x = self.block2.forward(x);
-        self.head.forward(x)
+        match &self.vp {
+            None => trunk_forward(&self.block1, &self.block2, &self.head, tokens),
+            Some(vp) => composed_channels(
+                trunk_forward(&self.block1, &self.block2, &self.head, tokens.clone()),
+                trunk_forward(&vp.block1, &vp.block2, &vp.head, tokens),
+            ),
+        }
     }
 
     /// [`Self::forward`] with burn's `Conv2d::forward` in place of [`conv3x3`]: the same
     /// function with burn's generic convolution backward, the reference of the gradient tests
     /// and the baseline of `cargo xtask bench decoder`'s step comparison.
     pub fn forward_with_burn_convs(&self, tokens: Tensor<4>) -> Tensor<4> {
-        let mut x = tokens;
-        for block in [&self.block1, &self.block2] {
-            x = relu(block.bn1.forward(block.conv1.forward(upsample2(x))));
-            x = relu(block.bn2.forward(block.conv2.forward(x)));
+        match &self.vp {
+            None => trunk_forward_burn(&self.block1, &self.block2, &self.head, tokens),
+            Some(vp) => composed_channels(
+                trunk_forward_burn(&self.block1, &self.block2, &self.head, tokens.clone()),
+                trunk_forward_burn(&vp.block1, &vp.block2, &vp.head, tokens),
+            ),
         }
-        self.head.forward(x)
+    }
+
+    /// This decoder with its VP given by `donor`'s weights: `donor`'s VP trunk when it has one,
+    /// else its main trunk. Its intercepts stay `self`'s, bit for bit (heatmaps and decoded
+    /// points; `self`'s own VP trunk, if any, is replaced). `None` when the two decoders'
+    /// architectures differ.
+    pub fn with_vp_of(&self, donor: &KeypointDecoder) -> Option<KeypointDecoder> {
+        let trunk = match &donor.vp {
+            Some(vp) => vp.clone(),
+            None => VpTrunk {
+                block1: donor.block1.clone(),
+                block2: donor.block2.clone(),
+                head: donor.head.clone(),
+            },
+        };
+        let shape = |c: &Conv2d| c.weight.lazy_shape().as_slice().to_vec();
+        let same = shape(&trunk.block1.conv1) == shape(&self.block1.conv1)
+            && shape(&trunk.block2.conv1) == shape(&self.block2.conv1)
+            && shape(&trunk.head) == shape(&self.head);
+        same.then(|| KeypointDecoder {
+            vp: Some(trunk),
+            ..self.clone()
+        })
     }
 
     /// Feature width D this decoder expects.
@@ -402,7 +506,7 @@ pub struct ParamCounts {
     pub block2: usize,
     /// The 1x1 head (paper: 195).
     pub head: usize,
-    /// Everything.
+    /// Everything (a VP trunk's parameters included).
     pub total: usize,
 }
 
@@ -459,7 +563,8 @@ impl TrainableParts {
         head: true,
     };
 
-    /// Whether the parameter at dotted `path` is trainable under these parts.
+    /// Whether the parameter at dotted `path` is trainable under these parts (never a VP
+    /// trunk's: a composed decoder is not trained).
     pub fn contains(&self, path: &str) -> bool {
         if let Some(rest) = path.strip_prefix("block1.") {
             if rest.starts_with("bn") {
@@ -804,6 +909,68 @@ mod tests {
                 assert!(changed, "{path} did not learn");
             }
         }
+    }
+
+    /// The composition's VP heatmap is the donor's, its intercept heatmaps and its fourth
+    /// channel (the VP its intercepts are decoded through) the main trunk's, bit for bit; a
+    /// donor that is itself composed gives its VP trunk; another architecture is refused.
+    #[test]
+    fn a_vp_trunk_carries_the_vp_and_only_the_vp() {
+        let device = default_device();
+        let config = KeypointDecoderConfig::new()
+            .with_in_channels(6)
+            .with_block1_channels(5)
+            .with_block2_channels(4);
+        let main = config.init(&device);
+        let donor = config.init(&device);
+        let composed = main
+            .with_vp_of(&donor)
+            .unwrap_or_else(|| panic!("same shapes"));
+        let x = Tensor::<4>::random([2, 6, 3, 4], Distribution::Normal(0.0, 1.0), &device);
+        let channel = |d: &KeypointDecoder, c: usize| -> Vec<u32> {
+            d.forward(x.clone())
+                .narrow(1, c, 1)
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap_or_default()
+                .iter()
+                .map(|v| v.to_bits())
+                .collect()
+        };
+        assert_eq!(composed.forward(x.clone()).dims(), [2, 4, 12, 16]);
+        assert_eq!(channel(&composed, 0), channel(&donor, 0));
+        assert_ne!(channel(&composed, 0), channel(&main, 0));
+        for c in 1..3 {
+            assert_eq!(channel(&composed, c), channel(&main, c));
+        }
+        assert_eq!(channel(&composed, 3), channel(&main, 0));
+        // The burn-conv reference path composes the same way.
+        composed
+            .forward_with_burn_convs(x.clone())
+            .into_data()
+            .assert_approx_eq::<f32>(
+                &composed.forward(x.clone()).into_data(),
+                burn::tensor::Tolerance::absolute(1e-4),
+            );
+        // Composing again with the composed model as donor takes its VP trunk.
+        let again = config
+            .init(&device)
+            .with_vp_of(&composed)
+            .unwrap_or_else(|| panic!("same shapes"));
+        assert_eq!(channel(&again, 0), channel(&donor, 0));
+        // The trunk's parameters count in the total, and no training part contains them.
+        let counts = composed.param_counts();
+        assert_eq!(counts.total, 2 * main.param_counts().total);
+        assert_eq!(
+            composed.trainable_count(TrainableParts::ALL),
+            main.param_counts().total
+        );
+        let other = KeypointDecoderConfig::new()
+            .with_in_channels(6)
+            .with_block1_channels(7)
+            .with_block2_channels(4)
+            .init(&device);
+        assert!(main.with_vp_of(&other).is_none());
     }
 
     #[test]

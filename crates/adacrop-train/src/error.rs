@@ -84,6 +84,15 @@ pub enum TrainError {
     /// An encoder other than the one the checkpoint was trained on.
     #[error(transparent)]
     EncoderMismatch(CheckpointError),
+    /// A composed checkpoint (a decoder with a VP trunk, from `stage2.evidence.vp_transfer`)
+    /// given as the model to train.
+    #[error(
+        "{path}: a composed checkpoint (VP from one model, intercepts from another) is for inference and cannot be adapted further; adapt the checkpoint it was composed from, or switch `stage2.evidence.vp_transfer` off in the run that made it"
+    )]
+    ComposedSource {
+        /// The checkpoint given.
+        path: PathBuf,
+    },
     /// An image of another size than the checkpoint's training images.
     #[error(
         "{path}: image is {width}x{height} but the checkpoint was trained on {expected_width}x{expected_height} images"

@@ -567,6 +567,7 @@ mod tests {
         assert!(!s1.batch_statistics && !c.stage2.batch_statistics);
         assert_eq!(c.stage2.keep, KeepRule::Last);
         assert_eq!(c.stage2.selection, SelectionRule::Image);
+        assert!(!c.stage2.evidence.flip_veto && !c.stage2.evidence.vp_transfer);
         // Everything else is the shipped config's.
         let shipped = AdaptConfig::default();
         assert_eq!(c.stage2.tolerances, shipped.stage2.tolerances);

@@ -189,6 +189,11 @@ pub struct EvidenceRule {
     /// Each keypoint's flip consistency is one of its veto signals (see the module docs). `false`
     /// gives the rule without it (the VP of a monocular target is still judged by flip).
     pub flip_veto: bool,
+    /// VP transfer: a step undone by the rule whose VP was better by the evidence
+    /// ([`EvidenceRule::vp_donor`]) may still give the VP. At the end of the run the kept
+    /// model's intercepts are composed with that step's VP (a decoder with a VP trunk), and
+    /// the composition is judged against the kept model like any step. Stereo targets only.
+    pub vp_transfer: bool,
 }
 
 impl Default for EvidenceRule {
@@ -198,6 +203,7 @@ impl Default for EvidenceRule {
             min_better: 0.15,
             slack_px: 0.5,
             flip_veto: true,
+            vp_transfer: true,
         }
     }
 }
@@ -239,6 +245,22 @@ impl EvidenceRule {
             out.push(("flip consistency", evidence.flip_px[k]));
         }
         out
+    }
+
+    /// Whether a model with evidence `donor` may give its VP to a model with evidence `kept`
+    /// (`vp_transfer`): stereo evidence on both, the VP's stereo disparity lower by at least
+    /// `min_better` (and `slack_px`), and the VP's flip inconsistency not risen. The intercepts'
+    /// evidence is not looked at: the composition keeps `kept`'s intercepts.
+    pub fn vp_donor(&self, kept: &Evidence, donor: &Evidence) -> bool {
+        let (Some(b), Some(a)) = (kept.vp_disparity_px, donor.vp_disparity_px) else {
+            return false;
+        };
+        let fell = b - a;
+        a.is_finite()
+            && donor.flip_px[0].is_finite()
+            && fell > self.slack_px
+            && fell / b.max(self.slack_px) >= self.min_better
+            && !self.rose(kept.flip_px[0], donor.flip_px[0])
     }
 
     /// Whether a value that went from `before` to `after` rose beyond the rule's tolerance.
@@ -550,6 +572,40 @@ mod tests {
         // The worst ratio is over the signals: the right disparity's 20 / 18.
         let r = rule.worst_ratio(&before, &intercepts(120.0, 300.0, [12.0, 20.0]));
         assert!((r - 20.0 / 18.0).abs() < 1e-12, "{r}");
+    }
+
+    /// A step may give its VP when the VP's disparity fell by `min_better` and its flip did
+    /// not rise, whatever its intercepts did; never on a monocular target.
+    #[test]
+    fn a_vp_donor_needs_a_better_vp_disparity_and_no_worse_vp_flip() {
+        let rule = EvidenceRule::default();
+        let at = |vp: f64, width: f64, flip: [f64; 3]| Evidence {
+            flip_px: flip,
+            ..with_scores(vp, width)
+        };
+        let kept = at(40.0, 20.0, [30.0, 10.0, 10.0]);
+        // VP 40 -> 20 px, flip unchanged, intercepts much worse: undone as a step, yet a donor.
+        let step = at(20.0, 80.0, [30.0, 60.0, 60.0]);
+        assert!(!rule.judge(&kept, &step).kept);
+        assert!(rule.vp_donor(&kept, &step));
+        // Fell by less than `min_better` (15 %): not a donor.
+        assert!(!rule.vp_donor(&kept, &at(35.0, 20.0, [30.0, 10.0, 10.0])));
+        assert!(rule.vp_donor(&kept, &at(34.0, 20.0, [30.0, 10.0, 10.0])));
+        // The VP's flip rose beyond the slack: not a donor; within it: a donor.
+        assert!(!rule.vp_donor(&kept, &at(20.0, 20.0, [31.0, 10.0, 10.0])));
+        assert!(rule.vp_donor(&kept, &at(20.0, 20.0, [30.4, 10.0, 10.0])));
+        // A VP disparity within the slack of zero change is no change.
+        let small = at(0.8, 20.0, [30.0, 10.0, 10.0]);
+        assert!(!rule.vp_donor(&small, &at(0.4, 20.0, [30.0, 10.0, 10.0])));
+        // Monocular evidence, or a non-finite value, gives no VP.
+        let mono = |e: Evidence| Evidence {
+            vp_disparity_px: None,
+            ..e
+        };
+        assert!(!rule.vp_donor(&mono(kept), &mono(step)));
+        assert!(!rule.vp_donor(&kept, &mono(step)));
+        assert!(!rule.vp_donor(&kept, &at(f64::NAN, 20.0, [30.0, 10.0, 10.0])));
+        assert!(!rule.vp_donor(&kept, &at(20.0, 20.0, [f64::NAN, 10.0, 10.0])));
     }
 
     #[test]

@@ -12,6 +12,12 @@
 //!    and roll, canonical intercepts, bounds, base width, stereo disparity, transfer to the
 //!    mate), and fine-tune head + block 2 + block-1 batch norms on them with flip augmentation.
 //!
+//! 3. **Keep rule** (`stage2.keep = evidence`, [`evidence`]): every step (AdaBN, stage 1, each
+//!    iteration) is judged against the last kept one by the label-free evidence, and undone
+//!    when any keypoint's evidence got worse. With `stage2.evidence.vp_transfer`, an undone
+//!    step whose VP was better by the evidence may give the VP at the end: the kept model's
+//!    intercepts composed with that step's VP (step `VP transfer`), judged the same way.
+//!
 //! Baselines ([`Method`]): `entropy` (stage 2 selects by heatmap confidence alone), `none`,
 //! `oracle` (true labels). Run folder:
 //!
@@ -25,6 +31,7 @@
 //!   stage1.png, labels.png   plots (drawn by the CLI)
 //!   state/progress.json, state/model/   resume point: the last completed step
 //!   state/best/        the best-scored step so far (`stage2.keep = most_accepted`)
+//!   state/vp/          the undone step that may give its VP (`stage2.evidence.vp_transfer`)
 //! ```
 
 mod adabn;
@@ -106,6 +113,7 @@ pub fn adapt(
     let t0 = Instant::now();
     let device = default_autodiff_device();
     let source = TrainedModel::load(opts.checkpoint, &device)?;
+    refuse_composed(&source, opts.checkpoint)?;
     let read_labels = config.method == Method::Oracle || opts.diagnose_labels;
     let target = prepare_target(&source, opts.target, read_labels, opts.progress)?;
     let encoding = t0.elapsed().as_secs_f64();
@@ -272,6 +280,16 @@ pub fn target_labeler(
     )
 }
 
+/// A composed model (VP trunk) is not trained further.
+fn refuse_composed(source: &TrainedModel, path: &Path) -> Result<(), TrainError> {
+    match source.decoder.vp {
+        Some(_) => Err(TrainError::ComposedSource {
+            path: path.to_path_buf(),
+        }),
+        None => Ok(()),
+    }
+}
+
 /// Adapt with an already prepared target (the benchmark's entry point: features cached). Writes
 /// the run folder `opts.out`; `on_step` runs after every completed step.
 pub fn adapt_prepared(
@@ -283,6 +301,7 @@ pub fn adapt_prepared(
     on_step: &mut dyn FnMut(&AdaptRun, &AdaptReport),
 ) -> Result<AdaptReport, TrainError> {
     config.validate()?;
+    refuse_composed(source, opts.checkpoint)?;
     let ctx = Ctx {
         run: AdaptRun::new(opts.out),
         source,
@@ -331,6 +350,8 @@ struct Running<'a> {
     report: AdaptReport,
     decoder: KeypointDecoder,
     best: Option<KeypointDecoder>,
+    /// `stage2.evidence.vp_transfer`: the undone step's weights that may give the VP at the end.
+    vp_donor: Option<KeypointDecoder>,
 }
 
 impl<'a> Running<'a> {
@@ -409,10 +430,12 @@ impl<'a> Running<'a> {
                 last_step: Step::Before,
                 best: None,
                 scores: Vec::new(),
+                vp_donor: None,
             },
             report,
             decoder,
             best: None,
+            vp_donor: None,
         })
     }
 
@@ -440,6 +463,10 @@ impl<'a> Running<'a> {
             Some(_) => Some(TrainedModel::load(&run.state_best(), &ctx.device)?.decoder),
             None => None,
         };
+        let vp_donor = match state.vp_donor {
+            Some(_) => Some(TrainedModel::load(&run.state_vp(), &ctx.device)?.decoder),
+            None => None,
+        };
         Ok(Self {
             ctx,
             labeler,
@@ -447,6 +474,7 @@ impl<'a> Running<'a> {
             decoder: TrainedModel::load(&run.state_model(), &ctx.device)?.decoder,
             state,
             best,
+            vp_donor,
         })
     }
 
@@ -535,8 +563,98 @@ impl<'a> Running<'a> {
         if kept {
             self.decoder = candidate;
             self.state.last_step = step;
+        } else {
+            self.consider_vp_donor(candidate, step)?;
         }
         Ok(kept)
+    }
+
+    /// `vp_transfer`: an undone step whose VP is better by the evidence than its predecessor's
+    /// ([`EvidenceRule::vp_donor`]), and than the donor's so far, becomes the VP donor (its
+    /// weights saved to `state/vp/`; the resume state is committed with the step).
+    fn consider_vp_donor(
+        &mut self,
+        candidate: KeypointDecoder,
+        step: Step,
+    ) -> Result<(), TrainError> {
+        let rule = self.ctx.config.stage2.evidence;
+        if !self.ctx.judges() || !rule.vp_transfer || step == Step::VpTransfer {
+            return Ok(());
+        }
+        let (Some(kept), Some(given)) = (self.evidence(self.state.last_step), self.evidence(step))
+        else {
+            return Ok(());
+        };
+        let beats_donor = match self.state.vp_donor.and_then(|d| self.evidence(d)) {
+            Some(donor) => given.vp_disparity_px < donor.vp_disparity_px,
+            None => true,
+        };
+        if rule.vp_donor(&kept, &given) && beats_donor {
+            self.ctx
+                .trained(&candidate, &step.to_string())
+                .save(&self.ctx.run.state_vp())?;
+            self.state.vp_donor = Some(step);
+            self.vp_donor = Some(candidate);
+        }
+        Ok(())
+    }
+
+    /// The recorded evidence of `step`.
+    fn evidence(&self, step: Step) -> Option<Evidence> {
+        let name = step.to_string();
+        self.report
+            .evidence
+            .iter()
+            .find(|e| e.step == name)
+            .map(|e| e.evidence)
+    }
+
+    /// `vp_transfer`, at the end of the run: when the VP donor's VP is still better by the
+    /// evidence than the kept model's, compose the kept model's intercepts with the donor's VP
+    /// ([`KeypointDecoder::with_vp_of`]), evaluate it and judge it against the kept model like
+    /// any step; commit either way (once per run: a resumed run does not judge it again).
+    fn transfer_vp(&mut self) -> Result<(), TrainError> {
+        let ctx = self.ctx;
+        let name = Step::VpTransfer.to_string();
+        if !ctx.judges()
+            || !ctx.config.stage2.evidence.vp_transfer
+            || self.report.decisions.iter().any(|d| d.step == name)
+        {
+            return Ok(());
+        }
+        let (Some(donor_step), Some(donor)) = (self.state.vp_donor, self.vp_donor.as_ref()) else {
+            return Ok(());
+        };
+        let kept_step = self.state.last_step;
+        let (Some(kept), Some(given)) = (self.evidence(kept_step), self.evidence(donor_step))
+        else {
+            return Ok(());
+        };
+        if !ctx.config.stage2.evidence.vp_donor(&kept, &given) {
+            self.report.notes.push(format!(
+                "VP transfer not tried: the VP of {donor_step} is not better by the evidence than \
+                 that of the kept {kept_step}"
+            ));
+            return Ok(());
+        }
+        let Some(composed) = self.decoder.with_vp_of(donor) else {
+            return Ok(());
+        };
+        self.report.notes.push(format!(
+            "VP transfer: the VP of {donor_step} (undone) with the intercepts of {kept_step}"
+        ));
+        if !self.report.eval.iter().any(|e| e.after == name) {
+            ctx.evaluate_into(&composed, Step::VpTransfer, &mut self.report)?;
+        }
+        ctx.record_fit(
+            &self.labeler,
+            &composed,
+            None,
+            Step::VpTransfer,
+            &mut self.report,
+        )?;
+        self.keep_or_undo(composed, Step::VpTransfer)?;
+        self.commit(&self.state.last_step.to_string())
     }
 
     /// One stage-2 iteration: predict, select, (score,) fine-tune, evaluate, judge, commit.
@@ -637,6 +755,7 @@ impl<'a> Running<'a> {
         if self.report.kept.is_some() || self.ctx.config.method == Method::None {
             return Ok(());
         }
+        self.transfer_vp()?;
         self.ctx.record_fit(
             &self.labeler,
             &self.decoder,

@@ -63,11 +63,15 @@ impl AdaptRun {
     pub fn state_best(&self) -> PathBuf {
         self.root.join("state").join("best")
     }
+    /// `state/vp/` (checkpoint of the undone step that may give its VP, `vp_transfer`).
+    pub fn state_vp(&self) -> PathBuf {
+        self.root.join("state").join("vp")
+    }
 }
 
 /// A step of an adaptation run whose weights can be evaluated and kept, named in the run's
-/// files as `before`, `AdaBN`, `stage 1` and `iteration N` ([`fmt::Display`], [`FromStr`] and
-/// serde use these names).
+/// files as `before`, `AdaBN`, `stage 1`, `iteration N` and `VP transfer` ([`fmt::Display`],
+/// [`FromStr`] and serde use these names).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
 pub enum Step {
     /// The source model, before any adaptation.
@@ -79,6 +83,8 @@ pub enum Step {
     Stage1,
     /// After stage-2 iteration N (1-based).
     Iteration(usize),
+    /// The kept model's intercepts with the VP of an undone step (`stage2.evidence.vp_transfer`).
+    VpTransfer,
 }
 
 impl fmt::Display for Step {
@@ -88,13 +94,14 @@ impl fmt::Display for Step {
             Step::AdaBn => f.write_str("AdaBN"),
             Step::Stage1 => f.write_str("stage 1"),
             Step::Iteration(k) => write!(f, "iteration {k}"),
+            Step::VpTransfer => f.write_str("VP transfer"),
         }
     }
 }
 
 /// A name that is not a [`Step`]'s.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("`{0}` is not a step (before, AdaBN, stage 1, iteration N)")]
+#[error("`{0}` is not a step (before, AdaBN, stage 1, iteration N, VP transfer)")]
 pub struct UnknownStep(pub String);
 
 impl FromStr for Step {
@@ -105,6 +112,7 @@ impl FromStr for Step {
             "before" => Ok(Step::Before),
             "AdaBN" => Ok(Step::AdaBn),
             "stage 1" => Ok(Step::Stage1),
+            "VP transfer" => Ok(Step::VpTransfer),
             _ => s
                 .strip_prefix("iteration ")
                 // Only the digits `Display` writes (no sign, no leading zero but `0` itself).
@@ -155,6 +163,10 @@ pub struct ProgressState {
     /// Every scored step: `(step, intercept labels accepted)`.
     #[serde(default)]
     pub scores: Vec<(Step, usize)>,
+    /// `stage2.evidence.vp_transfer`: the undone step that may give its VP at the end (its
+    /// weights are in `state/vp/`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vp_donor: Option<Step>,
 }
 
 #[cfg(test)]
@@ -169,6 +181,7 @@ mod tests {
             (Step::Stage1, "stage 1"),
             (Step::Iteration(0), "iteration 0"),
             (Step::Iteration(12), "iteration 12"),
+            (Step::VpTransfer, "VP transfer"),
         ] {
             assert_eq!(step.to_string(), name);
             assert_eq!(name.parse::<Step>()?, step);

@@ -557,3 +557,103 @@ fn adapt_stages_train_exactly_the_configured_parameters() -> R {
     );
     Ok(())
 }
+
+/// `stage2.evidence.vp_transfer`: the run is the same as without it up to its end; then an
+/// undone step whose VP was better by the evidence gives its VP to the kept model, and the
+/// composition is judged like a step: its VP evaluation and VP evidence are the donor's, its
+/// intercepts' the kept model's, bit for bit. Without a donor nothing changes.
+#[test]
+fn vp_transfer_takes_only_the_vp_of_an_undone_step() -> R {
+    let _serial = one_at_a_time();
+    let fx = Fixture::new()?;
+    let mut c = tiny_config(Method::Geometric);
+    c.stage2.keep = super::KeepRule::Evidence;
+    c.stage2.evidence.vp_transfer = false;
+    let off = fx.run(&c, "off", false, None)?;
+    c.stage2.evidence.vp_transfer = true;
+    let on = fx.run(&c, "on", false, None)?;
+    let rule = c.stage2.evidence;
+    let name = "VP transfer";
+    let steps: Vec<_> = on.decisions.iter().filter(|d| d.step != name).collect();
+    assert_eq!(steps, off.decisions.iter().collect::<Vec<_>>());
+    let kept_off = off
+        .kept
+        .as_ref()
+        .map(|k| k.step.clone())
+        .unwrap_or_default();
+    let evidence = |r: &AdaptReport, step: &str| {
+        r.evidence
+            .iter()
+            .find(|e| e.step == step)
+            .map(|e| e.evidence)
+            .ok_or(format!("no evidence of {step}"))
+    };
+    let eval = |r: &AdaptReport, step: &str| {
+        r.eval
+            .iter()
+            .find(|e| e.after == step)
+            .map(|e| e.mean_l1_px)
+            .ok_or(format!("no evaluation of {step}"))
+    };
+    let state: super::ProgressState = read_json(&AdaptRun::new(fx.root.join("on")).progress())?;
+    let weights = |run: &str| {
+        std::fs::read(
+            AdaptRun::new(fx.root.join(run))
+                .checkpoint()
+                .join("decoder.safetensors"),
+        )
+    };
+    match on.decisions.iter().find(|d| d.step == name) {
+        None => {
+            // No transfer: either no undone step was a donor, or the donor's VP was no longer
+            // better than the kept model's (and the report says so).
+            match state.vp_donor {
+                None => {
+                    for d in off.decisions.iter().filter(|d| !d.verdict.kept) {
+                        assert!(!rule.vp_donor(&d.before, &d.after), "{d:?}");
+                    }
+                }
+                Some(_) => assert!(
+                    on.notes
+                        .iter()
+                        .any(|n| n.starts_with("VP transfer not tried"))
+                ),
+            }
+            assert_eq!(on.kept.map(|k| k.step), Some(kept_off));
+            assert_eq!(weights("on")?, weights("off")?);
+        }
+        Some(d) => {
+            let donor = state.vp_donor.ok_or("a transfer has a donor")?.to_string();
+            assert_eq!(d.predecessor, kept_off);
+            assert!(rule.vp_donor(&evidence(&on, &kept_off)?, &evidence(&on, &donor)?));
+            let (t, k, g) = (eval(&on, name)?, eval(&on, &kept_off)?, eval(&on, &donor)?);
+            assert_eq!(t[0].to_bits(), g[0].to_bits());
+            assert_eq!(
+                [t[1].to_bits(), t[2].to_bits()],
+                [k[1].to_bits(), k[2].to_bits()]
+            );
+            let (te, ke, ge) = (
+                evidence(&on, name)?,
+                evidence(&on, &kept_off)?,
+                evidence(&on, &donor)?,
+            );
+            assert_eq!(te.vp_disparity_px, ge.vp_disparity_px);
+            assert_eq!(te.flip_px[0], ge.flip_px[0]);
+            assert_eq!(te.flip_px[1..], ke.flip_px[1..]);
+            assert_eq!(te.intercept_disparity_px, ke.intercept_disparity_px);
+            assert_eq!(te.base_width_px, ke.base_width_px);
+            let meta = adacrop_model::checkpoint::load_meta(
+                &AdaptRun::new(fx.root.join("on")).checkpoint(),
+            )?;
+            if d.verdict.kept {
+                assert_eq!(on.kept.map(|k| k.step), Some(name.to_string()));
+                assert!(meta.decoder.vp_trunk);
+            } else {
+                assert_eq!(on.kept.map(|k| k.step), Some(kept_off));
+                assert!(!meta.decoder.vp_trunk);
+                assert_eq!(weights("on")?, weights("off")?);
+            }
+        }
+    }
+    Ok(())
+}
