@@ -211,6 +211,13 @@ fn start_run(
     }
     let drive = Arc::new(Drive::open(opts.source)?);
     let source = TrainedModel::load(opts.checkpoint, &default_autodiff_device())?;
+    // Its jobs adapt the model, which a composed one cannot be.
+    if source.decoder.vp.is_some() {
+        return Err(TrainError::ComposedSource {
+            path: opts.checkpoint.to_path_buf(),
+        }
+        .into());
+    }
     source.check_camera(
         &drive.dataset.rig.camera.intrinsics(),
         &format!("drive {}", drive.dir.display()),

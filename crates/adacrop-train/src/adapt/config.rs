@@ -479,6 +479,10 @@ impl AdaptConfig {
             ("stage2.evidence.max_worse", e.max_worse),
             ("stage2.evidence.min_better", e.min_better),
             ("stage2.evidence.slack_px", e.slack_px),
+            (
+                "stage2.evidence.vp_donor_max_flip_rise",
+                e.vp_donor_max_flip_rise,
+            ),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(invalid(field, format!("must be >= 0, got {v}")));

@@ -191,9 +191,13 @@ pub struct EvidenceRule {
     pub flip_veto: bool,
     /// VP transfer: a step undone by the rule whose VP was better by the evidence
     /// ([`EvidenceRule::vp_donor`]) may still give the VP. At the end of the run the kept
-    /// model's intercepts are composed with that step's VP (a decoder with a VP trunk), and
-    /// the composition is judged against the kept model like any step. Stereo targets only.
+    /// model's intercepts are composed with that step's VP (a decoder with a VP trunk) when
+    /// that VP is still better than the kept model's ([`EvidenceRule::judge_vp_transfer`]).
+    /// Stereo targets only.
     pub vp_transfer: bool,
+    /// VP transfer: the largest rise of the VP's flip inconsistency a donor may have, as a
+    /// fraction of the kept model's (rises within `slack_px` count as none).
+    pub vp_donor_max_flip_rise: f64,
 }
 
 impl Default for EvidenceRule {
@@ -204,6 +208,7 @@ impl Default for EvidenceRule {
             slack_px: 0.5,
             flip_veto: true,
             vp_transfer: true,
+            vp_donor_max_flip_rise: 0.5,
         }
     }
 }
@@ -249,18 +254,56 @@ impl EvidenceRule {
 
     /// Whether a model with evidence `donor` may give its VP to a model with evidence `kept`
     /// (`vp_transfer`): stereo evidence on both, the VP's stereo disparity lower by at least
-    /// `min_better` (and `slack_px`), and the VP's flip inconsistency not risen. The intercepts'
-    /// evidence is not looked at: the composition keeps `kept`'s intercepts.
+    /// `min_better` (and `slack_px`), and the VP's flip inconsistency risen by at most
+    /// `vp_donor_max_flip_rise` of the kept model's (or `slack_px`). The intercepts' evidence is
+    /// not looked at: the composition keeps `kept`'s intercepts, bit for bit.
     pub fn vp_donor(&self, kept: &Evidence, donor: &Evidence) -> bool {
         let (Some(b), Some(a)) = (kept.vp_disparity_px, donor.vp_disparity_px) else {
             return false;
         };
         let fell = b - a;
+        let (fb, fa) = (kept.flip_px[0], donor.flip_px[0]);
+        let flip_rise = fa - fb;
         a.is_finite()
-            && donor.flip_px[0].is_finite()
+            && fa.is_finite()
             && fell > self.slack_px
             && fell / b.max(self.slack_px) >= self.min_better
-            && !self.rose(kept.flip_px[0], donor.flip_px[0])
+            && (flip_rise <= self.slack_px
+                || flip_rise / fb.max(self.slack_px) <= self.vp_donor_max_flip_rise)
+    }
+
+    /// The decision on a VP transfer: the composition (`composed`, whose VP evidence is the
+    /// donor's and whose intercepts are the kept model's) replaces the kept model (`kept`)
+    /// when its VP is a donor's for it ([`Self::vp_donor`]). Its intercept signals are not
+    /// judged: the intercepts are unchanged, and the signals that go through the VP (the
+    /// canonical base width) would judge the VP a second time.
+    pub fn judge_vp_transfer(&self, kept: &Evidence, composed: &Evidence) -> Verdict {
+        let change = |name: &str, b: Option<f64>, a: Option<f64>| match (b, a) {
+            (Some(b), Some(a)) => format!("VP {name} {b:.1} -> {a:.1} px"),
+            _ => format!("VP {name} not measured"),
+        };
+        let what = format!(
+            "{}, {}; intercepts unchanged",
+            change(
+                "stereo disparity",
+                kept.vp_disparity_px,
+                composed.vp_disparity_px
+            ),
+            change(
+                "flip consistency",
+                Some(kept.flip_px[0]),
+                Some(composed.flip_px[0])
+            ),
+        );
+        let kept_now = self.vp_donor(kept, composed);
+        Verdict {
+            kept: kept_now,
+            why: if kept_now {
+                format!("better VP by the evidence: {what}")
+            } else {
+                format!("VP not better by the evidence: {what}")
+            },
+        }
     }
 
     /// Whether a value that went from `before` to `after` rose beyond the rule's tolerance.
@@ -574,10 +617,11 @@ mod tests {
         assert!((r - 20.0 / 18.0).abs() < 1e-12, "{r}");
     }
 
-    /// A step may give its VP when the VP's disparity fell by `min_better` and its flip did
-    /// not rise, whatever its intercepts did; never on a monocular target.
+    /// A step may give its VP when the VP's disparity fell by `min_better` and its flip rose
+    /// by at most `vp_donor_max_flip_rise`, whatever its intercepts did; never on a monocular
+    /// target.
     #[test]
-    fn a_vp_donor_needs_a_better_vp_disparity_and_no_worse_vp_flip() {
+    fn a_vp_donor_needs_a_better_vp_disparity_and_a_bounded_vp_flip() {
         let rule = EvidenceRule::default();
         let at = |vp: f64, width: f64, flip: [f64; 3]| Evidence {
             flip_px: flip,
@@ -591,9 +635,30 @@ mod tests {
         // Fell by less than `min_better` (15 %): not a donor.
         assert!(!rule.vp_donor(&kept, &at(35.0, 20.0, [30.0, 10.0, 10.0])));
         assert!(rule.vp_donor(&kept, &at(34.0, 20.0, [30.0, 10.0, 10.0])));
-        // The VP's flip rose beyond the slack: not a donor; within it: a donor.
-        assert!(!rule.vp_donor(&kept, &at(20.0, 20.0, [31.0, 10.0, 10.0])));
-        assert!(rule.vp_donor(&kept, &at(20.0, 20.0, [30.4, 10.0, 10.0])));
+        // The VP's flip rose by more than `vp_donor_max_flip_rise` (half): not a donor; by
+        // half or less: a donor.
+        assert!(!rule.vp_donor(&kept, &at(20.0, 20.0, [45.1, 10.0, 10.0])));
+        assert!(rule.vp_donor(&kept, &at(20.0, 20.0, [45.0, 10.0, 10.0])));
+        let strict = EvidenceRule {
+            vp_donor_max_flip_rise: 0.0,
+            ..rule
+        };
+        assert!(!strict.vp_donor(&kept, &at(20.0, 20.0, [31.0, 10.0, 10.0])));
+        // A rise within the slack is none.
+        assert!(strict.vp_donor(&kept, &at(20.0, 20.0, [30.4, 10.0, 10.0])));
+        let tiny = at(10.0, 20.0, [0.2, 10.0, 10.0]);
+        assert!(strict.vp_donor(&tiny, &at(5.0, 20.0, [0.6, 10.0, 10.0])));
+        // The transfer's verdict is the donor test on the composition's evidence, and says
+        // what moved.
+        let v = rule.judge_vp_transfer(&kept, &step);
+        assert!(v.kept, "{}", v.why);
+        assert!(
+            v.why.contains("VP stereo disparity 40.0 -> 20.0 px"),
+            "{}",
+            v.why
+        );
+        let v = rule.judge_vp_transfer(&kept, &at(39.0, 20.0, [30.0, 10.0, 10.0]));
+        assert!(!v.kept && v.why.starts_with("VP not better"), "{}", v.why);
         // A VP disparity within the slack of zero change is no change.
         let small = at(0.8, 20.0, [30.0, 10.0, 10.0]);
         assert!(!rule.vp_donor(&small, &at(0.4, 20.0, [30.0, 10.0, 10.0])));

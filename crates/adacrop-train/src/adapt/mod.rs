@@ -611,8 +611,9 @@ impl<'a> Running<'a> {
 
     /// `vp_transfer`, at the end of the run: when the VP donor's VP is still better by the
     /// evidence than the kept model's, compose the kept model's intercepts with the donor's VP
-    /// ([`KeypointDecoder::with_vp_of`]), evaluate it and judge it against the kept model like
-    /// any step; commit either way (once per run: a resumed run does not judge it again).
+    /// ([`KeypointDecoder::with_vp_of`]), evaluate it, measure its evidence and judge its VP
+    /// against the kept model's ([`EvidenceRule::judge_vp_transfer`]); commit either way (once
+    /// per run: a resumed run does not judge it again).
     fn transfer_vp(&mut self) -> Result<(), TrainError> {
         let ctx = self.ctx;
         let name = Step::VpTransfer.to_string();
@@ -653,7 +654,27 @@ impl<'a> Running<'a> {
             Step::VpTransfer,
             &mut self.report,
         )?;
-        self.keep_or_undo(composed, Step::VpTransfer)?;
+        let after = ctx.evidence_of(&self.labeler, &composed, &name, &mut self.report)?;
+        let verdict = ctx.config.stage2.evidence.judge_vp_transfer(&kept, &after);
+        self.report.notes.push(format!(
+            "{name} {} ({} against {kept_step})",
+            if verdict.kept { "kept" } else { "undone" },
+            verdict.why
+        ));
+        let kept_now = verdict.kept;
+        self.report.decisions.push(StepDecision {
+            step: name,
+            predecessor: kept_step.to_string(),
+            score_before: kept.score(),
+            score_after: after.score(),
+            before: kept,
+            after,
+            verdict,
+        });
+        if kept_now {
+            self.decoder = composed;
+            self.state.last_step = Step::VpTransfer;
+        }
         self.commit(&self.state.last_step.to_string())
     }
 

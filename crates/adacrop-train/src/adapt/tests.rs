@@ -655,5 +655,35 @@ fn vp_transfer_takes_only_the_vp_of_an_undone_step() -> R {
             }
         }
     }
+    // A composed checkpoint is not adapted further: a one-line error, nothing written.
+    let mut composed = crate::model::TrainedModel::load(&fx.source(), &default_autodiff_device())?;
+    composed.decoder = composed
+        .decoder
+        .with_vp_of(&composed.decoder)
+        .ok_or("same architecture")?;
+    let dir = fx.root.join("composed");
+    composed.save(&dir)?;
+    let out = fx.root.join("from-composed");
+    let err = adapt(
+        &c,
+        &AdaptOptions {
+            checkpoint: &dir,
+            target: &fx.target(),
+            out: &out,
+            eval: None,
+            resume: false,
+            diagnose_labels: false,
+            progress: &NoProgress,
+            stop_after_steps: None,
+        },
+        &mut |_, _| {},
+    )
+    .err()
+    .ok_or("a composed source was adapted")?;
+    assert!(
+        matches!(err, crate::TrainError::ComposedSource { .. }),
+        "{err}"
+    );
+    assert!(!out.exists());
     Ok(())
 }
