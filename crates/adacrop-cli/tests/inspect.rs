@@ -115,8 +115,19 @@ fn input_size_changes_the_grid_not_the_counts() -> TestResult {
 }
 
 fn save_run(run: &Path, d: usize) -> TestResult {
+    save_run_of(run, d, false)
+}
+
+/// A checkpoint of a fresh decoder for D = `d`; `composed`: with a VP trunk (adapt's VP
+/// transfer).
+fn save_run_of(run: &Path, d: usize, composed: bool) -> TestResult {
     let config = KeypointDecoderConfig::new().with_in_channels(d);
-    let decoder = config.init(&default_device());
+    let mut decoder = config.init(&default_device());
+    if composed {
+        decoder = decoder
+            .with_vp_of(&config.init(&default_device()))
+            .ok_or("same architecture")?;
+    }
     let encoder_id = EncoderId {
         name: "builtin".into(),
         weights_hash: "test".into(),
@@ -166,6 +177,30 @@ fn checkpoint_counts_come_from_the_saved_decoder() -> TestResult {
     assert_eq!(count(&report, "block2"), Some(110_848));
     let stage2 = phase(&report, "adapt-stage2").ok_or("no stage 2")?;
     assert_eq!(stage2["params"].as_u64(), Some(111_555));
+    Ok(())
+}
+
+/// A composed checkpoint: the paper's counts for the main trunk, the VP trunk named beside
+/// them, and training phases that never update it.
+#[test]
+fn a_composed_checkpoint_names_its_vp_trunk() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let run = dir.path().join("composed");
+    save_run_of(&run, 384, true)?;
+    let arg = run.to_string_lossy().into_owned();
+    let report = inspect_json(&["--checkpoint", &arg])?;
+    assert_eq!(report["decoder"]["vp_trunk"], true);
+    assert_eq!(count(&report, "block1"), Some(590_336));
+    assert_eq!(count(&report, "total"), Some(2 * (590_336 + 110_848 + 195)));
+    let stage2 = phase(&report, "adapt-stage2").ok_or("no adapt-stage2 phase")?;
+    assert_eq!(stage2["params"].as_u64(), Some(111_555));
+    let out = adacrop(&["inspect", "--checkpoint", &arg])?;
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("VP trunk (another model's)") && text.contains("701,379"),
+        "{text}"
+    );
+    assert!(text.contains("1,402,758"), "{text}");
     Ok(())
 }
 

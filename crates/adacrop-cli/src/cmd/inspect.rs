@@ -233,9 +233,25 @@ fn table(r: &Report) -> String {
         ("  batch norms", c.block1_norms),
         ("block2 (up x2, 2x conv3x3+BN)", c.block2),
         ("head (conv1x1 + bias)", c.head),
-        ("total", c.total),
     ] {
         line(format!("  {name:<30} {:>10}", thousands(n)));
+    }
+    let main = c.block1 + c.block2 + c.head;
+    if r.decoder.vp_trunk {
+        line(format!(
+            "  {:<30} {:>10}",
+            "VP trunk (another model's)",
+            thousands(c.total - main)
+        ));
+    }
+    line(format!("  {:<30} {:>10}", "total", thousands(c.total)));
+    if r.decoder.vp_trunk {
+        line(String::new());
+        line(
+            "  composed checkpoint (adapt's VP transfer): the VP trunk gives the VP, the main trunk \
+             the intercepts; not trained further"
+                .to_string(),
+        );
     }
     line(String::new());
     line(format!(
