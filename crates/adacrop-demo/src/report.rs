@@ -375,7 +375,7 @@ pub fn markdown(r: &DemoReport) -> String {
     s.push_str("## Table I: mean L1 error per keypoint (px) on each target's val split\n\n");
     s.push_str(
         "Measured as `adacrop eval --metric l1` does (|du| + |dv|, intercepts on the bottom row). \
-         Lower is better; the last row is after / before for the paper's method.\n\n",
+         Lower is better; the last row is after / before for the shipped method (`geometric`: the paper's method with the additions of `configs/adapt.json`).\n\n",
     );
     for t in &r.targets {
         s.push_str(&format!(
@@ -399,12 +399,12 @@ pub fn markdown(r: &DemoReport) -> String {
         }
         s.push('\n');
     }
-    s.push_str("Per keypoint, before -> after the paper's method (`geometric`), mean L1:\n\n");
+    s.push_str("Per keypoint, before -> after the shipped method (`geometric`), mean L1:\n\n");
     for line in keypoint_lines(&r.targets, "geometric") {
         s.push_str(&format!("- {line}\n"));
     }
     s.push_str(&format!(
-        "\nEvery keypoint of every target improved under the paper's method: **{}**.\n\n",
+        "\nEvery keypoint of every target improved under the shipped method: **{}**.\n\n",
         keypoint_verdict(&r.targets, "geometric")
     ));
     s.push_str(&median_table(r));
@@ -701,7 +701,7 @@ mod tests {
         ));
         assert!(
             md.contains(
-                "Every keypoint of every target improved under the paper's method: **no (orchard \
+                "Every keypoint of every target improved under the shipped method: **no (orchard \
                  VP x1.00 unchanged, orchard left x1.00 unchanged, orchard right x1.03)**."
             ),
             "{md}"
@@ -765,7 +765,7 @@ mod tests {
         let md = markdown(&report);
         assert!(md.contains(&format!("- {}\n", lines[0])), "{md}");
         assert!(md.contains(&format!("- {}\n", lines[1])), "{md}");
-        assert!(md.contains(&format!("under the paper's method: **{verdict}**.")));
+        assert!(md.contains(&format!("under the shipped method: **{verdict}**.")));
         let summary = summary_table(&report);
         // Title, column header, two targets, the per-keypoint header, two per-keypoint lines and
         // the verdict.

@@ -40,6 +40,13 @@
 //! VPs of both views together to one spot away from the centre column, which no stereo signal
 //! sees and the flip inconsistency does. A monocular target judges its VP by flip consistency
 //! and its intercepts by the image-frame base width (and their flip).
+//!
+//! **VP transfer** ([`EvidenceRule::vp_transfer`]): a step undone for its intercepts may still
+//! give its VP ([`EvidenceRule::vp_donor`]: VP disparity lower by `min_better`, VP flip risen by
+//! at most `vp_donor_max_flip_rise`); the run then composes the kept model's intercepts with
+//! that VP and keeps the composition when its VP is still a donor's for the kept model
+//! ([`EvidenceRule::judge_vp_transfer`]). The intercepts of the composition are the kept
+//! model's, so they are not judged again.
 
 use adacrop_geometry::{KeypointTriple, PseudoLabeler, StereoKeypoints};
 use serde::{Deserialize, Serialize};
