@@ -16,7 +16,8 @@
 //!    iteration) is judged against the last kept one by the label-free evidence, and undone
 //!    when any keypoint's evidence got worse. With `stage2.evidence.vp_transfer`, an undone
 //!    step whose VP was better by the evidence may give the VP at the end: the kept model's
-//!    intercepts composed with that step's VP (step `VP transfer`), judged the same way.
+//!    intercepts composed with that step's VP (step `VP transfer`), kept when that VP is still
+//!    better by the evidence than the kept model's.
 //!
 //! Baselines ([`Method`]): `entropy` (stage 2 selects by heatmap confidence alone), `none`,
 //! `oracle` (true labels). Run folder:
