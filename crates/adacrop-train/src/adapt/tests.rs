@@ -104,13 +104,24 @@ impl Fixture {
         resume: bool,
         stop: Option<usize>,
     ) -> Result<AdaptReport, crate::TrainError> {
-        let ckpt = self.source();
+        self.run_from(&self.source(), config, out, resume, stop)
+    }
+
+    /// [`Self::run`] from another checkpoint than the fixture's source model.
+    fn run_from(
+        &self,
+        ckpt: &Path,
+        config: &AdaptConfig,
+        out: &str,
+        resume: bool,
+        stop: Option<usize>,
+    ) -> Result<AdaptReport, crate::TrainError> {
         let target = self.target();
         let out = self.root.join(out);
         adapt(
             config,
             &AdaptOptions {
-                checkpoint: &ckpt,
+                checkpoint: ckpt,
                 target: &target,
                 out: &out,
                 eval: Some(&target),
@@ -663,27 +674,14 @@ fn vp_transfer_takes_only_the_vp_of_an_undone_step() -> R {
         .ok_or("same architecture")?;
     let dir = fx.root.join("composed");
     composed.save(&dir)?;
-    let out = fx.root.join("from-composed");
-    let err = adapt(
-        &c,
-        &AdaptOptions {
-            checkpoint: &dir,
-            target: &fx.target(),
-            out: &out,
-            eval: None,
-            resume: false,
-            diagnose_labels: false,
-            progress: &NoProgress,
-            stop_after_steps: None,
-        },
-        &mut |_, _| {},
-    )
-    .err()
-    .ok_or("a composed source was adapted")?;
+    let err = fx
+        .run_from(&dir, &c, "from-composed", false, None)
+        .err()
+        .ok_or("a composed source was adapted")?;
     assert!(
         matches!(err, crate::TrainError::ComposedSource { .. }),
         "{err}"
     );
-    assert!(!out.exists());
+    assert!(!fx.root.join("from-composed").exists());
     Ok(())
 }
