@@ -155,10 +155,12 @@ fn synth_train_eval_adapt_eval() -> R {
         // The adapt report's first evaluation is the source model: the same numbers as eval.
         let evals = report["eval"].as_array().ok_or("eval")?;
         let stage1_ran = report["stage1"]["status"] == "ran";
+        // A run that composes keypoints of other steps evaluates the composition last.
+        let transfer = evals.last().is_some_and(|e| e["after"] == "transfer");
         assert_eq!(
             evals.len(),
-            2 + usize::from(stage1_ran) + iterations.len(),
-            "one evaluation before, after AdaBN, after stage 1 (if it ran) and after each iteration: {evals:?}"
+            2 + usize::from(stage1_ran) + iterations.len() + usize::from(transfer),
+            "one evaluation before, after AdaBN, after stage 1 (if it ran), after each iteration and of a transfer: {evals:?}"
         );
         assert_eq!(evals[0]["after"], "before");
         assert_eq!(evals[1]["after"], "AdaBN");

@@ -118,14 +118,15 @@ fn save_run(run: &Path, d: usize) -> TestResult {
     save_run_of(run, d, false)
 }
 
-/// A checkpoint of a fresh decoder for D = `d`; `composed`: with a VP trunk (adapt's VP
-/// transfer).
+/// A checkpoint of a fresh decoder for D = `d`; `composed`: with a VP and a left trunk
+/// (adapt's transfer).
 fn save_run_of(run: &Path, d: usize, composed: bool) -> TestResult {
     let config = KeypointDecoderConfig::new().with_in_channels(d);
     let mut decoder = config.init(&default_device());
     if composed {
         decoder = decoder
             .with_vp_of(&config.init(&default_device()))
+            .and_then(|d| d.with_keypoint_of(1, &config.init(&default_device())))
             .ok_or("same architecture")?;
     }
     let encoder_id = EncoderId {
@@ -180,27 +181,33 @@ fn checkpoint_counts_come_from_the_saved_decoder() -> TestResult {
     Ok(())
 }
 
-/// A composed checkpoint: the paper's counts for the main trunk, the VP trunk named beside
-/// them, and training phases that never update it.
+/// A composed checkpoint: the paper's counts for the main trunk, the other trunks named beside
+/// them, and training phases that never update them.
 #[test]
-fn a_composed_checkpoint_names_its_vp_trunk() -> TestResult {
+fn a_composed_checkpoint_names_its_trunks() -> TestResult {
     let dir = tempfile::tempdir()?;
     let run = dir.path().join("composed");
     save_run_of(&run, 384, true)?;
     let arg = run.to_string_lossy().into_owned();
     let report = inspect_json(&["--checkpoint", &arg])?;
     assert_eq!(report["decoder"]["vp_trunk"], true);
+    assert_eq!(report["decoder"]["left_trunk"], true);
+    assert_eq!(report["decoder"]["right_trunk"], false);
     assert_eq!(count(&report, "block1"), Some(590_336));
-    assert_eq!(count(&report, "total"), Some(2 * (590_336 + 110_848 + 195)));
+    assert_eq!(count(&report, "total"), Some(3 * (590_336 + 110_848 + 195)));
     let stage2 = phase(&report, "adapt-stage2").ok_or("no adapt-stage2 phase")?;
     assert_eq!(stage2["params"].as_u64(), Some(111_555));
     let out = adacrop(&["inspect", "--checkpoint", &arg])?;
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(
-        text.contains("VP trunk (another model's)") && text.contains("701,379"),
+        text.contains("VP + left trunk (other models')") && text.contains("1,402,758"),
         "{text}"
     );
-    assert!(text.contains("1,402,758"), "{text}");
+    assert!(text.contains("2,104,137"), "{text}");
+    assert!(
+        text.contains("the VP and left from other models' trunks"),
+        "{text}"
+    );
     Ok(())
 }
 

@@ -113,6 +113,8 @@ impl Default for FollowConfig {
         adapt.stage2.epochs_per_iteration = 1;
         // The jobs never compose a model (see `stage1_job`); the shipped file says so.
         adapt.stage2.evidence.vp_transfer = false;
+        adapt.stage2.evidence.intercept_transfer = false;
+        adapt.stage2.evidence.hold_unimproved = false;
         Self {
             buffer: BufferConfig::default(),
             schedule: ScheduleConfig::default(),
@@ -195,20 +197,25 @@ impl FollowConfig {
     }
 
     /// The adapt config of the stage-1 job: AdaBN, the gate and stage 1, no stage-2 iteration.
-    /// No job composes a model (`stage2.evidence.vp_transfer` off): each adapts the current
-    /// model again, and a composed one is not trained further.
+    /// No job composes a model (`stage2.evidence`'s `vp_transfer`, `intercept_transfer` and
+    /// `hold_unimproved` off):
+    /// each adapts the current model again, and a composed one is not trained further.
     pub fn stage1_job(&self) -> AdaptConfig {
         let mut c = self.adapt;
         c.stage2.iterations = 0;
         c.stage2.evidence.vp_transfer = false;
+        c.stage2.evidence.intercept_transfer = false;
+        c.stage2.evidence.hold_unimproved = false;
         c
     }
 
-    /// The adapt config of a stage-2 job: one iteration, no AdaBN, no stage 1 (and no VP
+    /// The adapt config of a stage-2 job: one iteration, no AdaBN, no stage 1 (and no
     /// transfer, as [`Self::stage1_job`]).
     pub fn stage2_job(&self) -> AdaptConfig {
         let mut c = self.adapt;
         c.stage2.evidence.vp_transfer = false;
+        c.stage2.evidence.intercept_transfer = false;
+        c.stage2.evidence.hold_unimproved = false;
         c.adabn = adacrop_train::adapt::AdabnScope::Off;
         c.stage1.steps = 0;
         c.stage2.iterations = 1;
@@ -261,8 +268,12 @@ mod tests {
         assert_eq!(c.stage1_job().stage2.iterations, 0);
         let mut composing = c;
         composing.adapt.stage2.evidence.vp_transfer = true;
-        assert!(!composing.stage1_job().stage2.evidence.vp_transfer);
-        assert!(!composing.stage2_job().stage2.evidence.vp_transfer);
+        composing.adapt.stage2.evidence.intercept_transfer = true;
+        composing.adapt.stage2.evidence.hold_unimproved = true;
+        for job in [composing.stage1_job(), composing.stage2_job()] {
+            let e = job.stage2.evidence;
+            assert!(!e.vp_transfer && !e.intercept_transfer && !e.hold_unimproved);
+        }
         let s2 = c.stage2_job();
         assert_eq!((s2.stage1.steps, s2.stage2.iterations), (0, 1));
         assert_eq!(s2.adabn, adacrop_train::adapt::AdabnScope::Off);

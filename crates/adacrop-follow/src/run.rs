@@ -212,7 +212,7 @@ fn start_run(
     let drive = Arc::new(Drive::open(opts.source)?);
     let source = TrainedModel::load(opts.checkpoint, &default_autodiff_device())?;
     // Its jobs adapt the model, which a composed one cannot be.
-    if source.decoder.vp.is_some() {
+    if source.decoder.is_composed() {
         return Err(TrainError::ComposedSource {
             path: opts.checkpoint.to_path_buf(),
         }

@@ -274,8 +274,10 @@ pub fn save_checkpoint(
 ) -> Result<(), CheckpointError> {
     let mut meta = meta.clone();
     meta.format = CHECKPOINT_FORMAT.to_string();
-    // The meta describes the decoder saved: a composed one carries its VP trunk.
+    // The meta describes the decoder saved: a composed one carries its other trunks.
     meta.decoder.vp_trunk = decoder.vp.is_some();
+    meta.decoder.left_trunk = decoder.left.is_some();
+    meta.decoder.right_trunk = decoder.right.is_some();
     meta.validate()?;
     if decoder.in_channels() != meta.decoder.in_channels {
         return Err(CheckpointError::Inconsistent(format!(
@@ -326,7 +328,11 @@ pub fn resolve_checkpoint_dir(path: &Path) -> Result<PathBuf, CheckpointError> {
     })
 }
 
-/// Read and validate only the meta of the checkpoint in `dir`.
+/// The decoder config's flags of a composed decoder's trunks, `false` when a meta omits them.
+const DECODER_TRUNK_FLAGS: [&str; 3] = ["vp_trunk", "left_trunk", "right_trunk"];
+
+/// Read and validate only the meta of the checkpoint in `dir` (a decoder config without the
+/// trunk flags of a composed decoder reads them as `false`).
 pub fn load_meta(dir: &Path) -> Result<CheckpointMeta, CheckpointError> {
     let path = dir.join(META_FILE);
     let text = std::fs::read_to_string(&path).map_err(|e| io_error(&path, e))?;
@@ -334,7 +340,16 @@ pub fn load_meta(dir: &Path) -> Result<CheckpointMeta, CheckpointError> {
         path: path.clone(),
         message: e.to_string(),
     };
-    let value: serde_json::Value = serde_json::from_str(&text).map_err(json_error)?;
+    let mut value: serde_json::Value = serde_json::from_str(&text).map_err(json_error)?;
+    // The trunk flags of a composed decoder came after the format: a meta without them is a
+    // plain decoder's.
+    if let Some(decoder) = value.get_mut("decoder").and_then(|d| d.as_object_mut()) {
+        for flag in DECODER_TRUNK_FLAGS {
+            decoder
+                .entry(flag)
+                .or_insert(serde_json::Value::Bool(false));
+        }
+    }
     let found = value
         .get("format")
         .and_then(|f| f.as_str())
@@ -514,24 +529,28 @@ mod tests {
         Ok(())
     }
 
-    /// A decoder with a VP trunk (another decoder's weights) saves with `vp_trunk` in its meta,
-    /// loads back bit for bit, and its weights refuse a meta without the trunk.
+    /// A composed decoder (the VP and the right intercept from other decoders' weights) saves
+    /// with `vp_trunk` and `right_trunk` in its meta, loads back bit for bit, and its weights
+    /// refuse a meta without the trunks.
     #[test]
     fn a_composed_decoder_round_trips_and_needs_its_meta() -> TestResult {
         let dir = tempfile::tempdir()?;
         let meta = meta(6);
         let main = trained(&meta);
         let donor = meta.decoder.init(&default_device());
+        let right_donor = meta.decoder.init(&default_device());
         let composed = main
             .with_vp_of(&donor)
+            .and_then(|d| d.with_keypoint_of(2, &right_donor))
             .ok_or("the same architecture composes")?;
         // The caller's meta says nothing of the trunk: the saved one does.
         assert!(!meta.decoder.vp_trunk);
         save_checkpoint(dir.path(), &composed, &meta)?;
         let device = default_device();
         let (loaded, loaded_meta) = load_checkpoint(dir.path(), &device)?;
-        assert!(loaded_meta.decoder.vp_trunk);
-        assert!(loaded.vp.is_some());
+        assert!(loaded_meta.decoder.vp_trunk && loaded_meta.decoder.right_trunk);
+        assert!(!loaded_meta.decoder.left_trunk);
+        assert!(loaded.vp.is_some() && loaded.right.is_some() && loaded.left.is_none());
         let x = Tensor::<4>::random([2, 6, 2, 3], Distribution::Normal(0.0, 1.0), &device);
         let bits = |t: Tensor<4>| -> Vec<u32> {
             t.into_data()
@@ -542,12 +561,13 @@ mod tests {
                 .collect()
         };
         let a = bits(composed.forward(x.clone()));
-        assert_eq!(a.len(), 2 * 4 * 8 * 12);
+        assert_eq!(a.len(), 2 * 5 * 8 * 12);
         assert_eq!(a, bits(loaded.forward(x)));
         // The same weights read with a plain decoder's meta: its `vp.` tensors are unexpected.
         let plain = CheckpointMeta {
             decoder: KeypointDecoderConfig {
                 vp_trunk: false,
+                right_trunk: false,
                 ..loaded_meta.decoder.clone()
             },
             ..loaded_meta
@@ -555,8 +575,35 @@ mod tests {
         let bytes = std::fs::read(dir.path().join(WEIGHTS_FILE))?;
         assert!(matches!(
             load_weights(&plain.decoder, bytes, &device),
-            Err(CheckpointError::UnexpectedTensors(t)) if t.iter().all(|n| n.starts_with("vp."))
+            Err(CheckpointError::UnexpectedTensors(t)) if t.iter().all(|n| n.starts_with("vp.") || n.starts_with("right."))
+                && t.iter().any(|n| n.starts_with("right."))
         ));
+        Ok(())
+    }
+
+    /// A meta written before the trunk flags existed (none of them in its decoder config) loads
+    /// as a plain decoder's, with the same weights.
+    #[test]
+    fn a_meta_without_trunk_flags_is_a_plain_decoders() -> TestResult {
+        let dir = tempfile::tempdir()?;
+        let meta = meta(6);
+        let decoder = trained(&meta);
+        save_checkpoint(dir.path(), &decoder, &meta)?;
+        let path = dir.path().join(META_FILE);
+        let mut value: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path)?)?;
+        let config = value
+            .get_mut("decoder")
+            .and_then(|d| d.as_object_mut())
+            .ok_or("a decoder config")?;
+        for flag in DECODER_TRUNK_FLAGS {
+            assert!(config.remove(flag).is_some(), "{flag} saved");
+        }
+        std::fs::write(&path, serde_json::to_string_pretty(&value)?)?;
+        let (loaded, loaded_meta) = load_checkpoint(dir.path(), &default_device())?;
+        let d = &loaded_meta.decoder;
+        assert!(!d.vp_trunk && !d.left_trunk && !d.right_trunk);
+        assert!(!loaded.is_composed());
+        assert_eq!(loaded_meta.decoder, meta.decoder);
         Ok(())
     }
 

@@ -34,7 +34,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::decoder::NUM_KEYPOINTS;
+use crate::decoder::{COMPOSED_CHANNELS, NUM_KEYPOINTS};
 
 /// Default Gaussian sigma of the targets, in heatmap cells.
 pub const DEFAULT_SIGMA: f64 = 2.0;
@@ -398,13 +398,15 @@ impl HeatmapCodec {
     /// sub-cell precision by a quadratic fit of the log-heatmap on three cells per axis (exact for
     /// a Gaussian; falls back to a quadratic on raw values where they are not positive), then the
     /// intercepts by extending VP -> border point to the bottom row. A composed decoder's
-    /// `[4, Hh, Wh]` (see [`crate::decoder`]) gives the VP from channel 0 and extends the row
-    /// lines through the VP of channel 3, its intercept trunk's own.
+    /// `[5, Hh, Wh]` (see [`crate::decoder`]) gives the VP from channel 0 and extends the left
+    /// intercept's row line through the VP of channel 3 and the right's through that of channel
+    /// 4, each intercept trunk's own.
     pub fn decode(&self, heatmaps: &[f32]) -> Result<DecodedKeypoints, CodecError> {
         let shape = self.heatmap_shape();
         let [_, hh, wh] = shape;
         let per = hh * wh;
-        if heatmaps.len() != NUM_KEYPOINTS * per && heatmaps.len() != (NUM_KEYPOINTS + 1) * per {
+        let composed = heatmaps.len() == COMPOSED_CHANNELS * per;
+        if heatmaps.len() != NUM_KEYPOINTS * per && !composed {
             return Err(CodecError::HeatmapShape {
                 expected: shape.to_vec(),
                 got: vec![heatmaps.len()],
@@ -434,20 +436,20 @@ impl HeatmapCodec {
         for k in 0..NUM_KEYPOINTS {
             (points[k], confidence[k]) = peak(k);
         }
-        // The row lines run through the VP of the intercepts' own trunk: channel 3 of a
-        // composed decoder's heatmaps, else the VP itself.
-        let line_vp = if heatmaps.len() > NUM_KEYPOINTS * per {
-            peak(NUM_KEYPOINTS).0
+        // Each row line runs through the VP of its intercept's own trunk: channels 3 and 4 of
+        // a composed decoder's heatmaps, else the VP itself.
+        let line_vps = if composed {
+            [peak(NUM_KEYPOINTS).0, peak(NUM_KEYPOINTS + 1).0]
         } else {
-            points[0]
+            [points[0], points[0]]
         };
-        let vp = line_vp;
         let bottom_row = self.bottom_row();
         let mut degenerate_lines = [false; 2];
         let mut capped_lines = [false; 2];
         let mut intercepts = [[0.0; 2]; 2];
         let max_t = self.config.max_line_extension;
         for side in 0..2 {
+            let vp = line_vps[side];
             let border = points[side + 1];
             let drop = border[1] - vp[1];
             let u = if drop < MIN_LINE_DROP_PX {
@@ -479,11 +481,11 @@ impl HeatmapCodec {
         })
     }
 
-    /// Decode a batch of heatmaps `[N, 3, Hh, Wh]` (`[N, 4, Hh, Wh]` from a composed decoder).
+    /// Decode a batch of heatmaps `[N, 3, Hh, Wh]` (`[N, 5, Hh, Wh]` from a composed decoder).
     pub fn decode_batch(&self, heatmaps: Tensor<4>) -> Result<Vec<DecodedKeypoints>, CodecError> {
         let dims = heatmaps.dims();
         let shape = self.heatmap_shape();
-        let channels_ok = dims[1] == shape[0] || dims[1] == shape[0] + 1;
+        let channels_ok = dims[1] == shape[0] || dims[1] == COMPOSED_CHANNELS;
         if !channels_ok || dims[2..] != shape[1..] {
             return Err(CodecError::HeatmapShape {
                 expected: vec![dims[0], shape[0], shape[1], shape[2]],
@@ -675,59 +677,73 @@ mod tests {
         Ok(())
     }
 
-    /// A composed decoder's four channels: the VP comes from channel 0, the intercepts are
-    /// extended through the VP of channel 3, as the intercept trunk alone would decode them.
+    /// A composed decoder's five channels: the VP comes from channel 0, each intercept is
+    /// extended through the VP of its own trunk (channels 3 and 4), as that trunk alone would
+    /// decode it.
     #[test]
-    fn a_fourth_channel_is_the_vp_of_the_row_lines() -> Result<(), CodecError> {
+    fn each_row_line_runs_through_its_trunks_vp() -> Result<(), CodecError> {
         let c = codec()?;
         let [_, hh, wh] = c.heatmap_shape();
         let per = hh * wh;
         // Off-image intercepts, so that their decoding depends on the VP.
-        let own = triple([150.0, 60.0], -120.0, 430.0);
-        let donor = triple([190.0, 85.0], -40.0, 380.0);
-        let own_maps = c.encode(&own)?.heatmaps;
-        let alone = c.decode(&own_maps)?;
-        let mut four = c.encode(&donor)?.heatmaps[..per].to_vec();
-        four.extend_from_slice(&own_maps[per..]);
-        four.extend_from_slice(&own_maps[..per]);
-        let composed = c.decode(&four)?;
-        let alone_vp = alone.keypoints.vanishing_point;
+        let of_vp = triple([190.0, 85.0], -40.0, 380.0);
+        let of_left = triple([150.0, 60.0], -120.0, 430.0);
+        let of_right = triple([120.0, 70.0], -90.0, 460.0);
+        let maps = |t: &KeypointTriple| c.encode(t).map(|e| e.heatmaps);
+        let (mv, ml, mr) = (maps(&of_vp)?, maps(&of_left)?, maps(&of_right)?);
+        let mut five = mv[..per].to_vec();
+        five.extend_from_slice(&ml[per..2 * per]);
+        five.extend_from_slice(&mr[2 * per..]);
+        five.extend_from_slice(&ml[..per]);
+        five.extend_from_slice(&mr[..per]);
+        let composed = c.decode(&five)?;
         assert!(
             max_err(
                 &triple(composed.keypoints.vanishing_point, 0.0, 0.0),
-                &triple(donor.vanishing_point, 0.0, 0.0)
+                &triple(of_vp.vanishing_point, 0.0, 0.0)
             ) < 0.5
         );
+        let (alone_left, alone_right) = (c.decode(&ml)?, c.decode(&mr)?);
         assert_eq!(
             composed.keypoints.left_intercept,
-            alone.keypoints.left_intercept
+            alone_left.keypoints.left_intercept
         );
         assert_eq!(
             composed.keypoints.right_intercept,
-            alone.keypoints.right_intercept
+            alone_right.keypoints.right_intercept
         );
-        // Without the fourth channel the same border points are extended through the donor's
-        // VP, to other intercepts.
-        let three = c.decode(&four[..3 * per])?;
+        // Without channels 3 and 4 the same border points are extended through the VP of
+        // channel 0, to other intercepts.
+        let three = c.decode(&five[..3 * per])?;
         assert_eq!(
             three.keypoints.vanishing_point,
             composed.keypoints.vanishing_point
         );
-        assert!(
-            (three.keypoints.left_intercept[0] - alone.keypoints.left_intercept[0]).abs() > 5.0
-        );
-        assert!((alone_vp[0] - 150.0).abs() < 0.5);
-        // The batch decoder takes 3 or 4 channels, nothing else.
+        for (a, b) in [
+            (
+                three.keypoints.left_intercept,
+                alone_left.keypoints.left_intercept,
+            ),
+            (
+                three.keypoints.right_intercept,
+                alone_right.keypoints.right_intercept,
+            ),
+        ] {
+            assert!((a[0] - b[0]).abs() > 5.0);
+        }
+        // The batch decoder takes 3 or 5 channels, nothing else.
         let device = default_device();
-        let batch = Tensor::<4>::from_data(TensorData::new(four.clone(), [1, 4, hh, wh]), &device);
+        let batch = Tensor::<4>::from_data(TensorData::new(five.clone(), [1, 5, hh, wh]), &device);
         assert_eq!(c.decode_batch(batch)?[0].keypoints, composed.keypoints);
-        let mut five = four;
-        five.extend_from_slice(&own_maps[..per]);
-        let batch = Tensor::<4>::from_data(TensorData::new(five, [1, 5, hh, wh]), &device);
-        assert!(matches!(
-            c.decode_batch(batch),
-            Err(CodecError::HeatmapShape { .. })
-        ));
+        for n in [4, 6] {
+            let mut maps = five.clone();
+            maps.resize(n * per, 0.0);
+            let batch = Tensor::<4>::from_data(TensorData::new(maps, [1, n, hh, wh]), &device);
+            assert!(matches!(
+                c.decode_batch(batch),
+                Err(CodecError::HeatmapShape { .. })
+            ));
+        }
         Ok(())
     }
 

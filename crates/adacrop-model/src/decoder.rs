@@ -13,15 +13,18 @@
 //! for what each channel's peak means). Batch-norm running statistics are buffers, not
 //! parameters, and are not counted.
 //!
-//! A decoder may carry a second trunk of the same architecture, `vp` ([`VpTrunk`]), that
-//! gives the VP while the main trunk gives the two intercepts: the composition `adacrop adapt`
-//! builds when a step's VP is better by the label-free evidence than the kept model's but its
-//! intercepts are not ([`KeypointDecoder::with_vp_of`]). Its heatmaps then have a fourth
-//! channel, the main trunk's own VP, through which the codec extends the intercepts' row lines
-//! (see [`crate::codec`]), so that the decoded intercepts are the main trunk's exactly. A
-//! composed decoder is for inference: it is not trained further (`adacrop adapt` refuses it as
-//! a source). Its parameters sit under `vp.` in the checkpoint, and the decoder config's
-//! `vp_trunk` says they are there.
+//! A decoder may carry, per keypoint, another trunk of the same architecture ([`Trunk`]: `vp`,
+//! `left`, `right`) that gives that keypoint in place of the main trunk: the composition
+//! `adacrop adapt` builds when a step's VP or one of its intercepts is better by the label-free
+//! evidence than the kept model's while the rest of it is not
+//! ([`KeypointDecoder::with_keypoint_of`]). A composed decoder's heatmaps have five channels:
+//! VP, left and right intercept, each from its own trunk, then the VP of the left intercept's
+//! trunk and that of the right intercept's trunk, through which the codec extends each
+//! intercept's row line (see [`crate::codec`]), so that every decoded keypoint is its trunk's
+//! exactly. A composed decoder is for inference: it is not trained further (`adacrop adapt`
+//! refuses it as a source). Its trunks' parameters sit under `vp.`, `left.` and `right.` in the
+//! checkpoint, and the decoder config's `vp_trunk`, `left_trunk` and `right_trunk` say which
+//! are there.
 
 use crate::conv::{conv3x3, up_conv3x3};
 use crate::norm::batch_norm_relu;
@@ -62,10 +65,17 @@ pub struct KeypointDecoderConfig {
     /// Batch-norm running-statistics momentum (PyTorch default 0.1).
     #[config(default = 0.1)]
     pub bn_momentum: f64,
-    /// A second trunk computes the VP heatmap ([`VpTrunk`]); `false` for every decoder that
+    /// A trunk of its own computes the VP heatmap ([`Trunk`]); `false` for every decoder that
     /// training creates.
     #[config(default = false)]
     pub vp_trunk: bool,
+    /// A trunk of its own computes the left intercept's heatmaps (and the VP its row line runs
+    /// through); `false` for every decoder that training creates.
+    #[config(default = false)]
+    pub left_trunk: bool,
+    /// The same for the right intercept.
+    #[config(default = false)]
+    pub right_trunk: bool,
 }
 
 /// One up-sampling block: bilinear x2, then twice (conv3x3 without bias, batch norm, ReLU).
@@ -238,18 +248,22 @@ pub struct KeypointDecoder {
     /// 1x1 head (`64 -> 3`, with bias).
     pub head: Conv2d,
     /// The trunk that computes the VP heatmap, when not the main one.
-    pub vp: Option<VpTrunk>,
+    pub vp: Option<Trunk>,
+    /// The trunk that computes the left intercept, when not the main one.
+    pub left: Option<Trunk>,
+    /// The trunk that computes the right intercept, when not the main one.
+    pub right: Option<Trunk>,
 }
 
-/// A whole decoder trunk (blocks and head) whose VP channel replaces the main trunk's: another
-/// model's weights, carried beside the main trunk (see the module docs).
+/// A whole decoder trunk (blocks and head), another model's weights carried beside the main
+/// trunk, whose channels for one keypoint replace the main trunk's (see the module docs).
 #[derive(Module, Debug)]
-pub struct VpTrunk {
+pub struct Trunk {
     /// Up-sampling block 1.
     pub block1: UpBlock,
     /// Up-sampling block 2.
     pub block2: UpBlock,
-    /// 1x1 head (all three channels kept; only the VP channel is used).
+    /// 1x1 head (all three channels kept; the keypoint's channel and the VP are used).
     pub head: Conv2d,
 }
 
@@ -272,20 +286,9 @@ fn trunk_forward_burn(
     head.forward(x)
 }
 
-/// A composed decoder's heatmaps from its main trunk's (`main`) and its VP trunk's (`vp`),
-/// `[N, 3, H, W]` both: `[N, 4, H, W]`, channels VP (the VP trunk's), left and right intercept
-/// (the main trunk's), and the main trunk's own VP (for the row lines of its intercepts).
-fn composed_channels(main: Tensor<4>, vp: Tensor<4>) -> Tensor<4> {
-    let channels = main.dims()[1];
-    Tensor::cat(
-        vec![
-            vp.narrow(1, 0, 1),
-            main.clone().narrow(1, 1, channels - 1),
-            main.narrow(1, 0, 1),
-        ],
-        1,
-    )
-}
+/// Channels of a composed decoder's heatmaps: VP, left, right (each from its own trunk), the VP
+/// of the left intercept's trunk and the VP of the right intercept's trunk.
+pub const COMPOSED_CHANNELS: usize = 5;
 
 impl KeypointDecoderConfig {
     /// Initialise a decoder with fresh weights (PyTorch-default Kaiming-uniform convolutions,
@@ -297,18 +300,25 @@ impl KeypointDecoderConfig {
             head: Conv2dConfig::new([self.block2_channels, self.num_keypoints], [1, 1])
                 .with_bias(true)
                 .init(device),
-            vp: self.vp_trunk.then(|| {
-                let main = Self {
-                    vp_trunk: false,
-                    ..self.clone()
-                }
-                .init(device);
-                VpTrunk {
-                    block1: main.block1,
-                    block2: main.block2,
-                    head: main.head,
-                }
-            }),
+            vp: self.vp_trunk.then(|| self.init_trunk(device)),
+            left: self.left_trunk.then(|| self.init_trunk(device)),
+            right: self.right_trunk.then(|| self.init_trunk(device)),
+        }
+    }
+
+    /// A fresh trunk of this architecture.
+    fn init_trunk(&self, device: &Device) -> Trunk {
+        let main = Self {
+            vp_trunk: false,
+            left_trunk: false,
+            right_trunk: false,
+            ..self.clone()
+        }
+        .init(device);
+        Trunk {
+            block1: main.block1,
+            block2: main.block2,
+            head: main.head,
         }
     }
 
@@ -324,39 +334,72 @@ impl KeypointDecoder {
     /// # Shapes
     /// - `tokens`: `[N, D, h, w]` (the encoder's token grid)
     /// - returns: `[N, 3, 4h, 4w]`, channels VP, left intercept, right intercept; a composed
-    ///   decoder (VP trunk) gives `[N, 4, 4h, 4w]`, the fourth channel the main trunk's VP
-    ///   (see the module docs)
+    ///   decoder gives `[N, 5, 4h, 4w]` ([`COMPOSED_CHANNELS`], see the module docs)
     pub fn forward(&self, tokens: Tensor<4>) -> Tensor<4> {
-        match &self.vp {
-            None => trunk_forward(&self.block1, &self.block2, &self.head, tokens),
-            Some(vp) => composed_channels(
-                trunk_forward(&self.block1, &self.block2, &self.head, tokens.clone()),
-                trunk_forward(&vp.block1, &vp.block2, &vp.head, tokens),
-            ),
-        }
+        self.composed_forward(tokens, trunk_forward)
     }
 
     /// [`Self::forward`] with burn's `Conv2d::forward` in place of [`conv3x3`]: the same
     /// function with burn's generic convolution backward, the reference of the gradient tests
     /// and the baseline of `cargo xtask bench decoder`'s step comparison.
     pub fn forward_with_burn_convs(&self, tokens: Tensor<4>) -> Tensor<4> {
-        match &self.vp {
-            None => trunk_forward_burn(&self.block1, &self.block2, &self.head, tokens),
-            Some(vp) => composed_channels(
-                trunk_forward_burn(&self.block1, &self.block2, &self.head, tokens.clone()),
-                trunk_forward_burn(&vp.block1, &vp.block2, &vp.head, tokens),
-            ),
+        self.composed_forward(tokens, trunk_forward_burn)
+    }
+
+    /// The heatmaps with every trunk run by `run`: the main trunk's alone, or each keypoint's
+    /// from its own trunk (each trunk run once).
+    fn composed_forward(
+        &self,
+        tokens: Tensor<4>,
+        run: fn(&UpBlock, &UpBlock, &Conv2d, Tensor<4>) -> Tensor<4>,
+    ) -> Tensor<4> {
+        let main = run(&self.block1, &self.block2, &self.head, tokens.clone());
+        if !self.is_composed() {
+            return main;
+        }
+        let own = |trunk: &Option<Trunk>| match trunk {
+            Some(t) => run(&t.block1, &t.block2, &t.head, tokens.clone()),
+            None => main.clone(),
+        };
+        let (vp, left, right) = (own(&self.vp), own(&self.left), own(&self.right));
+        Tensor::cat(
+            vec![
+                vp.narrow(1, 0, 1),
+                left.clone().narrow(1, 1, 1),
+                right.clone().narrow(1, 2, 1),
+                left.narrow(1, 0, 1),
+                right.narrow(1, 0, 1),
+            ],
+            1,
+        )
+    }
+
+    /// Whether any keypoint comes from a trunk other than the main one.
+    pub fn is_composed(&self) -> bool {
+        self.vp.is_some() || self.left.is_some() || self.right.is_some()
+    }
+
+    /// The trunk of keypoint `k` (0 VP, 1 left, 2 right), when not the main one.
+    pub fn trunk(&self, k: usize) -> Option<&Trunk> {
+        match k {
+            0 => self.vp.as_ref(),
+            1 => self.left.as_ref(),
+            _ => self.right.as_ref(),
         }
     }
 
-    /// This decoder with its VP given by `donor`'s weights: `donor`'s VP trunk when it has one,
-    /// else its main trunk. Its intercepts stay `self`'s, bit for bit (heatmaps and decoded
-    /// points; `self`'s own VP trunk, if any, is replaced). `None` when the two decoders'
-    /// architectures differ.
-    pub fn with_vp_of(&self, donor: &KeypointDecoder) -> Option<KeypointDecoder> {
-        let trunk = match &donor.vp {
-            Some(vp) => vp.clone(),
-            None => VpTrunk {
+    /// This decoder with keypoint `k` (0 VP, 1 left, 2 right; a larger `k` gives `None`) given
+    /// by `donor`'s weights: `donor`'s own trunk for `k` when it has one, else its main trunk.
+    /// Every other keypoint stays `self`'s, bit for bit (heatmaps and decoded points; `self`'s
+    /// own trunk for `k`, if any, is replaced). `None` when the two decoders' architectures
+    /// differ.
+    pub fn with_keypoint_of(&self, k: usize, donor: &KeypointDecoder) -> Option<KeypointDecoder> {
+        if k > 2 {
+            return None;
+        }
+        let trunk = match donor.trunk(k) {
+            Some(t) => t.clone(),
+            None => Trunk {
                 block1: donor.block1.clone(),
                 block2: donor.block2.clone(),
                 head: donor.head.clone(),
@@ -366,10 +409,21 @@ impl KeypointDecoder {
         let same = shape(&trunk.block1.conv1) == shape(&self.block1.conv1)
             && shape(&trunk.block2.conv1) == shape(&self.block2.conv1)
             && shape(&trunk.head) == shape(&self.head);
-        same.then(|| KeypointDecoder {
-            vp: Some(trunk),
-            ..self.clone()
-        })
+        if !same {
+            return None;
+        }
+        let mut out = self.clone();
+        match k {
+            0 => out.vp = Some(trunk),
+            1 => out.left = Some(trunk),
+            _ => out.right = Some(trunk),
+        }
+        Some(out)
+    }
+
+    /// [`Self::with_keypoint_of`] for the VP.
+    pub fn with_vp_of(&self, donor: &KeypointDecoder) -> Option<KeypointDecoder> {
+        self.with_keypoint_of(0, donor)
     }
 
     /// Feature width D this decoder expects.
@@ -506,7 +560,7 @@ pub struct ParamCounts {
     pub block2: usize,
     /// The 1x1 head (paper: 195).
     pub head: usize,
-    /// Everything (a VP trunk's parameters included).
+    /// Everything (the parameters of a composed decoder's other trunks included).
     pub total: usize,
 }
 
@@ -563,8 +617,8 @@ impl TrainableParts {
         head: true,
     };
 
-    /// Whether the parameter at dotted `path` is trainable under these parts (never a VP
-    /// trunk's: a composed decoder is not trained).
+    /// Whether the parameter at dotted `path` is trainable under these parts (never one of a
+    /// composed decoder's other trunks: a composed decoder is not trained).
     pub fn contains(&self, path: &str) -> bool {
         if let Some(rest) = path.strip_prefix("block1.") {
             if rest.starts_with("bn") {
@@ -911,20 +965,22 @@ mod tests {
         }
     }
 
-    /// The composition's VP heatmap is the donor's, its intercept heatmaps and its fourth
-    /// channel (the VP its intercepts are decoded through) the main trunk's, bit for bit; a
-    /// donor that is itself composed gives its VP trunk; another architecture is refused.
+    /// Each keypoint of a composition comes from its own trunk, with the VP its row line runs
+    /// through (channels 3 and 4), bit for bit; the other keypoints stay the main trunk's; a
+    /// donor that is itself composed gives its own trunk for the keypoint; another architecture
+    /// is refused.
     #[test]
-    fn a_vp_trunk_carries_the_vp_and_only_the_vp() {
+    fn each_trunk_carries_its_keypoint_and_only_it() {
         let device = default_device();
         let config = KeypointDecoderConfig::new()
             .with_in_channels(6)
             .with_block1_channels(5)
             .with_block2_channels(4);
         let main = config.init(&device);
-        let donor = config.init(&device);
+        let vp_donor = config.init(&device);
+        let left_donor = config.init(&device);
         let composed = main
-            .with_vp_of(&donor)
+            .with_vp_of(&vp_donor)
             .unwrap_or_else(|| panic!("same shapes"));
         let x = Tensor::<4>::random([2, 6, 3, 4], Distribution::Normal(0.0, 1.0), &device);
         let channel = |d: &KeypointDecoder, c: usize| -> Vec<u32> {
@@ -937,32 +993,48 @@ mod tests {
                 .map(|v| v.to_bits())
                 .collect()
         };
-        assert_eq!(composed.forward(x.clone()).dims(), [2, 4, 12, 16]);
-        assert_eq!(channel(&composed, 0), channel(&donor, 0));
+        assert_eq!(
+            composed.forward(x.clone()).dims(),
+            [2, COMPOSED_CHANNELS, 12, 16]
+        );
+        assert_eq!(channel(&composed, 0), channel(&vp_donor, 0));
         assert_ne!(channel(&composed, 0), channel(&main, 0));
         for c in 1..3 {
             assert_eq!(channel(&composed, c), channel(&main, c));
         }
-        assert_eq!(channel(&composed, 3), channel(&main, 0));
+        for c in 3..5 {
+            assert_eq!(channel(&composed, c), channel(&main, 0));
+        }
+        // The left intercept from a third model: its heatmap and its row line's VP.
+        let both = composed
+            .with_keypoint_of(1, &left_donor)
+            .unwrap_or_else(|| panic!("same shapes"));
+        assert_eq!(channel(&both, 0), channel(&vp_donor, 0));
+        assert_eq!(channel(&both, 1), channel(&left_donor, 1));
+        assert_eq!(channel(&both, 3), channel(&left_donor, 0));
+        assert_eq!(channel(&both, 2), channel(&main, 2));
+        assert_eq!(channel(&both, 4), channel(&main, 0));
+        assert!(both.with_keypoint_of(3, &left_donor).is_none());
         // The burn-conv reference path composes the same way.
-        composed
-            .forward_with_burn_convs(x.clone())
+        both.forward_with_burn_convs(x.clone())
             .into_data()
             .assert_approx_eq::<f32>(
-                &composed.forward(x.clone()).into_data(),
+                &both.forward(x.clone()).into_data(),
                 burn::tensor::Tolerance::absolute(1e-4),
             );
-        // Composing again with the composed model as donor takes its VP trunk.
+        // Composing again with a composed model as donor takes its trunk for that keypoint.
         let again = config
             .init(&device)
-            .with_vp_of(&composed)
+            .with_vp_of(&both)
+            .and_then(|d| d.with_keypoint_of(1, &both))
             .unwrap_or_else(|| panic!("same shapes"));
-        assert_eq!(channel(&again, 0), channel(&donor, 0));
-        // The trunk's parameters count in the total, and no training part contains them.
-        let counts = composed.param_counts();
-        assert_eq!(counts.total, 2 * main.param_counts().total);
+        assert_eq!(channel(&again, 0), channel(&vp_donor, 0));
+        assert_eq!(channel(&again, 1), channel(&left_donor, 1));
+        // The trunks' parameters count in the total, and no training part contains them.
+        let counts = both.param_counts();
+        assert_eq!(counts.total, 3 * main.param_counts().total);
         assert_eq!(
-            composed.trainable_count(TrainableParts::ALL),
+            both.trainable_count(TrainableParts::ALL),
             main.param_counts().total
         );
         let other = KeypointDecoderConfig::new()
@@ -971,6 +1043,7 @@ mod tests {
             .with_block2_channels(4)
             .init(&device);
         assert!(main.with_vp_of(&other).is_none());
+        assert!(main.with_keypoint_of(2, &other).is_none());
     }
 
     #[test]

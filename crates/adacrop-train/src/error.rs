@@ -84,10 +84,11 @@ pub enum TrainError {
     /// An encoder other than the one the checkpoint was trained on.
     #[error(transparent)]
     EncoderMismatch(CheckpointError),
-    /// A composed checkpoint (a decoder with a VP trunk, from `stage2.evidence.vp_transfer`)
+    /// A composed checkpoint (a decoder with a keypoint from another trunk, from
+    /// `stage2.evidence.vp_transfer` or `intercept_transfer`)
     /// given as the model to train.
     #[error(
-        "{path}: a composed checkpoint (VP from one model, intercepts from another) is for inference and cannot be adapted further; adapt the checkpoint it was composed from, or switch `stage2.evidence.vp_transfer` off in the run that made it"
+        "{path}: a composed checkpoint (keypoints from different models) is for inference and cannot be adapted further; adapt the checkpoint it was composed from, or switch `stage2.evidence.vp_transfer` and `intercept_transfer` off in the run that made it"
     )]
     ComposedSource {
         /// The checkpoint given.

@@ -237,21 +237,30 @@ fn table(r: &Report) -> String {
         line(format!("  {name:<30} {:>10}", thousands(n)));
     }
     let main = c.block1 + c.block2 + c.head;
-    if r.decoder.vp_trunk {
+    let d = &r.decoder;
+    let trunks: Vec<&str> = [
+        ("VP", d.vp_trunk),
+        ("left", d.left_trunk),
+        ("right", d.right_trunk),
+    ]
+    .into_iter()
+    .filter_map(|(name, on)| on.then_some(name))
+    .collect();
+    if !trunks.is_empty() {
         line(format!(
             "  {:<30} {:>10}",
-            "VP trunk (another model's)",
+            format!("{} trunk (other models')", trunks.join(" + ")),
             thousands(c.total - main)
         ));
     }
     line(format!("  {:<30} {:>10}", "total", thousands(c.total)));
-    if r.decoder.vp_trunk {
+    if !trunks.is_empty() {
         line(String::new());
-        line(
-            "  composed checkpoint (adapt's VP transfer): the VP trunk gives the VP, the main trunk \
-             the intercepts; not trained further"
-                .to_string(),
-        );
+        line(format!(
+            "  composed checkpoint (adapt's transfer): the {} from other models' trunks, the \
+             rest from the main trunk; not trained further",
+            trunks.join(" and ")
+        ));
     }
     line(String::new());
     line(format!(

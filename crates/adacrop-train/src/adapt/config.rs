@@ -483,6 +483,10 @@ impl AdaptConfig {
                 "stage2.evidence.vp_donor_max_flip_rise",
                 e.vp_donor_max_flip_rise,
             ),
+            (
+                "stage2.evidence.intercept_donor_max_flip_rise",
+                e.intercept_donor_max_flip_rise,
+            ),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(invalid(field, format!("must be >= 0, got {v}")));
@@ -572,6 +576,7 @@ mod tests {
         assert_eq!(c.stage2.keep, KeepRule::Last);
         assert_eq!(c.stage2.selection, SelectionRule::Image);
         assert!(!c.stage2.evidence.flip_veto && !c.stage2.evidence.vp_transfer);
+        assert!(!c.stage2.evidence.intercept_transfer && !c.stage2.evidence.hold_unimproved);
         // Everything else is the shipped config's.
         let shipped = AdaptConfig::default();
         assert_eq!(c.stage2.tolerances, shipped.stage2.tolerances);

@@ -41,12 +41,16 @@
 //! sees and the flip inconsistency does. A monocular target judges its VP by flip consistency
 //! and its intercepts by the image-frame base width (and their flip).
 //!
-//! **VP transfer** ([`EvidenceRule::vp_transfer`]): a step undone for its intercepts may still
-//! give its VP ([`EvidenceRule::vp_donor`]: VP disparity lower by `min_better`, VP flip risen by
-//! at most `vp_donor_max_flip_rise`); the run then composes the kept model's intercepts with
-//! that VP and keeps the composition when its VP is still a donor's for the kept model
-//! ([`EvidenceRule::judge_vp_transfer`]). The intercepts of the composition are the kept
-//! model's, so they are not judged again.
+//! **Transfer** ([`EvidenceRule::vp_transfer`], [`EvidenceRule::intercept_transfer`]): a step
+//! undone as a whole may still give a keypoint whose own signals got better
+//! ([`EvidenceRule::donor`]): its VP when the VP disparity fell by `min_better` and the VP flip
+//! rose by at most `vp_donor_max_flip_rise`; an intercept when that intercept's stereo disparity
+//! fell by `min_better` and its flip rose by at most `intercept_donor_max_flip_rise`. The run
+//! then composes the kept model with those keypoints and keeps the composition when each
+//! transferred keypoint is still a donor's for the kept model by the composition's own evidence
+//! ([`EvidenceRule::judge_transfer`]). Every other keypoint of the composition is the kept
+//! model's, bit for bit, so it is not judged again; nor are the base widths, which mix both
+//! intercepts (and, canonically, the VP).
 
 use adacrop_geometry::{KeypointTriple, PseudoLabeler, StereoKeypoints};
 use serde::{Deserialize, Serialize};
@@ -198,13 +202,24 @@ pub struct EvidenceRule {
     pub flip_veto: bool,
     /// VP transfer: a step undone by the rule whose VP was better by the evidence
     /// ([`EvidenceRule::vp_donor`]) may still give the VP. At the end of the run the kept
-    /// model's intercepts are composed with that step's VP (a decoder with a VP trunk) when
-    /// that VP is still better than the kept model's ([`EvidenceRule::judge_vp_transfer`]).
-    /// Stereo targets only.
+    /// model is composed with that step's VP (a decoder with a VP trunk) when that VP is still
+    /// better than the kept model's ([`EvidenceRule::judge_transfer`]). Stereo targets only.
     pub vp_transfer: bool,
     /// VP transfer: the largest rise of the VP's flip inconsistency a donor may have, as a
     /// fraction of the kept model's (rises within `slack_px` count as none).
     pub vp_donor_max_flip_rise: f64,
+    /// Intercept transfer: the same for each intercept on its own
+    /// ([`EvidenceRule::intercept_donor`]: its stereo disparity against the prior's fell by
+    /// `min_better`). Stereo targets with a prior intercept disparity only.
+    pub intercept_transfer: bool,
+    /// Intercept transfer: the largest rise of the intercept's flip inconsistency a donor may
+    /// have, as a fraction of the kept model's (rises within `slack_px` count as none).
+    pub intercept_donor_max_flip_rise: f64,
+    /// A kept step gives only the keypoints whose score did not rise
+    /// ([`EvidenceRule::holds`]): a keypoint whose score rose, even within `slack_px`, keeps
+    /// the weights it had before the step, composed into the kept model at the end of the run
+    /// (as a transfer). Stereo targets only.
+    pub hold_unimproved: bool,
 }
 
 impl Default for EvidenceRule {
@@ -216,8 +231,26 @@ impl Default for EvidenceRule {
             flip_veto: true,
             vp_transfer: true,
             vp_donor_max_flip_rise: 0.5,
+            intercept_transfer: true,
+            intercept_donor_max_flip_rise: 1.0,
+            hold_unimproved: true,
         }
     }
+}
+
+/// Where a keypoint of a transfer's composition comes from ([`EvidenceRule::judge_transfer`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Part {
+    /// The kept model's own.
+    Kept,
+    /// Held at its weights before a kept step that did not improve it (`hold_unimproved`).
+    Held,
+    /// An undone step's, replacing the weights whose evidence is `replaces` (the kept model's,
+    /// or the held weights').
+    Donor {
+        /// The evidence of the weights the donor replaces for this keypoint.
+        replaces: Evidence,
+    },
 }
 
 /// Whether a step is kept, and why.
@@ -260,7 +293,7 @@ impl EvidenceRule {
     }
 
     /// Whether a model with evidence `donor` may give its VP to a model with evidence `kept`
-    /// (`vp_transfer`): stereo evidence on both, the VP's stereo disparity lower by at least
+    /// (`vp_transfer` aside): stereo evidence on both, the VP's stereo disparity lower by at least
     /// `min_better` (and `slack_px`), and the VP's flip inconsistency risen by at most
     /// `vp_donor_max_flip_rise` of the kept model's (or `slack_px`). The intercepts' evidence is
     /// not looked at: the composition keeps `kept`'s intercepts, bit for bit.
@@ -268,47 +301,171 @@ impl EvidenceRule {
         let (Some(b), Some(a)) = (kept.vp_disparity_px, donor.vp_disparity_px) else {
             return false;
         };
-        let fell = b - a;
-        let (fb, fa) = (kept.flip_px[0], donor.flip_px[0]);
-        let flip_rise = fa - fb;
-        a.is_finite()
-            && fa.is_finite()
-            && fell > self.slack_px
-            && fell / b.max(self.slack_px) >= self.min_better
-            && (flip_rise <= self.slack_px
-                || flip_rise / fb.max(self.slack_px) <= self.vp_donor_max_flip_rise)
+        self.fell_enough(b, a)
+            && self.flip_bounded(
+                kept.flip_px[0],
+                donor.flip_px[0],
+                self.vp_donor_max_flip_rise,
+            )
     }
 
-    /// The decision on a VP transfer: the composition (`composed`, whose VP evidence is the
-    /// donor's and whose intercepts are the kept model's) replaces the kept model (`kept`)
-    /// when its VP is a donor's for it ([`Self::vp_donor`]). Its intercept signals are not
-    /// judged: the intercepts are unchanged, and the signals that go through the VP (the
-    /// canonical base width) would judge the VP a second time.
-    pub fn judge_vp_transfer(&self, kept: &Evidence, composed: &Evidence) -> Verdict {
-        let change = |name: &str, b: Option<f64>, a: Option<f64>| match (b, a) {
-            (Some(b), Some(a)) => format!("VP {name} {b:.1} -> {a:.1} px"),
-            _ => format!("VP {name} not measured"),
+    /// Whether a model with evidence `donor` may give intercept `side` (0 left, 1 right) to a
+    /// model with evidence `kept` (`intercept_transfer` aside): stereo intercept evidence on
+    /// both, that intercept's disparity lower by at least `min_better` (and `slack_px`), and its
+    /// flip inconsistency risen by at most `intercept_donor_max_flip_rise` of the kept model's (or
+    /// `slack_px`). The base widths, shared by both intercepts, are not looked at.
+    pub fn intercept_donor(&self, side: usize, kept: &Evidence, donor: &Evidence) -> bool {
+        let (Some(b), Some(a)) = (kept.intercept_disparity_px, donor.intercept_disparity_px) else {
+            return false;
         };
-        let what = format!(
-            "{}, {}; intercepts unchanged",
-            change(
-                "stereo disparity",
-                kept.vp_disparity_px,
-                composed.vp_disparity_px
-            ),
-            change(
-                "flip consistency",
-                Some(kept.flip_px[0]),
-                Some(composed.flip_px[0])
-            ),
-        );
-        let kept_now = self.vp_donor(kept, composed);
+        side < 2
+            && self.fell_enough(b[side], a[side])
+            && self.flip_bounded(
+                kept.flip_px[side + 1],
+                donor.flip_px[side + 1],
+                self.intercept_donor_max_flip_rise,
+            )
+    }
+
+    /// Whether keypoint `k` (0 VP, 1 left, 2 right) of a model with evidence `donor` may be
+    /// transferred to a model with evidence `kept` under this rule: [`Self::vp_donor`] with
+    /// `vp_transfer`, [`Self::intercept_donor`] with `intercept_transfer`.
+    pub fn donor(&self, k: usize, kept: &Evidence, donor: &Evidence) -> bool {
+        match k {
+            0 => self.vp_transfer && self.vp_donor(kept, donor),
+            1 | 2 => self.intercept_transfer && self.intercept_donor(k - 1, kept, donor),
+            _ => false,
+        }
+    }
+
+    /// The signal a donor of keypoint `k` is ranked by (lower is better): the VP's stereo
+    /// disparity, an intercept's own disparity.
+    pub fn donor_signal(k: usize, evidence: &Evidence) -> Option<f64> {
+        match k {
+            0 => evidence.vp_disparity_px,
+            1 | 2 => evidence.intercept_disparity_px.map(|d| d[k - 1]),
+            _ => None,
+        }
+    }
+
+    /// Whether keypoint `k` (0 VP, 1 left, 2 right) is held at its weights before a kept step
+    /// (`hold_unimproved`): stereo evidence on both and the keypoint's score
+    /// ([`Evidence::score`]) higher after (`after`) than before (`held`, the evidence of the
+    /// weights the keypoint has before the step). The keep rule lets a score rise within
+    /// `slack_px`; such a keypoint has no evidence of being better, so the step does not get it.
+    pub fn holds(&self, k: usize, held: &Evidence, after: &Evidence) -> bool {
+        let stereo = held.vp_disparity_px.is_some() && after.vp_disparity_px.is_some();
+        let (Some(b), Some(a)) = (held.score().get(k).copied(), after.score().get(k).copied())
+        else {
+            return false;
+        };
+        self.hold_unimproved && stereo && (a > b || a.is_nan())
+    }
+
+    /// How several donors of keypoint `k` are ranked (lower is better): the larger of the
+    /// keypoint's stereo signal ([`Self::donor_signal`]) and its flip inconsistency. Each is at
+    /// most the sum of two errors of the keypoint (the two views, or an image and its mirror),
+    /// so the larger is the tighter lower bound on the error; a step that brings the VPs of both
+    /// views together at one wrong spot lowers the first and not the second.
+    pub fn donor_rank(k: usize, evidence: &Evidence) -> Option<f64> {
+        let flip = *evidence.flip_px.get(k)?;
+        Self::donor_signal(k, evidence).map(|s| s.max(flip))
+    }
+
+    /// A value fell from `before` to `after` by more than `slack_px` and by `min_better`.
+    fn fell_enough(&self, before: f64, after: f64) -> bool {
+        let fell = before - after;
+        after.is_finite()
+            && fell > self.slack_px
+            && fell / before.max(self.slack_px) >= self.min_better
+    }
+
+    /// A flip inconsistency rose from `before` to `after` by at most `max_rise` of `before` (or
+    /// `slack_px`).
+    fn flip_bounded(&self, before: f64, after: f64, max_rise: f64) -> bool {
+        let rise = after - before;
+        after.is_finite() && (rise <= self.slack_px || rise / before.max(self.slack_px) <= max_rise)
+    }
+
+    /// The decision on a transfer: the composition (`composed`) replaces the kept model (`kept`)
+    /// when each of its keypoints from elsewhere ([`Part`]) is as the rule says: a donor's
+    /// keypoint is a donor's for the weights it replaces ([`Self::donor`] against their
+    /// evidence, the kept model's or the held weights'), a held keypoint's score is below the
+    /// kept model's, and with an intercept from elsewhere the image base width has not risen
+    /// (beyond `max_worse` and `slack_px`). All by the composition's own evidence. Nothing else
+    /// is judged: the other keypoints are unchanged, and the canonical base width goes through
+    /// the VP.
+    pub fn judge_transfer(
+        &self,
+        kept: &Evidence,
+        composed: &Evidence,
+        parts: [Part; 3],
+    ) -> Verdict {
+        let value = |v: Option<f64>| match v {
+            Some(v) => format!("{v:.1}"),
+            None => "unmeasured".to_string(),
+        };
+        let mut lines = Vec::new();
+        let mut all = parts.iter().any(|p| *p != Part::Kept);
+        for (k, part) in parts.iter().enumerate() {
+            let ok = match part {
+                Part::Kept => continue,
+                Part::Donor { replaces } => self.donor(k, replaces, composed),
+                Part::Held => composed.score()[k] < kept.score()[k],
+            };
+            all &= ok;
+            let reference = match part {
+                Part::Donor { replaces } => *replaces,
+                _ => *kept,
+            };
+            let what = match (part, k) {
+                (Part::Held, 0) => "held, stereo disparity",
+                (Part::Held, _) => "held, base widths",
+                (_, 0) => "stereo disparity",
+                _ => "intercept disparity",
+            };
+            let (before, after) = match part {
+                Part::Held => (Some(kept.score()[k]), Some(composed.score()[k])),
+                _ => (
+                    Self::donor_signal(k, &reference),
+                    Self::donor_signal(k, composed),
+                ),
+            };
+            lines.push(format!(
+                "{} {what} {} -> {} px, flip consistency {:.1} -> {:.1} px{}",
+                KEYPOINTS[k],
+                value(before),
+                value(after),
+                reference.flip_px[k],
+                composed.flip_px[k],
+                if ok { "" } else { " (not better)" }
+            ));
+        }
+        // An intercept from elsewhere must not widen the image base width, the one signal of
+        // the pair of intercepts that does not go through the VP.
+        if parts[1] != Part::Kept || parts[2] != Part::Kept {
+            let (b, a) = (kept.base_width_px, composed.base_width_px);
+            let rose = self.rose(b, a) || a.is_nan();
+            all &= !rose;
+            lines.push(format!(
+                "base width {b:.1} -> {a:.1} px{}",
+                if rose { " (worse)" } else { "" }
+            ));
+        }
+        let others: Vec<&str> = (0..3)
+            .filter(|&k| parts[k] == Part::Kept)
+            .map(|k| KEYPOINTS[k])
+            .collect();
+        if !others.is_empty() {
+            lines.push(format!("{} unchanged", others.join(" and ")));
+        }
+        let what = lines.join("; ");
         Verdict {
-            kept: kept_now,
-            why: if kept_now {
-                format!("better VP by the evidence: {what}")
+            kept: all,
+            why: if all {
+                format!("better by the evidence: {what}")
             } else {
-                format!("VP not better by the evidence: {what}")
+                format!("not better by the evidence: {what}")
             },
         }
     }
@@ -657,15 +814,30 @@ mod tests {
         assert!(strict.vp_donor(&tiny, &at(5.0, 20.0, [0.6, 10.0, 10.0])));
         // The transfer's verdict is the donor test on the composition's evidence, and says
         // what moved.
-        let v = rule.judge_vp_transfer(&kept, &step);
+        let vp_only = [Part::Donor { replaces: kept }, Part::Kept, Part::Kept];
+        let v = rule.judge_transfer(&kept, &step, vp_only);
         assert!(v.kept, "{}", v.why);
         assert!(
-            v.why.contains("VP stereo disparity 40.0 -> 20.0 px"),
+            v.why.contains("VP stereo disparity 40.0 -> 20.0 px")
+                && v.why.contains("left and right unchanged"),
             "{}",
             v.why
         );
-        let v = rule.judge_vp_transfer(&kept, &at(39.0, 20.0, [30.0, 10.0, 10.0]));
-        assert!(!v.kept && v.why.starts_with("VP not better"), "{}", v.why);
+        let v = rule.judge_transfer(&kept, &at(39.0, 20.0, [30.0, 10.0, 10.0]), vp_only);
+        assert!(!v.kept && v.why.starts_with("not better"), "{}", v.why);
+        assert!(!rule.judge_transfer(&kept, &step, [Part::Kept; 3]).kept);
+        // `vp_transfer` off: no VP is a donor's.
+        let off = EvidenceRule {
+            vp_transfer: false,
+            ..rule
+        };
+        assert!(rule.donor(0, &kept, &step) && !off.donor(0, &kept, &step));
+        // Donors rank by the larger of their stereo signal and their flip: a VP disparity of
+        // 20 px with a flip of 30 px ranks behind 25 px with 10 px.
+        assert_eq!(EvidenceRule::donor_rank(0, &step), Some(30.0));
+        let tight = at(25.0, 20.0, [10.0, 10.0, 10.0]);
+        assert_eq!(EvidenceRule::donor_rank(0, &tight), Some(25.0));
+        assert_eq!(EvidenceRule::donor_rank(3, &tight), None);
         // A VP disparity within the slack of zero change is no change.
         let small = at(0.8, 20.0, [30.0, 10.0, 10.0]);
         assert!(!rule.vp_donor(&small, &at(0.4, 20.0, [30.0, 10.0, 10.0])));
@@ -678,6 +850,112 @@ mod tests {
         assert!(!rule.vp_donor(&kept, &mono(step)));
         assert!(!rule.vp_donor(&kept, &at(f64::NAN, 20.0, [30.0, 10.0, 10.0])));
         assert!(!rule.vp_donor(&kept, &at(20.0, 20.0, [f64::NAN, 10.0, 10.0])));
+    }
+
+    /// A step may give one intercept when that intercept's own disparity fell by `min_better`
+    /// and its flip rose by at most `intercept_donor_max_flip_rise`, whatever the VP, the base
+    /// widths and the other intercept did; never without stereo intercept evidence.
+    #[test]
+    fn an_intercept_donor_needs_its_own_disparity_better_and_a_bounded_flip() {
+        let rule = EvidenceRule::default();
+        let at = |disparity: [f64; 2], flip: [f64; 3]| Evidence {
+            flip_px: flip,
+            ..intercepts(100.0, 200.0, disparity)
+        };
+        let kept = at([20.0, 20.0], [10.0, 10.0, 10.0]);
+        // Left 20 -> 12 px, right and base widths much worse: undone as a step, a left donor.
+        let step = Evidence {
+            base_width_px: 300.0,
+            ..at([12.0, 40.0], [10.0, 10.0, 30.0])
+        };
+        assert!(!rule.judge(&kept, &step).kept);
+        assert!(rule.intercept_donor(0, &kept, &step) && rule.donor(1, &kept, &step));
+        assert!(!rule.intercept_donor(1, &kept, &step) && !rule.donor(2, &kept, &step));
+        assert!(!rule.intercept_donor(2, &kept, &step));
+        // Fell by less than `min_better` (15 %): not a donor.
+        assert!(!rule.intercept_donor(0, &kept, &at([17.5, 20.0], [10.0; 3])));
+        assert!(rule.intercept_donor(0, &kept, &at([17.0, 20.0], [10.0; 3])));
+        // Its own flip more than doubled: not a donor; the other side's flip is not its.
+        assert!(!rule.intercept_donor(1, &kept, &at([20.0, 12.0], [10.0, 10.0, 20.1])));
+        assert!(rule.intercept_donor(1, &kept, &at([20.0, 12.0], [10.0, 40.0, 20.0])));
+        let off = EvidenceRule {
+            intercept_transfer: false,
+            ..rule
+        };
+        assert!(!off.donor(1, &kept, &step));
+        assert_eq!(EvidenceRule::donor_rank(1, &step), Some(12.0));
+        assert_eq!(EvidenceRule::donor_rank(2, &step), Some(40.0));
+        // The verdict judges the transferred sides by the composition's evidence, and the
+        // composition's image base width.
+        let donor = Part::Donor { replaces: kept };
+        let v = rule.judge_transfer(&kept, &step, [Part::Kept, donor, Part::Kept]);
+        assert!(
+            !v.kept && v.why.contains("base width 100.0 -> 300.0 px (worse)"),
+            "{}",
+            v.why
+        );
+        let step = Evidence {
+            base_width_px: 100.4,
+            ..step
+        };
+        let v = rule.judge_transfer(&kept, &step, [Part::Kept, donor, Part::Kept]);
+        assert!(v.kept, "{}", v.why);
+        assert!(
+            v.why.contains("left intercept disparity 20.0 -> 12.0 px")
+                && v.why.contains("VP and right unchanged"),
+            "{}",
+            v.why
+        );
+        let v = rule.judge_transfer(&kept, &step, [Part::Kept, donor, donor]);
+        assert!(!v.kept && v.why.contains("right intercept disparity 20.0 -> 40.0 px"));
+        // No stereo intercept evidence, or a non-finite value: no donor.
+        let mono = |e: Evidence| Evidence {
+            intercept_disparity_px: None,
+            ..e
+        };
+        assert!(!rule.intercept_donor(0, &mono(kept), &mono(step)));
+        assert!(!rule.intercept_donor(0, &kept, &at([f64::NAN, 20.0], [10.0; 3])));
+        assert!(!rule.intercept_donor(0, &kept, &at([12.0, 20.0], [10.0, f64::NAN, 10.0])));
+    }
+
+    /// A kept step whose VP score rose within the slack leaves the VP held at its weights
+    /// before; a score that fell or stayed is the step's; never on a monocular target or with
+    /// `hold_unimproved` off. A composition with the held VP is kept when its VP score is below
+    /// the kept model's.
+    #[test]
+    fn a_keypoint_whose_score_rose_within_the_slack_is_held() {
+        let rule = EvidenceRule::default();
+        let before = with_scores(4.3, 260.0);
+        let after = with_scores(4.5, 217.0);
+        assert!(
+            rule.judge(&before, &after).kept,
+            "the rise is within the slack"
+        );
+        assert!(rule.holds(0, &before, &after));
+        assert!(!rule.holds(1, &before, &after) && !rule.holds(2, &before, &after));
+        assert!(!rule.holds(0, &before, &with_scores(4.3, 217.0)));
+        assert!(!rule.holds(3, &before, &after));
+        let off = EvidenceRule {
+            hold_unimproved: false,
+            ..rule
+        };
+        assert!(!off.holds(0, &before, &after));
+        let mono = |e: Evidence| Evidence {
+            vp_disparity_px: None,
+            ..e
+        };
+        assert!(!rule.holds(0, &mono(before), &mono(after)));
+        // The composition: VP from the held weights, intercepts the kept model's.
+        let composed = with_scores(4.3, 217.0);
+        let v = rule.judge_transfer(&after, &composed, [Part::Held, Part::Kept, Part::Kept]);
+        assert!(v.kept, "{}", v.why);
+        assert!(
+            v.why.contains("VP held, stereo disparity 4.5 -> 4.3 px"),
+            "{}",
+            v.why
+        );
+        let v = rule.judge_transfer(&after, &after, [Part::Held, Part::Kept, Part::Kept]);
+        assert!(!v.kept, "{}", v.why);
     }
 
     #[test]

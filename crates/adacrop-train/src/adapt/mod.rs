@@ -14,10 +14,12 @@
 //!
 //! 3. **Keep rule** (`stage2.keep = evidence`, [`evidence`]): every step (AdaBN, stage 1, each
 //!    iteration) is judged against the last kept one by the label-free evidence, and undone
-//!    when any keypoint's evidence got worse. With `stage2.evidence.vp_transfer`, an undone
-//!    step whose VP was better by the evidence may give the VP at the end: the kept model's
-//!    intercepts composed with that step's VP (step `VP transfer`), kept when that VP is still
-//!    better by the evidence than the kept model's.
+//!    when any keypoint's evidence got worse. With `stage2.evidence.vp_transfer` and
+//!    `intercept_transfer`, an undone step whose VP or one of whose intercepts was better by
+//!    that keypoint's own evidence may give it at the end; with `hold_unimproved`, a kept step
+//!    whose score for a keypoint rose (within the slack) does not get that keypoint, which
+//!    stays at its weights before the step. The kept model is composed with those keypoints
+//!    (step `transfer`), kept when each is as the evidence says.
 //!
 //! Baselines ([`Method`]): `entropy` (stage 2 selects by heatmap confidence alone), `none`,
 //! `oracle` (true labels). Run folder:
@@ -32,7 +34,11 @@
 //!   stage1.png, labels.png   plots (drawn by the CLI)
 //!   state/progress.json, state/model/   resume point: the last completed step
 //!   state/best/        the best-scored step so far (`stage2.keep = most_accepted`)
-//!   state/vp/          the undone step that may give its VP (`stage2.evidence.vp_transfer`)
+//!   state/vp/, state/left/, state/right/
+//!                      the undone step that may give that keypoint (`stage2.evidence`'s
+//!                      `vp_transfer`, `intercept_transfer`)
+//!   state/held-vp/, state/held-left/, state/held-right/
+//!                      the weights a keypoint is held at (`hold_unimproved`)
 //! ```
 
 mod adabn;
@@ -62,7 +68,7 @@ use burn::module::Module;
 use burn::tensor::Device;
 
 pub use config::{AdabnScope, AdaptConfig, BorderReference, KeepRule, Method};
-pub use evidence::{Evidence, EvidenceRule, StepDecision, Verdict};
+pub use evidence::{Evidence, EvidenceRule, KEYPOINTS, Part, StepDecision, Verdict};
 pub use report::{
     AdaptReport, BorderCandidate, EvalPoint, GateDecision, IterationReport, KeptStep, LabelCounts,
     Stage1Skip, Stage1Status, StepEvidence, StepFit, border_choice,
@@ -281,14 +287,14 @@ pub fn target_labeler(
     )
 }
 
-/// A composed model (VP trunk) is not trained further.
+/// A composed model (a keypoint from another trunk) is not trained further.
 fn refuse_composed(source: &TrainedModel, path: &Path) -> Result<(), TrainError> {
-    match source.decoder.vp {
-        Some(_) => Err(TrainError::ComposedSource {
+    if source.decoder.is_composed() {
+        return Err(TrainError::ComposedSource {
             path: path.to_path_buf(),
-        }),
-        None => Ok(()),
+        });
     }
+    Ok(())
 }
 
 /// Adapt with an already prepared target (the benchmark's entry point: features cached). Writes
@@ -351,8 +357,11 @@ struct Running<'a> {
     report: AdaptReport,
     decoder: KeypointDecoder,
     best: Option<KeypointDecoder>,
-    /// `stage2.evidence.vp_transfer`: the undone step's weights that may give the VP at the end.
-    vp_donor: Option<KeypointDecoder>,
+    /// `stage2.evidence`'s transfers: per keypoint (VP, left, right), the weights of the undone
+    /// step that may give it at the end.
+    donors: [Option<KeypointDecoder>; 3],
+    /// `stage2.evidence.hold_unimproved`: per keypoint, the weights it is held at.
+    held: [Option<KeypointDecoder>; 3],
 }
 
 impl<'a> Running<'a> {
@@ -432,11 +441,15 @@ impl<'a> Running<'a> {
                 best: None,
                 scores: Vec::new(),
                 vp_donor: None,
+                left_donor: None,
+                right_donor: None,
+                held: [None; 3],
             },
             report,
             decoder,
             best: None,
-            vp_donor: None,
+            donors: [None, None, None],
+            held: [None, None, None],
         })
     }
 
@@ -464,10 +477,16 @@ impl<'a> Running<'a> {
             Some(_) => Some(TrainedModel::load(&run.state_best(), &ctx.device)?.decoder),
             None => None,
         };
-        let vp_donor = match state.vp_donor {
-            Some(_) => Some(TrainedModel::load(&run.state_vp(), &ctx.device)?.decoder),
-            None => None,
-        };
+        let mut donors = [None, None, None];
+        let mut held = [None, None, None];
+        for k in 0..3 {
+            if state.donor(k).is_some() {
+                donors[k] = Some(TrainedModel::load(&run.state_donor(k), &ctx.device)?.decoder);
+            }
+            if state.held[k].is_some() {
+                held[k] = Some(TrainedModel::load(&run.state_held(k), &ctx.device)?.decoder);
+            }
+        }
         Ok(Self {
             ctx,
             labeler,
@@ -475,7 +494,8 @@ impl<'a> Running<'a> {
             decoder: TrainedModel::load(&run.state_model(), &ctx.device)?.decoder,
             state,
             best,
-            vp_donor,
+            donors,
+            held,
         })
     }
 
@@ -562,40 +582,83 @@ impl<'a> Running<'a> {
             &mut self.report,
         )?;
         if kept {
+            self.hold_unimproved(step)?;
             self.decoder = candidate;
             self.state.last_step = step;
         } else {
-            self.consider_vp_donor(candidate, step)?;
+            self.consider_donor(candidate, step)?;
         }
         Ok(kept)
     }
 
-    /// `vp_transfer`: an undone step whose VP is better by the evidence than its predecessor's
-    /// ([`EvidenceRule::vp_donor`]), and than the donor's so far, becomes the VP donor (its
-    /// weights saved to `state/vp/`; the resume state is committed with the step).
-    fn consider_vp_donor(
-        &mut self,
-        candidate: KeypointDecoder,
-        step: Step,
-    ) -> Result<(), TrainError> {
+    /// `hold_unimproved`, for a step about to be kept: each keypoint whose score the step raised
+    /// against the weights the keypoint has now ([`EvidenceRule::holds`]) stays held at them
+    /// (saved to `state/held-*/` when they are the current ones); every other keypoint is the
+    /// step's from now on.
+    fn hold_unimproved(&mut self, step: Step) -> Result<(), TrainError> {
         let rule = self.ctx.config.stage2.evidence;
-        if !self.ctx.judges() || !rule.vp_transfer || step == Step::VpTransfer {
+        if !self.ctx.judges() || !rule.hold_unimproved {
+            return Ok(());
+        }
+        let Some(after) = self.evidence(step) else {
+            return Ok(());
+        };
+        for (k, keypoint) in KEYPOINTS.iter().enumerate() {
+            let now = self.state.held[k].unwrap_or(self.state.last_step);
+            let Some(held) = self.evidence(now) else {
+                continue;
+            };
+            if !rule.holds(k, &held, &after) {
+                self.state.held[k] = None;
+                self.held[k] = None;
+                continue;
+            }
+            self.report.notes.push(format!(
+                "{keypoint} held at {now}: {step} did not improve it by the evidence (score \
+                 {:.1} -> {:.1} px); the run gives it from {now} at the end",
+                held.score()[k],
+                after.score()[k]
+            ));
+            if self.state.held[k].is_none() {
+                self.ctx
+                    .trained(&self.decoder, &now.to_string())
+                    .save(&self.ctx.run.state_held(k))?;
+                self.state.held[k] = Some(now);
+                self.held[k] = Some(self.decoder.clone());
+            }
+        }
+        Ok(())
+    }
+
+    /// `vp_transfer`, `intercept_transfer`: an undone step becomes the donor of each keypoint
+    /// that is better by that keypoint's evidence than its predecessor's ([`EvidenceRule::donor`])
+    /// and ranks before the donor so far ([`EvidenceRule::donor_rank`]; its weights saved to
+    /// `state/vp/`, `state/left/` or `state/right/`; the resume state is committed with the
+    /// step).
+    fn consider_donor(&mut self, candidate: KeypointDecoder, step: Step) -> Result<(), TrainError> {
+        let rule = self.ctx.config.stage2.evidence;
+        if !self.ctx.judges() || step == Step::Transfer {
             return Ok(());
         }
         let (Some(kept), Some(given)) = (self.evidence(self.state.last_step), self.evidence(step))
         else {
             return Ok(());
         };
-        let beats_donor = match self.state.vp_donor.and_then(|d| self.evidence(d)) {
-            Some(donor) => given.vp_disparity_px < donor.vp_disparity_px,
-            None => true,
-        };
-        if rule.vp_donor(&kept, &given) && beats_donor {
-            self.ctx
-                .trained(&candidate, &step.to_string())
-                .save(&self.ctx.run.state_vp())?;
-            self.state.vp_donor = Some(step);
-            self.vp_donor = Some(candidate);
+        for k in 0..3 {
+            let beats_donor = match self.state.donor(k).and_then(|d| self.evidence(d)) {
+                Some(donor) => matches!(
+                    (EvidenceRule::donor_rank(k, &given), EvidenceRule::donor_rank(k, &donor)),
+                    (Some(a), Some(b)) if a < b
+                ),
+                None => true,
+            };
+            if rule.donor(k, &kept, &given) && beats_donor {
+                self.ctx
+                    .trained(&candidate, &step.to_string())
+                    .save(&self.ctx.run.state_donor(k))?;
+                self.state.set_donor(k, step);
+                self.donors[k] = Some(candidate.clone());
+            }
         }
         Ok(())
     }
@@ -610,53 +673,81 @@ impl<'a> Running<'a> {
             .map(|e| e.evidence)
     }
 
-    /// `vp_transfer`, at the end of the run: when the VP donor's VP is still better by the
-    /// evidence than the kept model's, compose the kept model's intercepts with the donor's VP
-    /// ([`KeypointDecoder::with_vp_of`]), evaluate it, measure its evidence and judge its VP
-    /// against the kept model's ([`EvidenceRule::judge_vp_transfer`]); commit either way (once
-    /// per run: a resumed run does not judge it again).
-    fn transfer_vp(&mut self) -> Result<(), TrainError> {
+    /// `vp_transfer`, `intercept_transfer`, `hold_unimproved`, at the end of the run: compose
+    /// the kept model with each held keypoint's weights and each donor's keypoint that is still
+    /// better by its evidence than the weights it would replace (held or kept;
+    /// [`KeypointDecoder::with_keypoint_of`]), evaluate the composition, measure its evidence and
+    /// judge it against the kept model ([`EvidenceRule::judge_transfer`]); commit either way
+    /// (once per run: a resumed run does not judge it again).
+    fn transfer(&mut self) -> Result<(), TrainError> {
         let ctx = self.ctx;
-        let name = Step::VpTransfer.to_string();
-        if !ctx.judges()
-            || !ctx.config.stage2.evidence.vp_transfer
-            || self.report.decisions.iter().any(|d| d.step == name)
-        {
+        let rule = ctx.config.stage2.evidence;
+        let name = Step::Transfer.to_string();
+        if !ctx.judges() || self.report.decisions.iter().any(|d| d.step == name) {
             return Ok(());
         }
-        let (Some(donor_step), Some(donor)) = (self.state.vp_donor, self.vp_donor.as_ref()) else {
-            return Ok(());
-        };
         let kept_step = self.state.last_step;
-        let (Some(kept), Some(given)) = (self.evidence(kept_step), self.evidence(donor_step))
-        else {
+        let Some(kept) = self.evidence(kept_step) else {
             return Ok(());
         };
-        if !ctx.config.stage2.evidence.vp_donor(&kept, &given) {
-            self.report.notes.push(format!(
-                "VP transfer not tried: the VP of {donor_step} is not better by the evidence than \
-                 that of the kept {kept_step}"
-            ));
+        let mut composed = self.decoder.clone();
+        let mut parts = [Part::Kept; 3];
+        let mut given = Vec::new();
+        for k in 0..3 {
+            let keypoint = KEYPOINTS[k];
+            // The weights the keypoint has: held ones, else the kept model's.
+            let mut has = (kept_step, kept);
+            if let (Some(step), Some(held)) = (self.state.held[k], self.held[k].as_ref())
+                && let (Some(evidence), Some(with)) =
+                    (self.evidence(step), composed.with_keypoint_of(k, held))
+            {
+                composed = with;
+                parts[k] = Part::Held;
+                has = (step, evidence);
+                given.push(format!("the {keypoint} of {step} (held)"));
+            }
+            let (Some(step), Some(donor)) = (self.state.donor(k), self.donors[k].as_ref()) else {
+                continue;
+            };
+            let Some(evidence) = self.evidence(step) else {
+                continue;
+            };
+            if !rule.donor(k, &has.1, &evidence) {
+                self.report.notes.push(format!(
+                    "{keypoint} not transferred: the {keypoint} of {step} is not better by the \
+                     evidence than that of {}",
+                    has.0
+                ));
+                continue;
+            }
+            if let Some(with) = composed.with_keypoint_of(k, donor) {
+                composed = with;
+                if parts[k] == Part::Held {
+                    given.pop();
+                }
+                parts[k] = Part::Donor { replaces: has.1 };
+                given.push(format!("the {keypoint} of {step} (undone)"));
+            }
+        }
+        if given.is_empty() {
             return Ok(());
         }
-        let Some(composed) = self.decoder.with_vp_of(donor) else {
-            return Ok(());
-        };
         self.report.notes.push(format!(
-            "VP transfer: the VP of {donor_step} (undone) with the intercepts of {kept_step}"
+            "transfer: {} with the rest of {kept_step}",
+            given.join(", ")
         ));
         if !self.report.eval.iter().any(|e| e.after == name) {
-            ctx.evaluate_into(&composed, Step::VpTransfer, &mut self.report)?;
+            ctx.evaluate_into(&composed, Step::Transfer, &mut self.report)?;
         }
         ctx.record_fit(
             &self.labeler,
             &composed,
             None,
-            Step::VpTransfer,
+            Step::Transfer,
             &mut self.report,
         )?;
         let after = ctx.evidence_of(&self.labeler, &composed, &name, &mut self.report)?;
-        let verdict = ctx.config.stage2.evidence.judge_vp_transfer(&kept, &after);
+        let verdict = rule.judge_transfer(&kept, &after, parts);
         self.report.notes.push(format!(
             "{name} {} ({} against {kept_step})",
             if verdict.kept { "kept" } else { "undone" },
@@ -674,7 +765,7 @@ impl<'a> Running<'a> {
         });
         if kept_now {
             self.decoder = composed;
-            self.state.last_step = Step::VpTransfer;
+            self.state.last_step = Step::Transfer;
         }
         self.commit(&self.state.last_step.to_string())
     }
@@ -777,7 +868,7 @@ impl<'a> Running<'a> {
         if self.report.kept.is_some() || self.ctx.config.method == Method::None {
             return Ok(());
         }
-        self.transfer_vp()?;
+        self.transfer()?;
         self.ctx.record_fit(
             &self.labeler,
             &self.decoder,

@@ -63,14 +63,24 @@ impl AdaptRun {
     pub fn state_best(&self) -> PathBuf {
         self.root.join("state").join("best")
     }
-    /// `state/vp/` (checkpoint of the undone step that may give its VP, `vp_transfer`).
-    pub fn state_vp(&self) -> PathBuf {
-        self.root.join("state").join("vp")
+    /// `state/held-vp/`, `state/held-left/`, `state/held-right/` (checkpoint of the weights
+    /// keypoint `k`, 0 VP, 1 left, 2 right, is held at, `hold_unimproved`).
+    pub fn state_held(&self, k: usize) -> PathBuf {
+        self.root
+            .join("state")
+            .join(["held-vp", "held-left", "held-right"][k.min(2)])
+    }
+    /// `state/vp/`, `state/left/`, `state/right/` (checkpoint of the undone step that may give
+    /// keypoint `k`, 0 VP, 1 left, 2 right: `vp_transfer`, `intercept_transfer`).
+    pub fn state_donor(&self, k: usize) -> PathBuf {
+        self.root
+            .join("state")
+            .join(["vp", "left", "right"][k.min(2)])
     }
 }
 
 /// A step of an adaptation run whose weights can be evaluated and kept, named in the run's
-/// files as `before`, `AdaBN`, `stage 1`, `iteration N` and `VP transfer` ([`fmt::Display`],
+/// files as `before`, `AdaBN`, `stage 1`, `iteration N` and `transfer` ([`fmt::Display`],
 /// [`FromStr`] and serde use these names).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
 pub enum Step {
@@ -83,8 +93,9 @@ pub enum Step {
     Stage1,
     /// After stage-2 iteration N (1-based).
     Iteration(usize),
-    /// The kept model's intercepts with the VP of an undone step (`stage2.evidence.vp_transfer`).
-    VpTransfer,
+    /// The kept model with the VP or an intercept of undone steps (`stage2.evidence.vp_transfer`,
+    /// `intercept_transfer`).
+    Transfer,
 }
 
 impl fmt::Display for Step {
@@ -94,14 +105,14 @@ impl fmt::Display for Step {
             Step::AdaBn => f.write_str("AdaBN"),
             Step::Stage1 => f.write_str("stage 1"),
             Step::Iteration(k) => write!(f, "iteration {k}"),
-            Step::VpTransfer => f.write_str("VP transfer"),
+            Step::Transfer => f.write_str("transfer"),
         }
     }
 }
 
 /// A name that is not a [`Step`]'s.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("`{0}` is not a step (before, AdaBN, stage 1, iteration N, VP transfer)")]
+#[error("`{0}` is not a step (before, AdaBN, stage 1, iteration N, transfer)")]
 pub struct UnknownStep(pub String);
 
 impl FromStr for Step {
@@ -112,7 +123,7 @@ impl FromStr for Step {
             "before" => Ok(Step::Before),
             "AdaBN" => Ok(Step::AdaBn),
             "stage 1" => Ok(Step::Stage1),
-            "VP transfer" => Ok(Step::VpTransfer),
+            "transfer" => Ok(Step::Transfer),
             _ => s
                 .strip_prefix("iteration ")
                 // Only the digits `Display` writes (no sign, no leading zero but `0` itself).
@@ -167,6 +178,43 @@ pub struct ProgressState {
     /// weights are in `state/vp/`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub vp_donor: Option<Step>,
+    /// `stage2.evidence.intercept_transfer`: the undone step that may give the left intercept
+    /// at the end (its weights are in `state/left/`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub left_donor: Option<Step>,
+    /// The same for the right intercept (`state/right/`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub right_donor: Option<Step>,
+    /// `stage2.evidence.hold_unimproved`: per keypoint (VP, left, right), the step whose weights
+    /// it is held at because a later kept step did not improve it (its weights are in
+    /// `state/held-vp/`, `state/held-left/`, `state/held-right/`).
+    #[serde(default, skip_serializing_if = "none_held")]
+    pub held: [Option<Step>; 3],
+}
+
+/// No keypoint is held (what `progress.json` then omits).
+fn none_held(held: &[Option<Step>; 3]) -> bool {
+    held.iter().all(Option::is_none)
+}
+
+impl ProgressState {
+    /// The donor step of keypoint `k` (0 VP, 1 left, 2 right).
+    pub fn donor(&self, k: usize) -> Option<Step> {
+        [self.vp_donor, self.left_donor, self.right_donor]
+            .get(k)
+            .copied()
+            .flatten()
+    }
+
+    /// Make `step` the donor of keypoint `k` (0 VP, 1 left, 2 right; nothing for a larger `k`).
+    pub fn set_donor(&mut self, k: usize, step: Step) {
+        match k {
+            0 => self.vp_donor = Some(step),
+            1 => self.left_donor = Some(step),
+            2 => self.right_donor = Some(step),
+            _ => {}
+        }
+    }
 }
 
 #[cfg(test)]
@@ -181,7 +229,7 @@ mod tests {
             (Step::Stage1, "stage 1"),
             (Step::Iteration(0), "iteration 0"),
             (Step::Iteration(12), "iteration 12"),
-            (Step::VpTransfer, "VP transfer"),
+            (Step::Transfer, "transfer"),
         ] {
             assert_eq!(step.to_string(), name);
             assert_eq!(name.parse::<Step>()?, step);

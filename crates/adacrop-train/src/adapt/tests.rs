@@ -15,6 +15,7 @@ use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::{Distribution, Tensor};
 
 use super::config::{AdaptConfig, BorderReference, Method};
+use super::evidence::EvidenceRule;
 use super::report::{AdaptReport, Stage1Skip, Stage1Status};
 use super::{AdaptOptions, AdaptRun, adapt, stage1};
 use crate::config::{EncoderSection, ImageSelection, SourceTrainConfig};
@@ -569,22 +570,48 @@ fn adapt_stages_train_exactly_the_configured_parameters() -> R {
     Ok(())
 }
 
-/// `stage2.evidence.vp_transfer`: the run is the same as without it up to its end; then an
-/// undone step whose VP was better by the evidence gives its VP to the kept model, and the
-/// composition is judged like a step: its VP evaluation and VP evidence are the donor's, its
-/// intercepts' the kept model's, bit for bit. Without a donor nothing changes.
+/// The evidence `report` recorded for `step`.
+fn recorded_evidence(report: &AdaptReport, step: &str) -> Result<super::Evidence, String> {
+    report
+        .evidence
+        .iter()
+        .find(|e| e.step == step)
+        .map(|e| e.evidence)
+        .ok_or(format!("no evidence of {step}"))
+}
+
+/// The evaluation (mean L1 per keypoint) `report` recorded for `step`.
+fn recorded_eval(report: &AdaptReport, step: &str) -> Result<[f64; 3], String> {
+    report
+        .eval
+        .iter()
+        .find(|e| e.after == step)
+        .map(|e| e.mean_l1_px)
+        .ok_or(format!("no evaluation of {step}"))
+}
+
+/// `stage2.evidence.vp_transfer`, `intercept_transfer` and `hold_unimproved`: the run is the
+/// same as without them up to its end; then held keypoints and undone steps whose VP or
+/// intercept was better by that keypoint's evidence give it to the kept model, and the
+/// composition is judged like a step: the evaluation and own evidence of each keypoint are
+/// those of the step it comes from (held, donor or kept), bit for bit. Without a donor or a
+/// hold nothing changes.
 #[test]
-fn vp_transfer_takes_only_the_vp_of_an_undone_step() -> R {
+fn a_transfer_takes_only_the_keypoints_of_its_donors() -> R {
     let _serial = one_at_a_time();
     let fx = Fixture::new()?;
     let mut c = tiny_config(Method::Geometric);
     c.stage2.keep = super::KeepRule::Evidence;
     c.stage2.evidence.vp_transfer = false;
+    c.stage2.evidence.intercept_transfer = false;
+    c.stage2.evidence.hold_unimproved = false;
     let off = fx.run(&c, "off", false, None)?;
     c.stage2.evidence.vp_transfer = true;
+    c.stage2.evidence.intercept_transfer = true;
+    c.stage2.evidence.hold_unimproved = true;
     let on = fx.run(&c, "on", false, None)?;
     let rule = c.stage2.evidence;
-    let name = "VP transfer";
+    let name = "transfer";
     let steps: Vec<_> = on.decisions.iter().filter(|d| d.step != name).collect();
     assert_eq!(steps, off.decisions.iter().collect::<Vec<_>>());
     let kept_off = off
@@ -592,20 +619,7 @@ fn vp_transfer_takes_only_the_vp_of_an_undone_step() -> R {
         .as_ref()
         .map(|k| k.step.clone())
         .unwrap_or_default();
-    let evidence = |r: &AdaptReport, step: &str| {
-        r.evidence
-            .iter()
-            .find(|e| e.step == step)
-            .map(|e| e.evidence)
-            .ok_or(format!("no evidence of {step}"))
-    };
-    let eval = |r: &AdaptReport, step: &str| {
-        r.eval
-            .iter()
-            .find(|e| e.after == step)
-            .map(|e| e.mean_l1_px)
-            .ok_or(format!("no evaluation of {step}"))
-    };
+    let (evidence, eval) = (recorded_evidence, recorded_eval);
     let state: super::ProgressState = read_json(&AdaptRun::new(fx.root.join("on")).progress())?;
     let weights = |run: &str| {
         std::fs::read(
@@ -614,54 +628,68 @@ fn vp_transfer_takes_only_the_vp_of_an_undone_step() -> R {
                 .join("decoder.safetensors"),
         )
     };
+    // Where each keypoint comes from: a held step, else the kept model, replaced by a donor
+    // that still beats it.
+    let mut from = [kept_off.clone(), kept_off.clone(), kept_off.clone()];
+    for (k, f) in from.iter_mut().enumerate() {
+        if let Some(held) = state.held[k] {
+            *f = held.to_string();
+        }
+        if let Some(donor) = state.donor(k) {
+            let donor = donor.to_string();
+            if rule.donor(k, &evidence(&on, f)?, &evidence(&on, &donor)?) {
+                *f = donor;
+            }
+        }
+    }
+    let transferred = from.clone().map(|f| f != kept_off);
     match on.decisions.iter().find(|d| d.step == name) {
         None => {
-            // No transfer: either no undone step was a donor, or the donor's VP was no longer
-            // better than the kept model's (and the report says so).
-            match state.vp_donor {
-                None => {
-                    for d in off.decisions.iter().filter(|d| !d.verdict.kept) {
-                        assert!(!rule.vp_donor(&d.before, &d.after), "{d:?}");
+            assert_eq!(transferred, [false; 3]);
+            if (0..3).all(|k| state.donor(k).is_none()) {
+                for d in off.decisions.iter().filter(|d| !d.verdict.kept) {
+                    for k in 0..3 {
+                        assert!(!rule.donor(k, &d.before, &d.after), "{k} {d:?}");
                     }
                 }
-                Some(_) => assert!(
-                    on.notes
-                        .iter()
-                        .any(|n| n.starts_with("VP transfer not tried"))
-                ),
+            } else {
+                assert!(on.notes.iter().any(|n| n.contains("not transferred")));
+                assert!(state.held.iter().all(Option::is_none));
             }
             assert_eq!(on.kept.map(|k| k.step), Some(kept_off));
             assert_eq!(weights("on")?, weights("off")?);
         }
         Some(d) => {
-            let donor = state.vp_donor.ok_or("a transfer has a donor")?.to_string();
             assert_eq!(d.predecessor, kept_off);
-            assert!(rule.vp_donor(&evidence(&on, &kept_off)?, &evidence(&on, &donor)?));
-            let (t, k, g) = (eval(&on, name)?, eval(&on, &kept_off)?, eval(&on, &donor)?);
-            assert_eq!(t[0].to_bits(), g[0].to_bits());
-            assert_eq!(
-                [t[1].to_bits(), t[2].to_bits()],
-                [k[1].to_bits(), k[2].to_bits()]
-            );
-            let (te, ke, ge) = (
-                evidence(&on, name)?,
-                evidence(&on, &kept_off)?,
-                evidence(&on, &donor)?,
-            );
-            assert_eq!(te.vp_disparity_px, ge.vp_disparity_px);
-            assert_eq!(te.flip_px[0], ge.flip_px[0]);
-            assert_eq!(te.flip_px[1..], ke.flip_px[1..]);
-            assert_eq!(te.intercept_disparity_px, ke.intercept_disparity_px);
-            assert_eq!(te.base_width_px, ke.base_width_px);
+            assert_ne!(transferred, [false; 3]);
+            let t = eval(&on, name)?;
+            let te = evidence(&on, name)?;
+            for (k, from) in from.iter().enumerate() {
+                assert_eq!(t[k].to_bits(), eval(&on, from)?[k].to_bits(), "{k} {from}");
+                let fe = evidence(&on, from)?;
+                assert_eq!(
+                    EvidenceRule::donor_signal(k, &te),
+                    EvidenceRule::donor_signal(k, &fe),
+                    "{k} {from}"
+                );
+                if k == 0 {
+                    assert_eq!(te.flip_px[0], fe.flip_px[0]);
+                }
+            }
             let meta = adacrop_model::checkpoint::load_meta(
                 &AdaptRun::new(fx.root.join("on")).checkpoint(),
             )?;
+            let trunks = [
+                meta.decoder.vp_trunk,
+                meta.decoder.left_trunk,
+                meta.decoder.right_trunk,
+            ];
             if d.verdict.kept {
                 assert_eq!(on.kept.map(|k| k.step), Some(name.to_string()));
-                assert!(meta.decoder.vp_trunk);
+                assert_eq!(trunks, transferred);
             } else {
                 assert_eq!(on.kept.map(|k| k.step), Some(kept_off));
-                assert!(!meta.decoder.vp_trunk);
+                assert_eq!(trunks, [false; 3]);
                 assert_eq!(weights("on")?, weights("off")?);
             }
         }
@@ -683,5 +711,57 @@ fn vp_transfer_takes_only_the_vp_of_an_undone_step() -> R {
         "{err}"
     );
     assert!(!fx.root.join("from-composed").exists());
+    Ok(())
+}
+
+/// `stage2.evidence.hold_unimproved`: with a rule that keeps a step whose intercept scores rose
+/// (`max_worse` 100), each keypoint whose score a kept step raised stays at its weights before
+/// the step: the end of the run composes them (step `transfer`), whose evaluation of each held
+/// keypoint is that of the step it is held at, and of every other keypoint the kept step's, bit
+/// for bit. Without the hold the same run keeps the step whole.
+#[test]
+fn a_kept_step_does_not_get_the_keypoints_it_made_worse() -> R {
+    let _serial = one_at_a_time();
+    let fx = Fixture::new()?;
+    let mut c = tiny_config(Method::Geometric);
+    c.stage2.keep = super::KeepRule::Evidence;
+    c.stage2.evidence.max_worse = 100.0;
+    c.stage2.evidence.flip_veto = false;
+    c.stage2.evidence.vp_transfer = false;
+    c.stage2.evidence.intercept_transfer = false;
+    c.stage2.evidence.hold_unimproved = false;
+    let off = fx.run(&c, "off", false, None)?;
+    c.stage2.evidence.hold_unimproved = true;
+    let on = fx.run(&c, "on", false, None)?;
+    let state: super::ProgressState = read_json(&AdaptRun::new(fx.root.join("on")).progress())?;
+    let kept_off = off.kept.map(|k| k.step).ok_or("a kept step")?;
+    assert_ne!(kept_off, "before", "the loose rule keeps a step");
+    assert!(
+        state.held.iter().any(Option::is_some),
+        "no keypoint held: {:?}",
+        on.notes
+    );
+    let eval = recorded_eval;
+    let t = eval(&on, "transfer")?;
+    for (k, held) in state.held.iter().enumerate() {
+        let from = held.map_or(kept_off.clone(), |s| s.to_string());
+        assert_eq!(t[k].to_bits(), eval(&on, &from)?[k].to_bits(), "{k} {from}");
+    }
+    let decision = on
+        .decisions
+        .iter()
+        .find(|d| d.step == "transfer")
+        .ok_or("a transfer decision")?;
+    assert!(decision.verdict.kept, "{}", decision.verdict.why);
+    assert_eq!(on.kept.map(|k| k.step).as_deref(), Some("transfer"));
+    assert!(on.notes.iter().any(|n| n.contains(" held at ")));
+    let meta =
+        adacrop_model::checkpoint::load_meta(&AdaptRun::new(fx.root.join("on")).checkpoint())?;
+    let trunks = [
+        meta.decoder.vp_trunk,
+        meta.decoder.left_trunk,
+        meta.decoder.right_trunk,
+    ];
+    assert_eq!(trunks, state.held.map(|h| h.is_some()));
     Ok(())
 }
