@@ -49,8 +49,9 @@
 //! then composes the kept model with those keypoints and keeps the composition when each
 //! transferred keypoint is still a donor's for the kept model by the composition's own evidence
 //! ([`EvidenceRule::judge_transfer`]). Every other keypoint of the composition is the kept
-//! model's, bit for bit, so it is not judged again; nor are the base widths, which mix both
-//! intercepts (and, canonically, the VP).
+//! model's, bit for bit, so it is not judged again; nor is the canonical base width, which goes
+//! through the VP. A composition that fails is tried again without the parts that failed
+//! (`report.json`'s `transfer` lists the tries, [`TransferTry`]).
 
 use adacrop_geometry::{KeypointTriple, PseudoLabeler, StereoKeypoints};
 use serde::{Deserialize, Serialize};
@@ -395,25 +396,29 @@ impl EvidenceRule {
     /// (beyond `max_worse` and `slack_px`). All by the composition's own evidence. Nothing else
     /// is judged: the other keypoints are unchanged, and the canonical base width goes through
     /// the VP.
+    ///
+    /// Also returns, per keypoint, whether its part passed (a kept model's keypoint always
+    /// does; a risen base width fails every intercept from elsewhere), so that a caller can
+    /// try again without the parts that failed.
     pub fn judge_transfer(
         &self,
         kept: &Evidence,
         composed: &Evidence,
         parts: [Part; 3],
-    ) -> Verdict {
+    ) -> (Verdict, [bool; 3]) {
         let value = |v: Option<f64>| match v {
             Some(v) => format!("{v:.1}"),
             None => "unmeasured".to_string(),
         };
         let mut lines = Vec::new();
-        let mut all = parts.iter().any(|p| *p != Part::Kept);
+        let mut passed = [true; 3];
         for (k, part) in parts.iter().enumerate() {
             let ok = match part {
                 Part::Kept => continue,
                 Part::Donor { replaces } => self.donor(k, replaces, composed),
                 Part::Held => composed.score()[k] < kept.score()[k],
             };
-            all &= ok;
+            passed[k] = ok;
             let reference = match part {
                 Part::Donor { replaces } => *replaces,
                 _ => *kept,
@@ -446,7 +451,11 @@ impl EvidenceRule {
         if parts[1] != Part::Kept || parts[2] != Part::Kept {
             let (b, a) = (kept.base_width_px, composed.base_width_px);
             let rose = self.rose(b, a) || a.is_nan();
-            all &= !rose;
+            if rose {
+                for k in 1..3 {
+                    passed[k] &= parts[k] == Part::Kept;
+                }
+            }
             lines.push(format!(
                 "base width {b:.1} -> {a:.1} px{}",
                 if rose { " (worse)" } else { "" }
@@ -460,14 +469,16 @@ impl EvidenceRule {
             lines.push(format!("{} unchanged", others.join(" and ")));
         }
         let what = lines.join("; ");
-        Verdict {
+        let all = parts.iter().any(|p| *p != Part::Kept) && passed.iter().all(|&p| p);
+        let verdict = Verdict {
             kept: all,
             why: if all {
                 format!("better by the evidence: {what}")
             } else {
                 format!("not better by the evidence: {what}")
             },
-        }
+        };
+        (verdict, passed)
     }
 
     /// Whether a value that went from `before` to `after` rose beyond the rule's tolerance.
@@ -537,6 +548,22 @@ pub struct StepDecision {
     /// See `score_before`.
     pub score_after: [f64; 3],
     /// Whether the step was kept, and why.
+    pub verdict: Verdict,
+}
+
+/// One composition a transfer tried (`report.json`'s `transfer`, in order; the last one is
+/// step `transfer`'s).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TransferTry {
+    /// The step each keypoint (VP, left, right) comes from: the kept one, the step it is held
+    /// at, or an undone donor.
+    pub from: [String; 3],
+    /// The composition's evidence.
+    pub evidence: Evidence,
+    /// Per keypoint, whether its part passed ([`EvidenceRule::judge_transfer`]).
+    pub passed: [bool; 3],
+    /// The decision on this composition.
     pub verdict: Verdict,
 }
 
@@ -815,17 +842,19 @@ mod tests {
         // The transfer's verdict is the donor test on the composition's evidence, and says
         // what moved.
         let vp_only = [Part::Donor { replaces: kept }, Part::Kept, Part::Kept];
-        let v = rule.judge_transfer(&kept, &step, vp_only);
+        let (v, passed) = rule.judge_transfer(&kept, &step, vp_only);
         assert!(v.kept, "{}", v.why);
+        assert_eq!(passed, [true; 3]);
         assert!(
             v.why.contains("VP stereo disparity 40.0 -> 20.0 px")
                 && v.why.contains("left and right unchanged"),
             "{}",
             v.why
         );
-        let v = rule.judge_transfer(&kept, &at(39.0, 20.0, [30.0, 10.0, 10.0]), vp_only);
+        let (v, passed) = rule.judge_transfer(&kept, &at(39.0, 20.0, [30.0, 10.0, 10.0]), vp_only);
         assert!(!v.kept && v.why.starts_with("not better"), "{}", v.why);
-        assert!(!rule.judge_transfer(&kept, &step, [Part::Kept; 3]).kept);
+        assert_eq!(passed, [false, true, true]);
+        assert!(!rule.judge_transfer(&kept, &step, [Part::Kept; 3]).0.kept);
         // `vp_transfer` off: no VP is a donor's.
         let off = EvidenceRule {
             vp_transfer: false,
@@ -888,26 +917,34 @@ mod tests {
         // The verdict judges the transferred sides by the composition's evidence, and the
         // composition's image base width.
         let donor = Part::Donor { replaces: kept };
-        let v = rule.judge_transfer(&kept, &step, [Part::Kept, donor, Part::Kept]);
+        let (v, passed) = rule.judge_transfer(&kept, &step, [Part::Kept, donor, Part::Kept]);
         assert!(
             !v.kept && v.why.contains("base width 100.0 -> 300.0 px (worse)"),
             "{}",
             v.why
         );
+        // A risen base width fails the intercept from elsewhere, not the kept VP.
+        assert_eq!(passed, [true, false, true]);
+        let vp_and_left = [Part::Donor { replaces: kept }, donor, Part::Kept];
+        let (v, passed) = rule.judge_transfer(&kept, &step, vp_and_left);
+        assert!(!v.kept && passed == [false, false, true], "{}", v.why);
         let step = Evidence {
             base_width_px: 100.4,
             ..step
         };
-        let v = rule.judge_transfer(&kept, &step, [Part::Kept, donor, Part::Kept]);
+        let (v, passed) = rule.judge_transfer(&kept, &step, [Part::Kept, donor, Part::Kept]);
         assert!(v.kept, "{}", v.why);
+        assert_eq!(passed, [true; 3]);
         assert!(
             v.why.contains("left intercept disparity 20.0 -> 12.0 px")
                 && v.why.contains("VP and right unchanged"),
             "{}",
             v.why
         );
-        let v = rule.judge_transfer(&kept, &step, [Part::Kept, donor, donor]);
+        let (v, passed) = rule.judge_transfer(&kept, &step, [Part::Kept, donor, donor]);
         assert!(!v.kept && v.why.contains("right intercept disparity 20.0 -> 40.0 px"));
+        // Only the right failed: a caller may try again with the left alone.
+        assert_eq!(passed, [true, true, false]);
         // No stereo intercept evidence, or a non-finite value: no donor.
         let mono = |e: Evidence| Evidence {
             intercept_disparity_px: None,
@@ -947,15 +984,18 @@ mod tests {
         assert!(!rule.holds(0, &mono(before), &mono(after)));
         // The composition: VP from the held weights, intercepts the kept model's.
         let composed = with_scores(4.3, 217.0);
-        let v = rule.judge_transfer(&after, &composed, [Part::Held, Part::Kept, Part::Kept]);
+        let (v, passed) =
+            rule.judge_transfer(&after, &composed, [Part::Held, Part::Kept, Part::Kept]);
         assert!(v.kept, "{}", v.why);
+        assert_eq!(passed, [true; 3]);
         assert!(
             v.why.contains("VP held, stereo disparity 4.5 -> 4.3 px"),
             "{}",
             v.why
         );
-        let v = rule.judge_transfer(&after, &after, [Part::Held, Part::Kept, Part::Kept]);
+        let (v, passed) = rule.judge_transfer(&after, &after, [Part::Held, Part::Kept, Part::Kept]);
         assert!(!v.kept, "{}", v.why);
+        assert_eq!(passed, [false, true, true]);
     }
 
     #[test]

@@ -161,6 +161,23 @@ impl Ctx<'_> {
         if let Some(e) = report.evidence.iter().find(|e| e.step == step) {
             return Ok(e.evidence);
         }
+        let e = self.measure_evidence(labeler, decoder, report)?;
+        report.evidence.push(StepEvidence {
+            step: step.to_string(),
+            evidence: e,
+            score: e.score(),
+        });
+        Ok(e)
+    }
+
+    /// The label-free evidence of `decoder` on the adapt pairs ([`model_evidence`]), timed into
+    /// the report, not recorded under a step.
+    pub(super) fn measure_evidence(
+        &self,
+        labeler: &PseudoLabeler,
+        decoder: &KeypointDecoder,
+        report: &mut AdaptReport,
+    ) -> Result<Evidence, TrainError> {
         let t = Instant::now();
         let e = model_evidence(
             labeler,
@@ -169,11 +186,6 @@ impl Ctx<'_> {
             self.target,
             &self.infer,
         )?;
-        report.evidence.push(StepEvidence {
-            step: step.to_string(),
-            evidence: e,
-            score: e.score(),
-        });
         *report.timings.entry("evidence".into()).or_default() += t.elapsed().as_secs_f64();
         Ok(e)
     }

@@ -68,7 +68,7 @@ use burn::module::Module;
 use burn::tensor::Device;
 
 pub use config::{AdabnScope, AdaptConfig, BorderReference, KeepRule, Method};
-pub use evidence::{Evidence, EvidenceRule, KEYPOINTS, Part, StepDecision, Verdict};
+pub use evidence::{Evidence, EvidenceRule, KEYPOINTS, Part, StepDecision, TransferTry, Verdict};
 pub use report::{
     AdaptReport, BorderCandidate, EvalPoint, GateDecision, IterationReport, KeptStep, LabelCounts,
     Stage1Skip, Stage1Status, StepEvidence, StepFit, border_choice,
@@ -364,6 +364,38 @@ struct Running<'a> {
     held: [Option<KeypointDecoder>; 3],
 }
 
+/// A composition tried by a transfer ([`Running::compose`]).
+struct Composition {
+    decoder: KeypointDecoder,
+    /// Where each keypoint (VP, left, right) comes from.
+    parts: [Part; 3],
+    /// The step each keypoint comes from.
+    from: [Step; 3],
+    /// What it takes from elsewhere, in words.
+    given: Vec<String>,
+}
+
+/// After a failed transfer try: the top layer of each keypoint that failed is not used again (a
+/// donor's keypoint falls back to its held weights or the kept model's, held weights to the kept
+/// model's). Returns whether anything was dropped.
+fn drop_failed(
+    parts: [Part; 3],
+    passed: [bool; 3],
+    use_held: &mut [bool; 3],
+    use_donor: &mut [bool; 3],
+) -> bool {
+    let mut dropped = false;
+    for k in (0..3).filter(|&k| !passed[k]) {
+        match parts[k] {
+            Part::Donor { .. } => use_donor[k] = false,
+            Part::Held => use_held[k] = false,
+            Part::Kept => continue,
+        }
+        dropped = true;
+    }
+    dropped
+}
+
 impl<'a> Running<'a> {
     /// What `inputs.json` records: the source weights', the target's and the eval set's hashes.
     fn inputs(ctx: &Ctx<'_>) -> Result<RunInputs, TrainError> {
@@ -414,6 +446,7 @@ impl<'a> Running<'a> {
             prior_fit: Vec::new(),
             evidence: Vec::new(),
             decisions: Vec::new(),
+            transfer: Vec::new(),
             timings: BTreeMap::new(),
         };
         if !target.stereo {
@@ -673,12 +706,87 @@ impl<'a> Running<'a> {
             .map(|e| e.evidence)
     }
 
+    /// The kept model (`kept_step`, evidence `kept`) composed with each keypoint's held weights
+    /// (where `use_held`) and then its donor's (where `use_donor`, and the donor's keypoint is
+    /// still better by its evidence than the weights it would replace, held or kept;
+    /// [`KeypointDecoder::with_keypoint_of`]); `None` when nothing is given. A donor that is
+    /// not better is noted once.
+    fn compose(
+        &mut self,
+        kept_step: Step,
+        kept: Evidence,
+        use_held: [bool; 3],
+        use_donor: [bool; 3],
+    ) -> Option<Composition> {
+        let rule = self.ctx.config.stage2.evidence;
+        let mut decoder = self.decoder.clone();
+        let mut parts = [Part::Kept; 3];
+        let mut from = [kept_step; 3];
+        let mut given = Vec::new();
+        let mut notes = Vec::new();
+        for k in 0..3 {
+            let keypoint = KEYPOINTS[k];
+            // The weights the keypoint has: held ones, else the kept model's.
+            let mut has = (kept_step, kept);
+            if use_held[k]
+                && let (Some(step), Some(held)) = (self.state.held[k], self.held[k].as_ref())
+                && let (Some(evidence), Some(with)) =
+                    (self.evidence(step), decoder.with_keypoint_of(k, held))
+            {
+                decoder = with;
+                parts[k] = Part::Held;
+                from[k] = step;
+                has = (step, evidence);
+                given.push(format!("the {keypoint} of {step} (held)"));
+            }
+            if !use_donor[k] {
+                continue;
+            }
+            let (Some(step), Some(donor)) = (self.state.donor(k), self.donors[k].as_ref()) else {
+                continue;
+            };
+            let Some(evidence) = self.evidence(step) else {
+                continue;
+            };
+            if !rule.donor(k, &has.1, &evidence) {
+                notes.push(format!(
+                    "{keypoint} not transferred: the {keypoint} of {step} is not better by the \
+                     evidence than that of {}",
+                    has.0
+                ));
+                continue;
+            }
+            if let Some(with) = decoder.with_keypoint_of(k, donor) {
+                decoder = with;
+                if parts[k] == Part::Held {
+                    given.pop();
+                }
+                parts[k] = Part::Donor { replaces: has.1 };
+                from[k] = step;
+                given.push(format!("the {keypoint} of {step} (undone)"));
+            }
+        }
+        for note in notes {
+            if !self.report.notes.contains(&note) {
+                self.report.notes.push(note);
+            }
+        }
+        (!given.is_empty()).then_some(Composition {
+            decoder,
+            parts,
+            from,
+            given,
+        })
+    }
+
     /// `vp_transfer`, `intercept_transfer`, `hold_unimproved`, at the end of the run: compose
-    /// the kept model with each held keypoint's weights and each donor's keypoint that is still
-    /// better by its evidence than the weights it would replace (held or kept;
-    /// [`KeypointDecoder::with_keypoint_of`]), evaluate the composition, measure its evidence and
-    /// judge it against the kept model ([`EvidenceRule::judge_transfer`]); commit either way
-    /// (once per run: a resumed run does not judge it again).
+    /// the kept model with what its keypoints may take from elsewhere ([`Self::compose`]),
+    /// measure the composition's evidence and judge it against the kept model
+    /// ([`EvidenceRule::judge_transfer`]). A composition that fails is composed again without
+    /// the parts that failed (a donor's keypoint falls back to its held weights or the kept
+    /// model's, held weights to the kept model's) while any part is left; the last one tried
+    /// is evaluated, recorded as step `transfer` and committed, kept or not (once per run: a
+    /// resumed run does not judge it again).
     fn transfer(&mut self) -> Result<(), TrainError> {
         let ctx = self.ctx;
         let rule = ctx.config.stage2.evidence;
@@ -690,64 +798,62 @@ impl<'a> Running<'a> {
         let Some(kept) = self.evidence(kept_step) else {
             return Ok(());
         };
-        let mut composed = self.decoder.clone();
-        let mut parts = [Part::Kept; 3];
-        let mut given = Vec::new();
-        for k in 0..3 {
-            let keypoint = KEYPOINTS[k];
-            // The weights the keypoint has: held ones, else the kept model's.
-            let mut has = (kept_step, kept);
-            if let (Some(step), Some(held)) = (self.state.held[k], self.held[k].as_ref())
-                && let (Some(evidence), Some(with)) =
-                    (self.evidence(step), composed.with_keypoint_of(k, held))
-            {
-                composed = with;
-                parts[k] = Part::Held;
-                has = (step, evidence);
-                given.push(format!("the {keypoint} of {step} (held)"));
-            }
-            let (Some(step), Some(donor)) = (self.state.donor(k), self.donors[k].as_ref()) else {
-                continue;
-            };
-            let Some(evidence) = self.evidence(step) else {
-                continue;
-            };
-            if !rule.donor(k, &has.1, &evidence) {
-                self.report.notes.push(format!(
-                    "{keypoint} not transferred: the {keypoint} of {step} is not better by the \
-                     evidence than that of {}",
-                    has.0
-                ));
-                continue;
-            }
-            if let Some(with) = composed.with_keypoint_of(k, donor) {
-                composed = with;
-                if parts[k] == Part::Held {
-                    given.pop();
-                }
-                parts[k] = Part::Donor { replaces: has.1 };
-                given.push(format!("the {keypoint} of {step} (undone)"));
-            }
-        }
-        if given.is_empty() {
+        self.report.transfer.clear();
+        let (mut use_held, mut use_donor) = ([true; 3], [true; 3]);
+        let Some(mut tried) = self.compose(kept_step, kept, use_held, use_donor) else {
             return Ok(());
-        }
+        };
+        let (composed, after, verdict) = loop {
+            let after = ctx.measure_evidence(&self.labeler, &tried.decoder, &mut self.report)?;
+            let (verdict, passed) = rule.judge_transfer(&kept, &after, tried.parts);
+            self.report.transfer.push(TransferTry {
+                from: tried.from.map(|s| s.to_string()),
+                evidence: after,
+                passed,
+                verdict: verdict.clone(),
+            });
+            if verdict.kept {
+                break (tried, after, verdict);
+            }
+            drop_failed(tried.parts, passed, &mut use_held, &mut use_donor);
+            match self.compose(kept_step, kept, use_held, use_donor) {
+                Some(next) => {
+                    let failed: Vec<&str> = (0..3)
+                        .filter(|&k| !passed[k])
+                        .map(|k| KEYPOINTS[k])
+                        .collect();
+                    self.report.notes.push(format!(
+                        "transfer of {} with the rest of {kept_step} {}; composed again without \
+                         the {} from there",
+                        tried.given.join(", "),
+                        verdict.why,
+                        failed.join(" and ")
+                    ));
+                    tried = next;
+                }
+                None => break (tried, after, verdict),
+            }
+        };
         self.report.notes.push(format!(
             "transfer: {} with the rest of {kept_step}",
-            given.join(", ")
+            composed.given.join(", ")
         ));
         if !self.report.eval.iter().any(|e| e.after == name) {
-            ctx.evaluate_into(&composed, Step::Transfer, &mut self.report)?;
+            ctx.evaluate_into(&composed.decoder, Step::Transfer, &mut self.report)?;
         }
         ctx.record_fit(
             &self.labeler,
-            &composed,
+            &composed.decoder,
             None,
             Step::Transfer,
             &mut self.report,
         )?;
-        let after = ctx.evidence_of(&self.labeler, &composed, &name, &mut self.report)?;
-        let verdict = rule.judge_transfer(&kept, &after, parts);
+        self.report.evidence.retain(|e| e.step != name);
+        self.report.evidence.push(StepEvidence {
+            step: name.clone(),
+            evidence: after,
+            score: after.score(),
+        });
         self.report.notes.push(format!(
             "{name} {} ({} against {kept_step})",
             if verdict.kept { "kept" } else { "undone" },
@@ -764,7 +870,7 @@ impl<'a> Running<'a> {
             verdict,
         });
         if kept_now {
-            self.decoder = composed;
+            self.decoder = composed.decoder;
             self.state.last_step = Step::Transfer;
         }
         self.commit(&self.state.last_step.to_string())

@@ -7,7 +7,7 @@ use std::fmt;
 use std::str::FromStr;
 
 use super::config::Method;
-use super::evidence::{Evidence, StepDecision};
+use super::evidence::{Evidence, StepDecision, TransferTry};
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
 use crate::metrics::KEYPOINT_LABELS;
@@ -359,6 +359,10 @@ pub struct AdaptReport {
     /// whether and why it was kept.
     #[serde(default)]
     pub decisions: Vec<StepDecision>,
+    /// The compositions the end-of-run transfer tried, in order (empty when it had nothing to
+    /// give); the last one is step `transfer`'s.
+    #[serde(default)]
+    pub transfer: Vec<TransferTry>,
     /// Seconds: `encoding`, `stage1`, `stage2`, `eval`, `total`.
     pub timings: BTreeMap<String, f64>,
 }

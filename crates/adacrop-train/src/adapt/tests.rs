@@ -17,7 +17,7 @@ use burn::tensor::{Distribution, Tensor};
 use super::config::{AdaptConfig, BorderReference, Method};
 use super::evidence::EvidenceRule;
 use super::report::{AdaptReport, Stage1Skip, Stage1Status};
-use super::{AdaptOptions, AdaptRun, adapt, stage1};
+use super::{AdaptOptions, AdaptRun, Part, adapt, drop_failed, stage1};
 use crate::config::{EncoderSection, ImageSelection, SourceTrainConfig};
 use crate::loss::weighted_heatmap_mse;
 use crate::runlog::read_json;
@@ -642,10 +642,11 @@ fn a_transfer_takes_only_the_keypoints_of_its_donors() -> R {
             }
         }
     }
-    let transferred = from.clone().map(|f| f != kept_off);
+    let first = from.clone();
     match on.decisions.iter().find(|d| d.step == name) {
         None => {
-            assert_eq!(transferred, [false; 3]);
+            assert_eq!(first.map(|f| f != kept_off), [false; 3]);
+            assert!(on.transfer.is_empty());
             if (0..3).all(|k| state.donor(k).is_none()) {
                 for d in off.decisions.iter().filter(|d| !d.verdict.kept) {
                     for k in 0..3 {
@@ -661,6 +662,25 @@ fn a_transfer_takes_only_the_keypoints_of_its_donors() -> R {
         }
         Some(d) => {
             assert_eq!(d.predecessor, kept_off);
+            // The first composition is the one above; each failed one is followed by one
+            // without its failed parts while any part is left; the last one is the step's.
+            let tries = &on.transfer;
+            assert_eq!(tries.first().map(|t| &t.from), Some(&first));
+            for pair in tries.windows(2) {
+                let (was, next) = (&pair[0], &pair[1]);
+                assert!(!was.verdict.kept, "{was:?}");
+                for k in 0..3 {
+                    if was.passed[k] || was.from[k] == kept_off {
+                        continue;
+                    }
+                    assert_ne!(next.from[k], was.from[k], "{k}: {was:?} then {next:?}");
+                }
+            }
+            let last = tries.last().ok_or("no transfer try recorded")?;
+            assert_eq!(last.verdict, d.verdict);
+            assert_eq!(last.evidence, evidence(&on, name)?);
+            let from = last.from.clone();
+            let transferred = from.clone().map(|f| f != kept_off);
             assert_ne!(transferred, [false; 3]);
             let t = eval(&on, name)?;
             let te = evidence(&on, name)?;
@@ -764,4 +784,44 @@ fn a_kept_step_does_not_get_the_keypoints_it_made_worse() -> R {
     ];
     assert_eq!(trunks, state.held.map(|h| h.is_some()));
     Ok(())
+}
+
+#[test]
+fn a_failed_transfer_part_falls_back_one_layer() {
+    let donor = Part::Donor {
+        replaces: super::Evidence {
+            vp_disparity_px: Some(10.0),
+            flip_px: [5.0; 3],
+            intercept_disparity_px: Some([10.0; 2]),
+            base_width_px: 20.0,
+            canonical_base_width_px: Some(20.0),
+        },
+    };
+    // VP from a donor failed, left held weights passed, right is the kept model's.
+    let (mut held, mut donors) = ([true; 3], [true; 3]);
+    let parts = [donor, Part::Held, Part::Kept];
+    assert!(drop_failed(
+        parts,
+        [false, true, true],
+        &mut held,
+        &mut donors
+    ));
+    assert_eq!((held, donors), ([true; 3], [false, true, true]));
+    // Then the VP's held weights fail: the VP is the kept model's from now on.
+    assert!(drop_failed(
+        [Part::Held, Part::Held, Part::Kept],
+        [false, true, true],
+        &mut held,
+        &mut donors
+    ));
+    assert_eq!((held, donors), ([false, true, true], [false, true, true]));
+    // Nothing that passed, and nothing of the kept model's, is dropped.
+    assert!(!drop_failed(parts, [true; 3], &mut held, &mut donors));
+    assert!(!drop_failed(
+        [Part::Kept; 3],
+        [true; 3],
+        &mut held,
+        &mut donors
+    ));
+    assert_eq!((held, donors), ([false, true, true], [false, true, true]));
 }
