@@ -321,6 +321,11 @@ pub struct MethodResult {
     pub after_l1_px: [f64; 3],
     /// `after_l1_px / before_l1_px` per keypoint.
     pub ratio: [f64; 3],
+    /// Per keypoint, the lowest after / before among the run's eval points (`before`, 1,
+    /// included): what a choice among the steps it computed could reach with the labels
+    /// ([`best_step_ratio`]). `None` in a summary written before it was recorded.
+    #[serde(default)]
+    pub best_step_ratio: Option<[f64; 3]>,
 }
 
 /// One field of the sweep.
@@ -495,6 +500,20 @@ pub fn before_after(
     Ok((before, step, after))
 }
 
+/// Per keypoint, the lowest after / before over `eval`'s points (the source model's `before`,
+/// ratio 1, among them): the best that a choice among the steps a run computed could keep for
+/// that keypoint, picked by the labels, so out of reach of a label-free rule. The gap between
+/// it and the kept ratio is what the choice of step loses; a best ratio near 1 means that no
+/// step improved the keypoint.
+pub fn best_step_ratio(eval: &[EvalPoint], before: [f64; 3]) -> [f64; 3] {
+    [0, 1, 2].map(|k| {
+        eval.iter()
+            .map(|p| p.mean_l1_px[k] / before[k])
+            .filter(|r| r.is_finite())
+            .fold(1.0, f64::min)
+    })
+}
+
 /// Seconds as `12.3 s` or `4 min 05 s`.
 pub fn duration(seconds: f64) -> String {
     if seconds < 60.0 {
@@ -635,6 +654,7 @@ pub fn markdown(s: &Summary) -> String {
         }
         let _ = writeln!(md, " {} |", duration(f.seconds));
     }
+    headroom_markdown(&mut md, s);
     let _ = writeln!(
         md,
         "\nDrawn fields, and the step whose weights each method kept:\n"
@@ -653,6 +673,53 @@ pub fn markdown(s: &Summary) -> String {
         );
     }
     md
+}
+
+/// The headroom table of [`markdown`]: per method, the median kept ratio beside the median
+/// best-step ratio ([`best_step_ratio`]); nothing when no field recorded it.
+fn headroom_markdown(md: &mut String, s: &Summary) {
+    let rows: Vec<(&str, [f64; 3], [f64; 3])> = s
+        .aggregate
+        .iter()
+        .enumerate()
+        .filter_map(|(j, a)| {
+            let best: Vec<[f64; 3]> = s
+                .fields
+                .iter()
+                .filter_map(|f| f.methods.get(j).and_then(|m| m.best_step_ratio))
+                .collect();
+            (!best.is_empty() && best.len() == s.fields.len()).then(|| {
+                let med = |k: usize| {
+                    median(&best.iter().map(|b| b[k]).collect::<Vec<_>>()).unwrap_or(f64::NAN)
+                };
+                (a.method.as_str(), a.median_ratio, [med(0), med(1), med(2)])
+            })
+        })
+        .collect();
+    if rows.is_empty() {
+        return;
+    }
+    let _ = writeln!(
+        md,
+        "\nHeadroom of the choice of step: per method, the median after / before of the step it \
+         kept, and the median of the best after / before among the steps its run computed (the \
+         source model included), picked per keypoint with the labels, so out of reach of a \
+         label-free rule. A gap between the two is the choice's to close; a best-step median near \
+         1 means the steps themselves did not improve that keypoint.\n"
+    );
+    let _ = writeln!(
+        md,
+        "| Method | kept: median VP / left / right | best step: median VP / left / right |"
+    );
+    let _ = writeln!(md, "|---|---:|---:|");
+    for (method, kept, best) in rows {
+        let _ = writeln!(
+            md,
+            "| {method} | {} | {} |",
+            triple(kept, 2),
+            triple(best, 2)
+        );
+    }
 }
 
 /// The before / after scatter panels of `fields.png`: one panel per keypoint, one series per
@@ -1132,6 +1199,7 @@ pub fn sweep(root: &Path, binary: &Path, opts: &FieldsOptions) -> anyhow::Result
                 kept_step,
                 after_l1_px: after,
                 ratio: ratios(after, b),
+                best_step_ratio: Some(best_step_ratio(&report.eval, b)),
             });
         }
         let before = before.context("no method ran")?;
@@ -1339,6 +1407,7 @@ mod tests {
                     kept_step: "iteration 1".to_string(),
                     after_l1_px: *a,
                     ratio: ratios(*a, before),
+                    best_step_ratio: Some(ratios(*a, before).map(|r| r.min(1.0) * 0.5)),
                 })
                 .collect(),
         }
@@ -1427,6 +1496,11 @@ mod tests {
             "{md}"
         );
         assert!(md.contains("(3 fields, preset `default`)"), "{md}");
+        // Best step: half of min(ratio, 1) per field; paper's medians 0.5 / 0.5 / 0.25.
+        assert!(
+            md.contains("| paper | 1.00 / 1.00 / 0.50 | 0.50 / 0.50 / 0.25 |"),
+            "{md}"
+        );
         let panels = scatter_panels(&summary);
         assert_eq!(panels.len(), 3);
         assert_eq!(panels[1].caption, "left intercept");
@@ -1469,6 +1543,25 @@ mod tests {
         assert!(before_after(&eval, Some(&kept("stage 1"))).is_err());
         assert!(before_after(&[], None).is_err());
         Ok(())
+    }
+
+    #[test]
+    fn the_best_step_is_picked_per_keypoint_and_never_above_the_source() {
+        let point = |after: &str, v: [f64; 3]| EvalPoint {
+            after: after.to_string(),
+            mean_l1_px: v,
+        };
+        let before = [100.0, 50.0, 20.0];
+        let eval = vec![
+            point("before", before),
+            point("AdaBN", [40.0, 60.0, 30.0]),
+            point("stage 1", [80.0, 25.0, 40.0]),
+        ];
+        // VP from AdaBN, left from stage 1, right: no step improved it.
+        assert_eq!(best_step_ratio(&eval, before), [0.4, 0.5, 1.0]);
+        // Only steps worse than the source: the source's 1.
+        assert_eq!(best_step_ratio(&eval[1..2], [10.0; 3]), [1.0; 3]);
+        assert_eq!(best_step_ratio(&[], before), [1.0; 3]);
     }
 
     /// The whole sweep on the tiny sizes (two fields, four methods), then again: the second run
