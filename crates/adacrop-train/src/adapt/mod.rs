@@ -371,8 +371,23 @@ struct Composition {
     parts: [Part; 3],
     /// The step each keypoint comes from.
     from: [Step; 3],
-    /// What it takes from elsewhere, in words.
-    given: Vec<String>,
+}
+
+impl Composition {
+    /// What it takes from elsewhere, in words (`the VP of stage 1 (undone), ...`).
+    fn given(&self) -> String {
+        (0..3)
+            .filter_map(|k| {
+                let how = match self.parts[k] {
+                    Part::Kept => return None,
+                    Part::Held => "held",
+                    Part::Donor { .. } => "undone",
+                };
+                Some(format!("the {} of {} ({how})", KEYPOINTS[k], self.from[k]))
+            })
+            .collect::<Vec<_>>()
+            .join(", ")
+    }
 }
 
 /// After a failed transfer try: the top layer of each keypoint that failed is not used again (a
@@ -722,7 +737,6 @@ impl<'a> Running<'a> {
         let mut decoder = self.decoder.clone();
         let mut parts = [Part::Kept; 3];
         let mut from = [kept_step; 3];
-        let mut given = Vec::new();
         let mut notes = Vec::new();
         for k in 0..3 {
             let keypoint = KEYPOINTS[k];
@@ -737,7 +751,6 @@ impl<'a> Running<'a> {
                 parts[k] = Part::Held;
                 from[k] = step;
                 has = (step, evidence);
-                given.push(format!("the {keypoint} of {step} (held)"));
             }
             if !use_donor[k] {
                 continue;
@@ -758,12 +771,8 @@ impl<'a> Running<'a> {
             }
             if let Some(with) = decoder.with_keypoint_of(k, donor) {
                 decoder = with;
-                if parts[k] == Part::Held {
-                    given.pop();
-                }
                 parts[k] = Part::Donor { replaces: has.1 };
                 from[k] = step;
-                given.push(format!("the {keypoint} of {step} (undone)"));
             }
         }
         for note in notes {
@@ -771,12 +780,14 @@ impl<'a> Running<'a> {
                 self.report.notes.push(note);
             }
         }
-        (!given.is_empty()).then_some(Composition {
-            decoder,
-            parts,
-            from,
-            given,
-        })
+        parts
+            .iter()
+            .any(|p| *p != Part::Kept)
+            .then_some(Composition {
+                decoder,
+                parts,
+                from,
+            })
     }
 
     /// `vp_transfer`, `intercept_transfer`, `hold_unimproved`, at the end of the run: compose
@@ -812,10 +823,10 @@ impl<'a> Running<'a> {
                 passed,
                 verdict: verdict.clone(),
             });
-            if verdict.kept {
+            // Kept, or nothing to drop (a failed try always fails a part from elsewhere).
+            if verdict.kept || !drop_failed(tried.parts, passed, &mut use_held, &mut use_donor) {
                 break (tried, after, verdict);
             }
-            drop_failed(tried.parts, passed, &mut use_held, &mut use_donor);
             match self.compose(kept_step, kept, use_held, use_donor) {
                 Some(next) => {
                     let failed: Vec<&str> = (0..3)
@@ -825,7 +836,7 @@ impl<'a> Running<'a> {
                     self.report.notes.push(format!(
                         "transfer of {} with the rest of {kept_step} {}; composed again without \
                          the {} from there",
-                        tried.given.join(", "),
+                        tried.given(),
                         verdict.why,
                         failed.join(" and ")
                     ));
@@ -836,7 +847,7 @@ impl<'a> Running<'a> {
         };
         self.report.notes.push(format!(
             "transfer: {} with the rest of {kept_step}",
-            composed.given.join(", ")
+            composed.given()
         ));
         if !self.report.eval.iter().any(|e| e.after == name) {
             ctx.evaluate_into(&composed.decoder, Step::Transfer, &mut self.report)?;
