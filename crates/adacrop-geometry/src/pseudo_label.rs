@@ -36,6 +36,17 @@
 //!    exactly one intercept of the pair is accepted, the other is completed from it through the
 //!    prior's canonical base width and labels both images too ([`PseudoLabel::completed`]).
 //!
+//!    [`SelectionRule::Fit`] (opt-in, not in the paper) labels every pair that passed the
+//!    pair-level checks (shared VP, attitude) with the prior's triangle that fits its four
+//!    intercept predictions best. In the left camera's canonical frame the prior leaves one
+//!    unknown, the canonical left intercept `c` (the lateral offset): the right intercept is
+//!    `c + W` (base width) and the right camera sees both shifted by `-d` (disparity). The four
+//!    predictions give four estimates of `c` (`l_L`, `r_L + d`, `l_R - W`, `r_R + d - W`); their
+//!    mean, clamped to the prior's range, is mapped back to each image. A pair whose estimates
+//!    scatter by more than [`PseudoLabelTolerances::fit_residual_px`] (mean absolute deviation)
+//!    carries no label. The fit removes the predictions' width and stereo errors, not their
+//!    common lateral error, and it needs a good VP (the canonical frame comes from it).
+//!
 //!    The disparity test is the discriminating one: a single image's intercepts pass the range
 //!    and base-width tests by chance far more often (see `docs/adaptation.md`).
 //!
@@ -81,6 +92,9 @@ pub struct PseudoLabelTolerances {
     pub max_heading_deg: f64,
     /// Largest |pitch| (degrees) recovered from the VP. Default 10.
     pub max_pitch_deg: f64,
+    /// [`SelectionRule::Fit`] only: largest mean absolute deviation (px) of a pair's four
+    /// canonical estimates of the lateral offset from their mean. Default 40.
+    pub fit_residual_px: f64,
 }
 
 impl Default for PseudoLabelTolerances {
@@ -92,6 +106,7 @@ impl Default for PseudoLabelTolerances {
             vanishing_point_disparity_px: 10.0,
             max_heading_deg: 30.0,
             max_pitch_deg: 10.0,
+            fit_residual_px: 40.0,
         }
     }
 }
@@ -109,6 +124,7 @@ impl PseudoLabelTolerances {
             ),
             ("max_heading_deg", self.max_heading_deg),
             ("max_pitch_deg", self.max_pitch_deg),
+            ("fit_residual_px", self.fit_residual_px),
         ] {
             if !(value.is_finite() && value >= 0.0) {
                 return Err(GeometryError::InvalidTolerance { field, value });
@@ -146,6 +162,12 @@ pub enum SelectionRule {
     /// paper*: it uses the base-width bound the way the paper uses the disparity to label a
     /// mate). Marked in [`PseudoLabel::completed`].
     InterceptWidth,
+    /// Every pair that passed the pair-level checks is labelled with the prior's triangle fitted
+    /// to its four intercept predictions (the lateral offset by least squares, base width and
+    /// disparity from the prior); a pair whose predictions scatter by more than
+    /// [`PseudoLabelTolerances::fit_residual_px`] is rejected (*not in the paper*; module docs,
+    /// step 5).
+    Fit,
 }
 
 /// One violated constraint, with the measured value, the expected one and by how much it misses.
@@ -199,6 +221,14 @@ pub enum Violation {
         /// The tolerance, px.
         tolerance_px: f64,
     },
+    /// [`SelectionRule::Fit`]: the pair's four canonical estimates of the lateral offset scatter
+    /// by more than the tolerance.
+    FitResidual {
+        /// Mean absolute deviation of the four estimates from their mean, px.
+        residual_px: f64,
+        /// The tolerance, px.
+        tolerance_px: f64,
+    },
     /// A canonical intercept disparity differs from the prior's by more than the tolerance.
     Disparity {
         /// Which intercept.
@@ -225,6 +255,7 @@ impl Violation {
             Violation::InterceptRange { .. } => "intercept_range",
             Violation::BaseWidth { .. } => "base_width",
             Violation::Disparity { .. } => "disparity",
+            Violation::FitResidual { .. } => "fit_residual",
         }
     }
 }
@@ -268,6 +299,14 @@ impl fmt::Display for Violation {
                 f,
                 "canonical base width {width_px:.2} px, expected {expected_px:.2} \
                  (off by {error_px:+.2}, tolerance {tolerance_px} px)"
+            ),
+            Violation::FitResidual {
+                residual_px,
+                tolerance_px,
+            } => write!(
+                f,
+                "the pair's intercepts fit the prior's triangle to {residual_px:.2} px \
+                 (tolerance {tolerance_px} px)"
             ),
             Violation::Disparity {
                 intercept,
@@ -520,6 +559,16 @@ impl PseudoLabeler {
         let pair_ok = pair_violations.is_empty();
         let (mut left_label, mut right_label) = (None, None);
         match (&right, right_pred) {
+            (Some(rc), Some(_)) if pair_ok && self.rule == SelectionRule::Fit => {
+                match self.label_fit(&left, rc, &att, shared) {
+                    Ok(Some((l, r))) => {
+                        left_label = Some(l);
+                        right_label = Some(r);
+                    }
+                    Ok(None) => {}
+                    Err(v) => pair_violations.push(v),
+                }
+            }
             (Some(rc), Some(rp))
                 if pair_ok
                     && matches!(
@@ -677,6 +726,68 @@ impl PseudoLabeler {
             }
         };
         Some((make(&to_left, predicted[0]), make(&to_right, predicted[1])))
+    }
+
+    /// [`SelectionRule::Fit`] on a pair that passed the pair-level checks: the prior's triangle
+    /// fitted to the four canonical intercept predictions, mapped back to each image (`Ok(None)`
+    /// when an image could not be canonicalised or the fit not mapped back; `Err` when the
+    /// predictions scatter beyond the tolerance).
+    fn label_fit(
+        &self,
+        left: &ImageCheck,
+        right: &ImageCheck,
+        attitude: &Attitude,
+        shared: Keypoint,
+    ) -> Result<Option<(PseudoLabel, PseudoLabel)>, Violation> {
+        let (Some(cl), Some(cr), Some(d)) = (
+            left.canonical,
+            right.canonical,
+            self.prior.intercept_disparity_px,
+        ) else {
+            return Ok(None);
+        };
+        let w = self.prior.base_width_px;
+        // Four estimates of the left camera's canonical left intercept.
+        let estimates = [
+            cl.left_intercept[0],
+            cr.left_intercept[0] + d,
+            cl.right_intercept[0] - w,
+            cr.right_intercept[0] + d - w,
+        ];
+        let mean = estimates.iter().sum::<f64>() / 4.0;
+        let residual_px = estimates.iter().map(|e| (e - mean).abs()).sum::<f64>() / 4.0;
+        let tolerance_px = self.tolerances.fit_residual_px;
+        if !(residual_px <= tolerance_px) {
+            return Err(Violation::FitResidual {
+                residual_px,
+                tolerance_px,
+            });
+        }
+        let range = self.prior.left.left_intercept_u;
+        let u = mean.clamp(range[0], range[1]);
+        let fitted = KeypointTriple {
+            vanishing_point: cl.vanishing_point,
+            left_intercept: [u, cl.left_intercept[1]],
+            right_intercept: [u + w, cl.right_intercept[1]],
+        };
+        let (Ok(to_left), Ok(to_right)) = (
+            image_from_canonical_triple(&fitted, attitude, &self.rig, Camera::Left),
+            self.transfer(&fitted, attitude, Camera::Left),
+        ) else {
+            return Ok(None);
+        };
+        let v_b = self.prior.intercept_row_v;
+        let make = |t: &KeypointTriple| PseudoLabel {
+            keypoints: KeypointTriple {
+                vanishing_point: shared,
+                left_intercept: [t.left_intercept[0], v_b],
+                right_intercept: [t.right_intercept[0], v_b],
+            },
+            source: LabelSource::Predicted,
+            intercepts: [true, true],
+            completed: [false, false],
+        };
+        Ok(Some((make(&to_left), make(&to_right))))
     }
 
     /// Check one image's triple (whose VP is the one `attitude` was recovered from) against the
@@ -1311,6 +1422,98 @@ mod tests {
             s.pair_violations.as_slice(),
             [Violation::Geometry(GeometryError::NonFinite { .. })]
         ));
+        Ok(())
+    }
+
+    fn fit_labeler() -> Result<PseudoLabeler, GeometryError> {
+        Ok(
+            PseudoLabeler::new(&Rig::default_rig(), PseudoLabelTolerances::default())?
+                .with_rule(SelectionRule::Fit),
+        )
+    }
+
+    #[test]
+    fn fit_rule_labels_exact_pairs_exactly() -> TestResult {
+        let sel = fit_labeler()?;
+        let mut rng = ChaCha8Rng::seed_from_u64(29);
+        for i in 0..500 {
+            let pose = random_pose(&mut rng);
+            let (l, r) = exact(&pose)?;
+            let (ll, rl) = both_labels(&select_pair(&sel, l, r, pose.roll))?;
+            assert_eq!((ll.intercepts, rl.intercepts), ([true; 2], [true; 2]));
+            assert!(
+                close(&ll.keypoints, &l, 1e-6) && close(&rl.keypoints, &r, 1e-6),
+                "pose {i}: {ll:?} {rl:?} vs {l:?} {r:?}"
+            );
+        }
+        Ok(())
+    }
+
+    /// At the canonical pose the image is the canonical frame: width and stereo errors whose
+    /// four lateral-offset estimates average out are removed exactly; a lateral error common to
+    /// the four predictions stays in the labels.
+    #[test]
+    fn fit_rule_removes_width_and_stereo_errors_not_a_common_offset() -> TestResult {
+        let sel = fit_labeler()?;
+        let pose = Pose::from_degrees(0.05, 0.0, 0.0, 0.0);
+        let (l, r) = exact(&pose)?;
+        // Left image 10 px too wide, right image 5 px too narrow: estimates +10, -10, -5, +5.
+        let s = select_pair(
+            &sel,
+            shift(&l, -10.0, 10.0),
+            shift(&r, 5.0, -5.0),
+            pose.roll,
+        );
+        let (ll, rl) = both_labels(&s)?;
+        assert!(
+            close(&ll.keypoints, &l, 1e-6) && close(&rl.keypoints, &r, 1e-6),
+            "{ll:?} {rl:?} vs {l:?} {r:?}"
+        );
+        // Every intercept 8 px to the right: the fit keeps the 8 px.
+        let s = select_pair(&sel, shift(&l, 8.0, 8.0), shift(&r, 8.0, 8.0), pose.roll);
+        let (ll, rl) = both_labels(&s)?;
+        assert!(
+            close(&ll.keypoints, &shift(&l, 8.0, 8.0), 1e-6)
+                && close(&rl.keypoints, &shift(&r, 8.0, 8.0), 1e-6),
+            "{ll:?} {rl:?}"
+        );
+        // One intercept 30 px off moves the labels by a quarter of it.
+        let s = select_pair(&sel, shift(&l, 30.0, 0.0), r, pose.roll);
+        let (ll, _) = both_labels(&s)?;
+        assert!((ll.keypoints.left_intercept[0] - l.left_intercept[0] - 7.5).abs() < 1e-6);
+        assert!((ll.keypoints.right_intercept[0] - l.right_intercept[0] - 7.5).abs() < 1e-6);
+        Ok(())
+    }
+
+    #[test]
+    fn fit_rule_rejects_scattered_pairs_and_pair_failures() -> TestResult {
+        let sel = fit_labeler()?;
+        let pose = Pose::from_degrees(0.0, 3.0, 1.0, 2.0);
+        let (l, r) = exact(&pose)?;
+        // One intercept 200 px off: estimates 200, 0, 0, 0 scatter by 75 px (> 40).
+        let s = select_pair(&sel, shift(&l, 200.0, 0.0), r, pose.roll);
+        assert!(!s.has_label());
+        let kinds: Vec<&str> = s.all_violations().map(|v| v.kind()).collect();
+        assert!(kinds.contains(&"fit_residual"), "{kinds:?}");
+        // Within a looser tolerance the same pair is labelled.
+        let loose = PseudoLabeler::new(
+            &Rig::default_rig(),
+            PseudoLabelTolerances {
+                fit_residual_px: 80.0,
+                ..PseudoLabelTolerances::default()
+            },
+        )?
+        .with_rule(SelectionRule::Fit);
+        assert!(select_pair(&loose, shift(&l, 200.0, 0.0), r, pose.roll).has_label());
+        // Left and right VPs 30 px apart: no label, whatever the intercepts.
+        let mut far = r;
+        far.vanishing_point[0] += 30.0;
+        let s = select_pair(&sel, l, far, pose.roll);
+        assert!(!s.has_label());
+        assert!(
+            s.all_violations()
+                .any(|v| v.kind() == "vanishing_point_disparity")
+        );
         Ok(())
     }
 

@@ -325,6 +325,12 @@ pub struct Stage2Config {
     pub selection: SelectionRule,
     /// The geometric-prior test (`geometric` only).
     pub tolerances: PseudoLabelTolerances,
+    /// Whether each iteration predicts its pseudo-labels with the current weights composed with
+    /// each keypoint's held weights and donor (`stage2.evidence`'s transfer, where the donor is
+    /// still better by that keypoint's evidence) instead of the current weights alone: a VP that
+    /// an undone stage 1 improved then gives the pairs their attitude and VP label. The
+    /// fine-tuned weights are still the current ones. Not in the paper; `false` = off.
+    pub label_with_donors: bool,
 }
 
 impl Default for Stage2Config {
@@ -345,6 +351,7 @@ impl Default for Stage2Config {
             evidence: EvidenceRule::default(),
             selection: SelectionRule::Intercept,
             tolerances: PseudoLabelTolerances::default(),
+            label_with_donors: false,
         }
     }
 }
@@ -577,6 +584,7 @@ mod tests {
         assert_eq!(c.stage2.selection, SelectionRule::Image);
         assert!(!c.stage2.evidence.flip_veto && !c.stage2.evidence.vp_transfer);
         assert!(!c.stage2.evidence.intercept_transfer && !c.stage2.evidence.hold_unimproved);
+        assert!(!c.stage2.label_with_donors);
         // Everything else is the shipped config's.
         let shipped = AdaptConfig::default();
         assert_eq!(c.stage2.tolerances, shipped.stage2.tolerances);

@@ -887,6 +887,23 @@ impl<'a> Running<'a> {
         self.commit(&self.state.last_step.to_string())
     }
 
+    /// `stage2.label_with_donors`: the model iteration `k` predicts its pseudo-labels with, the
+    /// current weights composed with each keypoint's held weights and donor ([`Self::compose`]),
+    /// noted in the report; `None` when off or when nothing is given (the current weights label).
+    fn labelling_model(&mut self, k: usize) -> Option<KeypointDecoder> {
+        if !self.ctx.config.stage2.label_with_donors || !self.ctx.judges() {
+            return None;
+        }
+        let kept_step = self.state.last_step;
+        let kept = self.evidence(kept_step)?;
+        let composed = self.compose(kept_step, kept, [true; 3], [true; 3])?;
+        self.report.notes.push(format!(
+            "stage 2 iteration {k} pseudo-labels with {} and the rest of {kept_step}",
+            composed.given()
+        ));
+        Some(composed.decoder)
+    }
+
     /// One stage-2 iteration: predict, select, (score,) fine-tune, evaluate, judge, commit.
     fn stage2_iteration(&mut self) -> Result<(), TrainError> {
         let ctx = self.ctx;
@@ -907,7 +924,22 @@ impl<'a> Running<'a> {
             self.state.last_step,
             &mut self.report,
         )?;
-        let mut selection = select(ctx, &self.labeler, &predicted);
+        let labelling = self.labelling_model(k);
+        let labelled_by = match &labelling {
+            Some(decoder) => Some(predict_rows(
+                decoder,
+                &source.codec,
+                &target.table,
+                ctx.rows(),
+                &ctx.infer,
+            )?),
+            None => None,
+        };
+        let mut selection = select(
+            ctx,
+            &self.labeler,
+            labelled_by.as_deref().unwrap_or(&predicted),
+        );
         let dropped = stage2::drop_unencodable(&mut selection, &source.codec);
         if dropped > 0 {
             self.report.notes.push(format!(
