@@ -3,6 +3,7 @@
 
 use std::path::Path;
 
+use adacrop_geometry::SelectionRule;
 use adacrop_train::ConfigError;
 use adacrop_train::adapt::{AdaptConfig, EvidenceRule};
 use serde::{Deserialize, Serialize};
@@ -115,6 +116,10 @@ impl Default for FollowConfig {
         adapt.stage2.evidence.vp_transfer = false;
         adapt.stage2.evidence.intercept_transfer = false;
         adapt.stage2.evidence.hold_unimproved = false;
+        // Nothing is composed, so there are no donors to label with; the online jobs keep the
+        // `intercept` pseudo-labels (the `fit` rule was chosen for offline `adapt` runs only).
+        adapt.stage2.label_with_donors = false;
+        adapt.stage2.selection = SelectionRule::Intercept;
         Self {
             buffer: BufferConfig::default(),
             schedule: ScheduleConfig::default(),

@@ -321,15 +321,18 @@ pub struct Stage2Config {
     /// both images; `image` labels an image whose own prediction passes the range and base-width
     /// checks and transfers it to the mate (the paper's per-image reading); `intercept_width`
     /// also completes an intercept the prior rejects from the accepted one through the base
-    /// width (not in the paper). See `docs/adaptation.md` for the measured label errors of each.
+    /// width (not in the paper); `fit` labels every pair that passed the pair-level checks with
+    /// the prior's triangle fitted to its four intercept predictions (not in the paper). See
+    /// `docs/adaptation.md` for the measured label errors of each.
     pub selection: SelectionRule,
     /// The geometric-prior test (`geometric` only).
     pub tolerances: PseudoLabelTolerances,
     /// Whether each iteration predicts its pseudo-labels with the current weights composed with
-    /// each keypoint's held weights and donor (`stage2.evidence`'s transfer, where the donor is
-    /// still better by that keypoint's evidence) instead of the current weights alone: a VP that
-    /// an undone stage 1 improved then gives the pairs their attitude and VP label. The
-    /// fine-tuned weights are still the current ones. Not in the paper; `false` = off.
+    /// each keypoint's held weights and donor (the weights the end-of-run `transfer` would give,
+    /// where the donor is still better by that keypoint's evidence) instead of the current
+    /// weights alone: a VP that an undone stage 1 improved then gives the pairs their attitude
+    /// and VP label. The current weights are the ones fine-tuned (a composed decoder is for
+    /// inference only). `keep = evidence` only; not in the paper; `false` = off.
     pub label_with_donors: bool,
 }
 
@@ -337,7 +340,7 @@ impl Default for Stage2Config {
     fn default() -> Self {
         Self {
             iterations: 5,
-            epochs_per_iteration: 1,
+            epochs_per_iteration: 4,
             batch_size: 16,
             optimizer: OptimizerConfig {
                 lr: 1e-4,
@@ -349,9 +352,9 @@ impl Default for Stage2Config {
             batch_statistics: false,
             keep: KeepRule::Evidence,
             evidence: EvidenceRule::default(),
-            selection: SelectionRule::Intercept,
+            selection: SelectionRule::Fit,
             tolerances: PseudoLabelTolerances::default(),
-            label_with_donors: false,
+            label_with_donors: true,
         }
     }
 }

@@ -786,6 +786,47 @@ fn a_kept_step_does_not_get_the_keypoints_it_made_worse() -> R {
     Ok(())
 }
 
+/// `stage2.label_with_donors`: with keypoints held before stage 2 (the loose rule of the test
+/// above), iteration 1 predicts its pseudo-labels with the composition and says so; the steps
+/// before it are judged exactly as without the option, and without it no iteration labels with
+/// a composition.
+#[test]
+fn stage_2_labels_with_the_composition_when_asked() -> R {
+    let _serial = one_at_a_time();
+    let fx = Fixture::new()?;
+    let mut c = tiny_config(Method::Geometric);
+    c.stage2.keep = super::KeepRule::Evidence;
+    c.stage2.evidence.max_worse = 100.0;
+    c.stage2.evidence.flip_veto = false;
+    c.stage2.evidence.vp_transfer = false;
+    c.stage2.evidence.intercept_transfer = false;
+    c.stage2.evidence.hold_unimproved = true;
+    c.stage2.label_with_donors = false;
+    let off = fx.run(&c, "off", false, None)?;
+    c.stage2.label_with_donors = true;
+    let on = fx.run(&c, "on", false, None)?;
+    let labels_note = |r: &AdaptReport| {
+        r.notes
+            .iter()
+            .position(|n| n.starts_with("stage 2 iteration 1 pseudo-labels with "))
+    };
+    assert_eq!(labels_note(&off), None, "{:?}", off.notes);
+    let at = labels_note(&on).ok_or_else(|| format!("no labelling note: {:?}", on.notes))?;
+    // Something was held before iteration 1, and the note names it.
+    let held_before = on.notes[..at].iter().any(|n| n.contains(" held at "));
+    assert!(held_before, "{:?}", on.notes);
+    assert!(on.notes[at].contains("(held)"), "{}", on.notes[at]);
+    let before_stage2 = |r: &AdaptReport| {
+        r.decisions
+            .iter()
+            .take_while(|d| !d.step.starts_with("iteration"))
+            .cloned()
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(before_stage2(&on), before_stage2(&off));
+    Ok(())
+}
+
 #[test]
 fn a_failed_transfer_part_falls_back_one_layer() {
     let donor = Part::Donor {
