@@ -41,7 +41,7 @@ impl Preset {
                 stage1_steps: 8,
                 stage1_batch_pairs: 32,
                 stage2_iterations: 5,
-                stage2_epochs: 1,
+                stage2_epochs: 4,
             },
             Preset::Quick => Sizes {
                 source_frames: 60,
