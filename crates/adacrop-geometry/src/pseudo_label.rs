@@ -36,7 +36,8 @@
 //!    exactly one intercept of the pair is accepted, the other is completed from it through the
 //!    prior's canonical base width and labels both images too ([`PseudoLabel::completed`]).
 //!
-//!    [`SelectionRule::Fit`] (opt-in, not in the paper) labels every pair that passed the
+//!    [`SelectionRule::Fit`] (not in the paper; the rule `configs/adapt.json` ships, while this
+//!    crate's default stays [`SelectionRule::Intercept`]) labels every pair that passed the
 //!    pair-level checks (shared VP, attitude) with the prior's triangle that fits its four
 //!    intercept predictions best. In the left camera's canonical frame the prior leaves one
 //!    unknown, the canonical left intercept `c` (the lateral offset): the right intercept is
