@@ -924,17 +924,10 @@ impl<'a> Running<'a> {
             self.state.last_step,
             &mut self.report,
         )?;
-        let labelling = self.labelling_model(k);
-        let labelled_by = match &labelling {
-            Some(decoder) => Some(predict_rows(
-                decoder,
-                &source.codec,
-                &target.table,
-                ctx.rows(),
-                &ctx.infer,
-            )?),
-            None => None,
-        };
+        let labelled_by = self
+            .labelling_model(k)
+            .map(|d| predict_rows(&d, &source.codec, &target.table, ctx.rows(), &ctx.infer))
+            .transpose()?;
         let mut selection = select(
             ctx,
             &self.labeler,
