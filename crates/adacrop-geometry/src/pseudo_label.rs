@@ -974,6 +974,13 @@ mod tests {
         Ok(l)
     }
 
+    fn fit_labeler() -> Result<PseudoLabeler, GeometryError> {
+        Ok(
+            PseudoLabeler::new(&Rig::default_rig(), PseudoLabelTolerances::default())?
+                .with_rule(SelectionRule::Fit),
+        )
+    }
+
     /// The pair's two labels (an error naming the missing one).
     fn both_labels(s: &PairSelection) -> Result<(PseudoLabel, PseudoLabel), &'static str> {
         Ok((
@@ -997,20 +1004,23 @@ mod tests {
         )
     }
 
+    /// The `intercept` and `fit` rules accept exact pairs with exact labels in both images.
     #[test]
-    fn intercept_rule_accepts_exact_pairs_with_exact_labels() -> TestResult {
-        let sel = intercept_labeler()?;
-        let mut rng = ChaCha8Rng::seed_from_u64(17);
-        for i in 0..500 {
-            let pose = random_pose(&mut rng);
-            let (l, r) = exact(&pose)?;
-            let s = select_pair(&sel, l, r, pose.roll);
-            let (ll, rl) = both_labels(&s)?;
-            assert_eq!((ll.intercepts, rl.intercepts), ([true; 2], [true; 2]));
-            assert!(
-                close(&ll.keypoints, &l, 1e-6) && close(&rl.keypoints, &r, 1e-6),
-                "pose {i}: {ll:?} {rl:?} vs {l:?} {r:?}"
-            );
+    fn intercept_and_fit_rules_accept_exact_pairs_with_exact_labels() -> TestResult {
+        for (sel, seed) in [(intercept_labeler()?, 17), (fit_labeler()?, 29)] {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            for i in 0..500 {
+                let pose = random_pose(&mut rng);
+                let (l, r) = exact(&pose)?;
+                let s = select_pair(&sel, l, r, pose.roll);
+                let (ll, rl) = both_labels(&s)?;
+                assert_eq!((ll.intercepts, rl.intercepts), ([true; 2], [true; 2]));
+                assert!(
+                    close(&ll.keypoints, &l, 1e-6) && close(&rl.keypoints, &r, 1e-6),
+                    "{:?} pose {i}: {ll:?} {rl:?} vs {l:?} {r:?}",
+                    sel.rule()
+                );
+            }
         }
         Ok(())
     }
@@ -1423,30 +1433,6 @@ mod tests {
             s.pair_violations.as_slice(),
             [Violation::Geometry(GeometryError::NonFinite { .. })]
         ));
-        Ok(())
-    }
-
-    fn fit_labeler() -> Result<PseudoLabeler, GeometryError> {
-        Ok(
-            PseudoLabeler::new(&Rig::default_rig(), PseudoLabelTolerances::default())?
-                .with_rule(SelectionRule::Fit),
-        )
-    }
-
-    #[test]
-    fn fit_rule_labels_exact_pairs_exactly() -> TestResult {
-        let sel = fit_labeler()?;
-        let mut rng = ChaCha8Rng::seed_from_u64(29);
-        for i in 0..500 {
-            let pose = random_pose(&mut rng);
-            let (l, r) = exact(&pose)?;
-            let (ll, rl) = both_labels(&select_pair(&sel, l, r, pose.roll))?;
-            assert_eq!((ll.intercepts, rl.intercepts), ([true; 2], [true; 2]));
-            assert!(
-                close(&ll.keypoints, &l, 1e-6) && close(&rl.keypoints, &r, 1e-6),
-                "pose {i}: {ll:?} {rl:?} vs {l:?} {r:?}"
-            );
-        }
         Ok(())
     }
 

@@ -734,6 +734,19 @@ fn a_transfer_takes_only_the_keypoints_of_its_donors() -> R {
     Ok(())
 }
 
+/// The evidence keep rule loosened to keep a step whose scores rose (`max_worse` 100, no flip
+/// veto), with `hold_unimproved` and without the transfers of undone steps.
+fn loose_rule_config() -> AdaptConfig {
+    let mut c = tiny_config(Method::Geometric);
+    c.stage2.keep = super::KeepRule::Evidence;
+    c.stage2.evidence.max_worse = 100.0;
+    c.stage2.evidence.flip_veto = false;
+    c.stage2.evidence.vp_transfer = false;
+    c.stage2.evidence.intercept_transfer = false;
+    c.stage2.evidence.hold_unimproved = true;
+    c
+}
+
 /// `stage2.evidence.hold_unimproved`: with a rule that keeps a step whose intercept scores rose
 /// (`max_worse` 100), each keypoint whose score a kept step raised stays at its weights before
 /// the step: the end of the run composes them (step `transfer`), whose evaluation of each held
@@ -743,12 +756,7 @@ fn a_transfer_takes_only_the_keypoints_of_its_donors() -> R {
 fn a_kept_step_does_not_get_the_keypoints_it_made_worse() -> R {
     let _serial = one_at_a_time();
     let fx = Fixture::new()?;
-    let mut c = tiny_config(Method::Geometric);
-    c.stage2.keep = super::KeepRule::Evidence;
-    c.stage2.evidence.max_worse = 100.0;
-    c.stage2.evidence.flip_veto = false;
-    c.stage2.evidence.vp_transfer = false;
-    c.stage2.evidence.intercept_transfer = false;
+    let mut c = loose_rule_config();
     c.stage2.evidence.hold_unimproved = false;
     let off = fx.run(&c, "off", false, None)?;
     c.stage2.evidence.hold_unimproved = true;
@@ -794,13 +802,7 @@ fn a_kept_step_does_not_get_the_keypoints_it_made_worse() -> R {
 fn stage_2_labels_with_the_composition_when_asked() -> R {
     let _serial = one_at_a_time();
     let fx = Fixture::new()?;
-    let mut c = tiny_config(Method::Geometric);
-    c.stage2.keep = super::KeepRule::Evidence;
-    c.stage2.evidence.max_worse = 100.0;
-    c.stage2.evidence.flip_veto = false;
-    c.stage2.evidence.vp_transfer = false;
-    c.stage2.evidence.intercept_transfer = false;
-    c.stage2.evidence.hold_unimproved = true;
+    let mut c = loose_rule_config();
     c.stage2.label_with_donors = false;
     let off = fx.run(&c, "off", false, None)?;
     c.stage2.label_with_donors = true;
