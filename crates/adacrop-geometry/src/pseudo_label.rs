@@ -544,19 +544,7 @@ impl PseudoLabeler {
         }
 
         // 5. Decision.
-        let label = |t: &KeypointTriple, source| {
-            let v_b = self.prior.intercept_row_v;
-            PseudoLabel {
-                keypoints: KeypointTriple {
-                    vanishing_point: shared,
-                    left_intercept: [t.left_intercept[0], v_b],
-                    right_intercept: [t.right_intercept[0], v_b],
-                },
-                source,
-                intercepts: [true, true],
-                completed: [false, false],
-            }
-        };
+        let label = |t: &KeypointTriple, source| self.whole_label(shared, t, source);
         let pair_ok = pair_violations.is_empty();
         let (mut left_label, mut right_label) = (None, None);
         match (&right, right_pred) {
@@ -707,11 +695,7 @@ impl PseudoLabeler {
                 ok = [true, true];
             }
         }
-        let to_left =
-            image_from_canonical_triple(&canonical_left, attitude, &self.rig, Camera::Left).ok()?;
-        let to_right = self
-            .transfer(&canonical_left, attitude, Camera::Left)
-            .ok()?;
+        let (to_left, to_right) = self.both_images_of(&canonical_left, attitude)?;
         let v_b = self.prior.intercept_row_v;
         let make = |fitted: &KeypointTriple, own: &KeypointTriple| {
             let pick = |i: usize, f: Keypoint, o: Keypoint| if ok[i] { f } else { o };
@@ -771,24 +755,45 @@ impl PseudoLabeler {
             left_intercept: [u, cl.left_intercept[1]],
             right_intercept: [u + w, cl.right_intercept[1]],
         };
-        let (Ok(to_left), Ok(to_right)) = (
-            image_from_canonical_triple(&fitted, attitude, &self.rig, Camera::Left),
-            self.transfer(&fitted, attitude, Camera::Left),
-        ) else {
-            return Ok(None);
-        };
+        Ok(self.both_images_of(&fitted, attitude).map(|(l, r)| {
+            (
+                self.whole_label(shared, &l, LabelSource::Predicted),
+                self.whole_label(shared, &r, LabelSource::Predicted),
+            )
+        }))
+    }
+
+    /// A pseudo-label of both intercepts of `t` (on the bottom row) with the pair's shared VP.
+    fn whole_label(
+        &self,
+        shared: Keypoint,
+        t: &KeypointTriple,
+        source: LabelSource,
+    ) -> PseudoLabel {
         let v_b = self.prior.intercept_row_v;
-        let make = |t: &KeypointTriple| PseudoLabel {
+        PseudoLabel {
             keypoints: KeypointTriple {
                 vanishing_point: shared,
                 left_intercept: [t.left_intercept[0], v_b],
                 right_intercept: [t.right_intercept[0], v_b],
             },
-            source: LabelSource::Predicted,
+            source,
             intercepts: [true, true],
             completed: [false, false],
-        };
-        Ok(Some((make(&to_left), make(&to_right))))
+        }
+    }
+
+    /// A triple in the left camera's canonical frame mapped to the left image and, shifted by
+    /// the prior's disparity, to the right image; `None` when either mapping fails.
+    fn both_images_of(
+        &self,
+        canonical_left: &KeypointTriple,
+        attitude: &Attitude,
+    ) -> Option<(KeypointTriple, KeypointTriple)> {
+        let left =
+            image_from_canonical_triple(canonical_left, attitude, &self.rig, Camera::Left).ok()?;
+        let right = self.transfer(canonical_left, attitude, Camera::Left).ok()?;
+        Some((left, right))
     }
 
     /// Check one image's triple (whose VP is the one `attitude` was recovered from) against the
